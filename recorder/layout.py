@@ -1,0 +1,297 @@
+"""The SEEREP HDF5 layout: every group name, attribute name and dtype, in one place.
+
+This module is the single source of truth for the on-disk format (spec:
+``shared/docs/seerep-hdf5-layout.md``). The writer, the reader, the server and the tests
+import these names; no other module spells them.
+
+Layout summary::
+
+    /<root attrs: projectname, projectframeid, version, sensorvault_* extras>
+    /images/<uuid>/            group attrs (header + image fields), dataset ``rawdata``
+    /cameraintrinsics/<uuid>/  group attrs (header + CameraInfo fields)
+    /pointclouds/<uuid>/       group attrs (header + cloud fields), dataset ``points``
+    /tf/<parent>_<child>/      attrs PARENT_FRAME, CHILD_FRAME, size;
+                               datasets time, translation, rotation
+    /tf_static/<parent>_<child>/
+    /sensorvault/summary/      our compact summary tables (SEEREP ignores unknown root groups)
+
+Labels live as five datasets per category inside an image or point cloud group.
+"""
+
+from __future__ import annotations
+
+import re
+import uuid as uuid_mod
+from typing import Final
+
+import h5py
+import numpy as np
+
+LAYOUT_VERSION: Final = "sensorvault-1"
+
+# ---------------------------------------------------------------- file identity
+FILE_SUFFIX: Final = ".h5"
+
+# Root attributes (SEEREP).
+ATTR_PROJECT_NAME: Final = "projectname"
+ATTR_PROJECT_FRAME: Final = "projectframeid"
+ATTR_VERSION: Final = "version"
+ATTR_GEO_COORDSYS: Final = "geoloc_coordinatesystem"
+ATTR_GEO_ALTITUDE: Final = "geoloc_altitude"
+ATTR_GEO_LATITUDE: Final = "geoloc_latitude"
+ATTR_GEO_LONGITUDE: Final = "geoloc_longitude"
+
+# Root attributes (sensorvault extras; SEEREP ignores them).
+ATTR_MISSION: Final = "sensorvault_mission"  # shared by every file of one split mission
+ATTR_PART: Final = "sensorvault_part"  # int64, 0-based index of this file in its mission
+ATTR_STATS: Final = "sensorvault_stats"  # JSON string: per-topic received/written/dropped/bytes
+ATTR_CLOSED_CLEANLY: Final = "sensorvault_closed"  # bool, written last at close
+ATTR_RECOVERED: Final = "sensorvault_recovered"  # bool, set by `sensorvault recover`
+ATTR_STARTED_NS: Final = "sensorvault_started_ns"  # int64 wall clock ns at open
+ATTR_CLOSED_NS: Final = "sensorvault_closed_ns"  # int64 wall clock ns at close
+
+# ---------------------------------------------------------------- top-level groups
+GROUP_IMAGES: Final = "images"
+GROUP_POINTCLOUDS: Final = "pointclouds"
+GROUP_INTRINSICS: Final = "cameraintrinsics"
+GROUP_TF: Final = "tf"
+GROUP_TF_STATIC: Final = "tf_static"
+GROUP_SENSORVAULT: Final = "sensorvault"  # reserved place for our extras
+GROUP_SUMMARY: Final = "sensorvault/summary"
+
+# ---------------------------------------------------------------- header attributes
+ATTR_STAMP_SECONDS: Final = "stamp_seconds"
+ATTR_STAMP_NANOS: Final = "stamp_nanos"
+ATTR_FRAME_ID: Final = "frame_id"
+ATTR_HEADER_SEQ: Final = "header_seq"
+
+DTYPE_STAMP_SECONDS: Final = np.dtype(np.int64)
+DTYPE_STAMP_NANOS: Final = np.dtype(np.int32)
+DTYPE_HEADER_SEQ: Final = np.dtype(np.uint32)
+
+# ---------------------------------------------------------------- images
+ATTR_HEIGHT: Final = "height"
+ATTR_WIDTH: Final = "width"
+ATTR_STEP: Final = "step"
+ATTR_ENCODING: Final = "encoding"
+ATTR_IS_BIGENDIAN: Final = "is_bigendian"
+ATTR_CAMERA_INTRINSICS_UUID: Final = "camera_intrinsics_uuid"
+ATTR_DATA_URI: Final = "data_uri"
+ATTR_FORMAT: Final = "format"  # CompressedImage format ("jpeg", "png", ...)
+DATASET_RAWDATA: Final = "rawdata"
+
+DTYPE_UINT32: Final = np.dtype(np.uint32)
+DTYPE_RAW: Final = np.dtype(np.uint8)
+
+# ---------------------------------------------------------------- camera intrinsics
+ATTR_DISTORTION_MODEL: Final = "distortion_model"
+ATTR_DISTORTION: Final = "distortion"
+ATTR_INTRINSIC_MATRIX: Final = "intrinsic_matrix"
+ATTR_RECTIFICATION_MATRIX: Final = "rectification_matrix"
+ATTR_PROJECTION_MATRIX: Final = "projection_matrix"
+ATTR_BINNING_X: Final = "binning_x"
+ATTR_BINNING_Y: Final = "binning_y"
+ATTR_ROI_X_OFFSET: Final = "region_of_interest/x_offset"
+ATTR_ROI_Y_OFFSET: Final = "region_of_interest/y_offset"
+ATTR_ROI_HEIGHT: Final = "region_of_interest/height"
+ATTR_ROI_WIDTH: Final = "region_of_interest/width"
+ATTR_ROI_DO_RECTIFY: Final = "region_of_interest/do_rectify"
+ATTR_MAX_VIEWING_DISTANCE: Final = "max_viewing_distance"
+
+DTYPE_FLOAT64: Final = np.dtype(np.float64)
+DISTORTION_MODELS: Final = ("", "plumb_bob", "rational_polynomial", "equidistant")
+DEFAULT_MAX_VIEWING_DISTANCE: Final = 10.0  # metres, when neither flag nor config says
+
+# ---------------------------------------------------------------- point clouds
+ATTR_POINT_STEP: Final = "point_step"
+ATTR_ROW_STEP: Final = "row_step"
+ATTR_IS_DENSE: Final = "is_dense"
+ATTR_FIELD_NAME: Final = "field_name"
+ATTR_FIELD_OFFSET: Final = "field_offset"
+ATTR_FIELD_DATATYPE: Final = "field_datatype"
+ATTR_FIELD_COUNT: Final = "field_count"
+ATTR_BOUNDINGBOX: Final = "boundingbox"
+DATASET_POINTS: Final = "points"
+
+DTYPE_FIELD_DATATYPE: Final = np.dtype(np.uint8)
+DTYPE_BOUNDINGBOX: Final = np.dtype(np.float32)
+
+# ROS sensor_msgs/PointField datatype codes -> numpy base dtypes.
+POINTFIELD_DTYPES: Final[dict[int, np.dtype]] = {
+    1: np.dtype(np.int8),
+    2: np.dtype(np.uint8),
+    3: np.dtype(np.int16),
+    4: np.dtype(np.uint16),
+    5: np.dtype(np.int32),
+    6: np.dtype(np.uint32),
+    7: np.dtype(np.float32),
+    8: np.dtype(np.float64),
+}
+
+# ---------------------------------------------------------------- labels
+LABEL_PREFIX: Final = "label_"
+LABEL_ID_DATUMARO_PREFIX: Final = "labelIdDatumaro_"
+LABEL_INSTANCES_PREFIX: Final = "labelInstances_"
+LABEL_INSTANCES_ID_DATUMARO_PREFIX: Final = "labelInstancesIdDatumaro_"
+LABEL_DATUMARO_JSON_PREFIX: Final = "datumaroJson_"
+LABEL_CONFIDENCE_PREFIX: Final = "labelConfidence_"  # sensorvault extra, float32[]; SEEREP ignores
+LABEL_PREFIXES: Final = (
+    LABEL_PREFIX,
+    LABEL_ID_DATUMARO_PREFIX,
+    LABEL_INSTANCES_PREFIX,
+    LABEL_INSTANCES_ID_DATUMARO_PREFIX,
+    LABEL_DATUMARO_JSON_PREFIX,
+)
+DTYPE_LABEL_ID: Final = np.dtype(np.int32)
+DTYPE_LABEL_CONFIDENCE: Final = np.dtype(np.float32)
+
+# ---------------------------------------------------------------- transforms
+ATTR_PARENT_FRAME: Final = "PARENT_FRAME"
+ATTR_CHILD_FRAME: Final = "CHILD_FRAME"
+ATTR_TF_SIZE: Final = "size"
+DATASET_TF_TIME: Final = "time"
+DATASET_TF_TRANSLATION: Final = "translation"
+DATASET_TF_ROTATION: Final = "rotation"
+DTYPE_TF_TIME: Final = np.dtype(np.int64)  # [N, 2] seconds, nanoseconds
+DTYPE_TF_SIZE: Final = np.dtype(np.uint64)
+TF_CHUNK_ROWS: Final = 256
+
+# ---------------------------------------------------------------- HDF5 string/bool types
+STR_DTYPE: Final = h5py.string_dtype("utf-8")  # variable-length UTF-8
+BOOL_DTYPE: Final = np.dtype(np.bool_)  # h5py maps to enum {FALSE=0, TRUE=1} over int8
+
+# ---------------------------------------------------------------- summary tables
+# One compound table per data type under /sensorvault/summary, written at close so that the
+# server loads a file with a few bulk reads. Row order is arbitrary; uuids are the keys.
+SUMMARY_IMAGES: Final = "images"
+SUMMARY_POINTCLOUDS: Final = "pointclouds"
+SUMMARY_INTRINSICS: Final = "cameraintrinsics"
+SUMMARY_LABELS: Final = "labels"
+
+UUID_DTYPE: Final = np.dtype("S36")
+
+SUMMARY_IMAGE_DTYPE: Final = np.dtype(
+    [
+        ("uuid", UUID_DTYPE),
+        ("stamp_seconds", np.int64),
+        ("stamp_nanos", np.int32),
+        ("frame_id", STR_DTYPE),
+        ("intrinsics_uuid", UUID_DTYPE),
+        ("height", np.uint32),
+        ("width", np.uint32),
+        ("encoding", STR_DTYPE),
+    ]
+)
+SUMMARY_POINTCLOUD_DTYPE: Final = np.dtype(
+    [
+        ("uuid", UUID_DTYPE),
+        ("stamp_seconds", np.int64),
+        ("stamp_nanos", np.int32),
+        ("frame_id", STR_DTYPE),
+        ("boundingbox", np.float32, (6,)),
+        ("num_points", np.uint64),
+    ]
+)
+SUMMARY_INTRINSICS_DTYPE: Final = np.dtype(
+    [
+        ("uuid", UUID_DTYPE),
+        ("frame_id", STR_DTYPE),
+        ("height", np.uint32),
+        ("width", np.uint32),
+        ("intrinsic_matrix", np.float64, (9,)),
+        ("max_viewing_distance", np.float64),
+    ]
+)
+# data_kind: 0 = image, 1 = point cloud
+SUMMARY_LABEL_DTYPE: Final = np.dtype(
+    [
+        ("data_uuid", UUID_DTYPE),
+        ("data_kind", np.uint8),
+        ("category", STR_DTYPE),
+        ("label", STR_DTYPE),
+        ("instance_uuid", STR_DTYPE),
+        ("confidence", np.float32),
+    ]
+)
+SUMMARY_KIND_IMAGE: Final = 0
+SUMMARY_KIND_POINTCLOUD: Final = 1
+
+# ---------------------------------------------------------------- helpers (pure)
+_CATEGORY_OK = re.compile(r"[^A-Za-z0-9_.\-]")
+
+
+def file_name(project_uuid: str) -> str:
+    """``<uuid>.h5`` for a canonical UUID string."""
+    return f"{canonical_uuid(project_uuid)}{FILE_SUFFIX}"
+
+
+def canonical_uuid(value: str) -> str:
+    """Canonical lowercase 8-4-4-4-12 form; raises ValueError for anything else."""
+    return str(uuid_mod.UUID(value))
+
+
+def project_uuid_from_filename(name: str) -> str | None:
+    """The project UUID of a file name stem, or None when the stem is not a UUID."""
+    if not name.endswith(FILE_SUFFIX):
+        return None
+    stem = name[: -len(FILE_SUFFIX)]
+    try:
+        parsed = uuid_mod.UUID(stem)
+    except ValueError:
+        return None
+    return str(parsed) if str(parsed) == stem.lower() else None
+
+
+def normalize_frame(frame_id: str) -> str:
+    """Frame ids are stored without a leading '/' (ROS 1 bags often carry '/camera')."""
+    return frame_id.lstrip("/")
+
+
+def tf_group_name(parent: str, child: str) -> str:
+    """SEEREP's group name ``<parent>_<child>`` with '/' replaced by '_'.
+
+    Names can collide; writers disambiguate with :func:`tf_group_name_unique` and readers
+    trust the PARENT_FRAME / CHILD_FRAME attributes, never the name.
+    """
+    return f"{parent}_{child}".replace("/", "_")
+
+
+def tf_group_name_unique(parent: str, child: str, taken: set[str]) -> str:
+    """A tf group name not in ``taken``: SEEREP's name, with ``~N`` appended on collision."""
+    base = tf_group_name(parent, child)
+    name, n = base, 1
+    while name in taken:
+        name = f"{base}~{n}"
+        n += 1
+    return name
+
+
+def label_category_name(category: str) -> str:
+    """A category string usable inside an HDF5 link name (no '/', no leading underscore).
+
+    ``/camera0/detections`` becomes ``camera0_detections``.
+    """
+    cleaned = _CATEGORY_OK.sub("_", category.strip("/"))
+    cleaned = cleaned.strip("_")
+    if not cleaned:
+        raise ValueError(f"label category {category!r} has no usable characters")
+    return cleaned
+
+
+def label_dataset_names(category: str) -> tuple[str, str, str, str, str]:
+    """The five label dataset names of a (sanitized) category, in LABEL_PREFIXES order."""
+    return tuple(prefix + category for prefix in LABEL_PREFIXES)  # type: ignore[return-value]
+
+
+def categories_of(dataset_names: list[str] | tuple[str, ...]) -> list[str]:
+    """Categories present in a data group, found by the ``label_`` prefix."""
+    return sorted(n[len(LABEL_PREFIX) :] for n in dataset_names if n.startswith(LABEL_PREFIX))
+
+
+def stamp_to_ns(seconds: int, nanos: int) -> int:
+    return int(seconds) * 1_000_000_000 + int(nanos)
+
+
+def ns_to_stamp(ns: int) -> tuple[int, int]:
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    return sec, nsec

@@ -1,0 +1,1 @@
+"""sensorvault server: load recorded projects, index them in space, time and meaning."""
