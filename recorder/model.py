@@ -150,3 +150,22 @@ class TransformSeries:
     stamps_ns: np.ndarray  # int64[N]
     translations: np.ndarray  # float64[N, 3]
     rotations: np.ndarray  # float64[N, 4] x, y, z, w
+
+
+@dataclass(slots=True)
+class Summary:
+    """Everything the server needs to index one project, as a few numpy tables.
+
+    ``images``, ``pointclouds``, ``intrinsics`` and ``labels`` are structured arrays with the
+    dtypes ``layout.SUMMARY_IMAGE_DTYPE``, ``SUMMARY_POINTCLOUD_DTYPE``,
+    ``SUMMARY_INTRINSICS_DTYPE`` and ``SUMMARY_LABEL_DTYPE``. The reader fills them from the
+    recorder's summary group when present, else by scanning the groups (SEEREP files).
+    """
+
+    info: ProjectInfo
+    images: np.ndarray
+    pointclouds: np.ndarray
+    intrinsics: np.ndarray
+    labels: np.ndarray
+    transforms: list[TransformSeries]
+    from_summary_tables: bool
