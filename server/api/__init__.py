@@ -1,0 +1,1 @@
+"""Generated gRPC/protobuf code of the sensorvault API (see proto/)."""
