@@ -1,0 +1,229 @@
+"""Live source: ROS 2 topics published by rmw_zenoh, received with Zenoh callbacks.
+
+A subscriber callback runs on a Zenoh thread and does the minimum: parse the key (cached),
+copy the payload bytes, wrap them in an :class:`Envelope` and ``ingest.offer`` it. It never
+blocks and never raises; a refused offer is counted as dropped. Decoding happens later, in
+the ingest pipeline. ``ingest.offer`` is therefore called from a non-asyncio thread and must
+be thread-safe.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import zenoh
+
+from recorder.envelope import Encoding, Envelope
+from recorder.errors import SourceError, UsageError
+from recorder.rmw_zenoh import (
+    KIND_PUBLISHER,
+    all_topics_key,
+    liveliness_query_key,
+    normalize_topic,
+    parse_liveliness_key,
+    parse_topic_key,
+    subscription_key,
+)
+from recorder.zenoh_session import ZenohConfig, open_session
+
+_KEY_CACHE_LIMIT = 4096
+
+
+class Ingest(Protocol):
+    """The duck type a source feeds (written by the ingest module)."""
+
+    def offer(self, env: Envelope) -> bool: ...
+
+    async def put(self, env: Envelope) -> None: ...
+
+
+@dataclass(slots=True)
+class TopicCounters:
+    msgtype: str
+    received: int = 0  # offered and accepted
+    dropped: int = 0  # offered and refused by the ingest
+    nbytes: int = 0  # payload bytes of accepted messages
+
+
+class ZenohSource:
+    """Subscribe to rmw_zenoh topics of one domain (all of them when ``topics`` is None)."""
+
+    name = "zenoh"
+
+    def __init__(
+        self,
+        session_or_config: zenoh.Session | ZenohConfig | zenoh.Config,
+        domain: int = 0,
+        topics: Sequence[str] | None = None,
+    ) -> None:
+        if domain < 0:
+            raise UsageError(f"domain id must be >= 0, got {domain}")
+        self.domain = domain
+        try:
+            self.topics = sorted({normalize_topic(t) for t in topics}) if topics else None
+        except ValueError as err:
+            raise UsageError(str(err)) from err
+        if isinstance(session_or_config, zenoh.Session):
+            self._session: zenoh.Session | None = session_or_config
+            self._owns_session = False
+            self._config: ZenohConfig | zenoh.Config | None = None
+        else:
+            self._session = None
+            self._owns_session = True
+            self._config = session_or_config
+        self._lock = threading.Lock()
+        self._keys: dict[str, tuple[str, str] | None] = {}
+        self._topic_set = frozenset(self.topics) if self.topics else None
+        self.counters: dict[str, TopicCounters] = {}
+        self.unparsable = 0  # samples whose key is not an rmw_zenoh data key
+        self.errors = 0  # unexpected exceptions caught in the callback
+        self._ingest: Ingest | None = None
+        self._subscribers: list[Any] = []
+        self._active = False
+
+    # ------------------------------------------------------------ session
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            assert self._config is not None
+            self._session = open_session(self._config)
+        return self._session
+
+    def key_expressions(self) -> list[str]:
+        if self.topics is None:
+            return [all_topics_key(self.domain)]
+        return [subscription_key(self.domain, t) for t in self.topics]
+
+    # ------------------------------------------------------------ lifecycle
+    def start(self, ingest: Ingest) -> None:
+        """Declare the subscribers; samples flow to ``ingest.offer`` from now on."""
+        if self._active:
+            raise SourceError("ZenohSource already started")
+        session = self.session
+        self._ingest = ingest
+        self._active = True
+        try:
+            for key in self.key_expressions():
+                self._subscribers.append(session.declare_subscriber(key, self._on_sample))
+        except Exception as err:
+            self.stop()
+            raise SourceError(f"cannot subscribe: {err}") from err
+
+    def stop(self) -> None:
+        """Undeclare every subscriber (idempotent); the session stays open."""
+        self._active = False
+        subscribers, self._subscribers = self._subscribers, []
+        for sub in subscribers:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+
+    def close(self) -> None:
+        """Stop, and close the session if this source opened it."""
+        self.stop()
+        if self._owns_session and self._session is not None:
+            with contextlib.suppress(Exception):
+                self._session.close()
+            self._session = None
+
+    async def run(self, ingest: Ingest, stop: asyncio.Event) -> None:
+        """Receive until ``stop`` is set, then undeclare everything."""
+        self.start(ingest)
+        try:
+            await stop.wait()
+        finally:
+            self.close()
+
+    # ------------------------------------------------------------ callback
+    def _lookup(self, key: str) -> tuple[str, str] | None:
+        try:
+            return self._keys[key]
+        except KeyError:
+            pass
+        parsed = parse_topic_key(key)
+        value: tuple[str, str] | None = None
+        if (
+            parsed is not None
+            and parsed.domain == self.domain
+            and (self._topic_set is None or parsed.topic in self._topic_set)
+        ):
+            value = (parsed.topic, parsed.msgtype)
+        if len(self._keys) < _KEY_CACHE_LIMIT:
+            self._keys[key] = value
+        return value
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            if not self._active or sample.kind != zenoh.SampleKind.PUT:
+                return
+            found = self._lookup(str(sample.key_expr))
+            if found is None:
+                with self._lock:
+                    self.unparsable += 1
+                return
+            topic, msgtype = found
+            payload = sample.payload.to_bytes()
+            env = Envelope(
+                topic=topic,
+                msgtype=msgtype,
+                payload=payload,
+                encoding=Encoding.CDR,
+                recv_ns=time.time_ns(),
+                nbytes=len(payload),
+            )
+            ingest = self._ingest
+            accepted = bool(ingest.offer(env)) if ingest is not None else False
+            with self._lock:
+                c = self.counters.get(topic)
+                if c is None:
+                    c = self.counters[topic] = TopicCounters(msgtype)
+                if accepted:
+                    c.received += 1
+                    c.nbytes += len(payload)
+                else:
+                    c.dropped += 1
+        except Exception:
+            try:
+                with self._lock:
+                    self.errors += 1
+            except Exception:
+                pass
+
+    # ------------------------------------------------------------ discovery
+    def list_topics(self, timeout: float = 1.0) -> dict[str, str]:
+        """Topics with a live rmw_zenoh publisher in this domain: ``{topic: msgtype}``."""
+        found: dict[str, str] = {}
+        try:
+            replies = self.session.liveliness().get(
+                liveliness_query_key(self.domain), timeout=timeout
+            )
+            for reply in replies:
+                ok = reply.ok
+                if ok is None:
+                    continue
+                token = parse_liveliness_key(str(ok.key_expr))
+                if (
+                    token is not None
+                    and token.kind == KIND_PUBLISHER
+                    and token.domain == self.domain
+                    and token.topic is not None
+                    and token.msgtype is not None
+                ):
+                    found[token.topic] = token.msgtype
+        except SourceError:
+            raise
+        except Exception as err:
+            raise SourceError(f"liveliness query failed: {err}") from err
+        return dict(sorted(found.items()))
+
+    def stats(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            return {
+                t: {"received": c.received, "dropped": c.dropped, "bytes": c.nbytes}
+                for t, c in sorted(self.counters.items())
+            }
