@@ -1,0 +1,55 @@
+"""Where sources hand messages to a recording: counts them and puts them on the byte queue.
+
+- :meth:`Ingest.offer` is for live sources (a Zenoh subscription callback, on any thread):
+  it never blocks; when the queue is full the message is counted as dropped.
+- :meth:`Ingest.put` is for file and synthetic sources running on the event loop: it waits
+  for room without blocking the loop, so nothing is ever dropped.
+
+Once the queue is closed (the session is stopping) messages are ignored and not counted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+from recorder.byte_queue import ByteQueue, QueueClosed
+from recorder.envelope import Envelope
+from recorder.stats import RecorderStats
+
+# How long one waiting put blocks its worker thread before re-checking; short so that a
+# cancelled source does not leave a thread behind for long.
+_PUT_SLICE_S = 0.1
+
+
+class Ingest:
+    def __init__(self, queue: ByteQueue[Envelope], stats: RecorderStats) -> None:
+        self.queue = queue
+        self.stats = stats
+
+    @property
+    def closed(self) -> bool:
+        return self.queue.closed
+
+    def offer(self, env: Envelope) -> bool:
+        """Enqueue now or count a drop; never blocks. False when dropped or closed."""
+        if self.queue.try_put(env):
+            self.stats.count_received(env.topic, env.nbytes)
+            return True
+        if self.queue.closed:
+            return False
+        self.stats.count_received(env.topic, env.nbytes, accepted=False)
+        return False
+
+    async def put(self, env: Envelope) -> bool:
+        """Enqueue, waiting for room without blocking the event loop. False when closed."""
+        if self.queue.try_put(env):
+            self.stats.count_received(env.topic, env.nbytes)
+            return True
+        while True:
+            try:
+                ok = await asyncio.to_thread(self.queue.put, env, _PUT_SLICE_S)
+            except QueueClosed:
+                return False
+            if ok:
+                self.stats.count_received(env.topic, env.nbytes)
+                return True
