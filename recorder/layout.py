@@ -97,6 +97,8 @@ ATTR_ROI_HEIGHT: Final = "region_of_interest/height"
 ATTR_ROI_WIDTH: Final = "region_of_interest/width"
 ATTR_ROI_DO_RECTIFY: Final = "region_of_interest/do_rectify"
 ATTR_MAX_VIEWING_DISTANCE: Final = "max_viewing_distance"
+# sensorvault extra (bool): the intrinsics are a guess (no usable CameraInfo), not a calibration
+ATTR_INTRINSICS_ESTIMATED: Final = "sensorvault_estimated"
 
 DTYPE_FLOAT64: Final = np.dtype(np.float64)
 DISTORTION_MODELS: Final = ("", "plumb_bob", "rational_polynomial", "equidistant")

@@ -56,6 +56,7 @@ class CameraIntrinsics:
     roi_width: int = 0
     roi_do_rectify: bool = False
     max_viewing_distance: float = 10.0
+    estimated: bool = False  # a guess, not a calibration (layout.ATTR_INTRINSICS_ESTIMATED)
 
     def content_key(self) -> tuple[object, ...]:
         """Identity used to deduplicate identical CameraInfo messages (stamp excluded)."""
