@@ -1,0 +1,491 @@
+"""Reading project files in the SEEREP layout (ours and SEEREP's own).
+
+:class:`ProjectReader` opens a file read-only under :data:`recorder.h5lock.H5_LOCK` and
+returns :mod:`recorder.model` records. It accepts what SEEREP's C++ writers produce:
+``stamp_seconds`` as int32/int64/uint64, no ``header_seq``/``data_uri``/
+``max_viewing_distance``/``labelConfidence_*``, old label dataset names (ignored), no
+summary group (the index tables are then built by scanning every group).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from recorder import layout as L
+from recorder.errors import LayoutError
+from recorder.h5lock import H5_LOCK
+from recorder.h5writer import KIND_IMAGE, KIND_POINTCLOUD, label_rows, read_category
+from recorder.model import (
+    CameraIntrinsics,
+    Header,
+    Image,
+    Label,
+    PointCloud,
+    PointField,
+    ProjectInfo,
+    Summary,
+    TransformSeries,
+)
+
+_EMPTY_U8 = np.empty(0, dtype=np.uint8)
+
+
+def _decode(value: object) -> str:
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "replace")
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        return _decode(value.item())
+    return str(value)
+
+
+def describe_open_error(path: str | os.PathLike[str], err: BaseException) -> str:
+    """A one-line reason why libhdf5 refused to open ``path``."""
+    text = str(err)
+    low = text.lower()
+    if "truncated file" in low:
+        return (
+            f"{path}: truncated HDF5 file (shorter than its superblock says; "
+            f"run `sensorvault recover`)"
+        )
+    if "already open for write" in low or "file consistency flags" in low:
+        return (
+            f"{path}: file is marked open for writing by a writer that did not close it "
+            f"(run `sensorvault recover`)"
+        )
+    if "signature" in low or "not an hdf5" in low:
+        return f"{path}: not an HDF5 file"
+    return f"{path}: cannot open HDF5 file: {text.splitlines()[0] if text else err!r}"
+
+
+def open_h5_readonly(path: str | os.PathLike[str]) -> h5py.File:
+    """Open ``path`` 'r' with specific LayoutErrors for the usual bad inputs (call locked)."""
+    p = Path(path)
+    if not p.exists():
+        raise LayoutError(f"{p}: no such file")
+    if p.is_dir():
+        raise LayoutError(f"{p}: is a directory, not an HDF5 file")
+    try:
+        if not h5py.is_hdf5(os.fspath(p)):
+            raise LayoutError(f"{p}: not an HDF5 file")
+        return h5py.File(os.fspath(p), "r")
+    except LayoutError:
+        raise
+    except (OSError, ValueError) as err:
+        raise LayoutError(describe_open_error(p, err)) from err
+
+
+class ProjectReader:
+    """Read-only access to one project file. Use as a context manager."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self._path = Path(path)
+        with H5_LOCK:
+            self._f = open_h5_readonly(self._path)
+            if L.ATTR_PROJECT_NAME not in self._f.attrs:
+                self._f.close()
+                raise LayoutError(
+                    f"{self._path}: not a SEEREP project file "
+                    f"(missing required attribute {L.ATTR_PROJECT_NAME} on /)"
+                )
+
+    # ------------------------------------------------------------ lifetime
+    @property
+    def path(self) -> Path:
+        return self._path
+
+    def close(self) -> None:
+        with H5_LOCK:
+            if self._f.id.valid:
+                self._f.close()
+
+    def __enter__(self) -> ProjectReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ attribute helpers
+    def _req(self, obj: h5py.HLObject, name: str) -> Any:
+        try:
+            return obj.attrs[name]
+        except KeyError:
+            raise LayoutError(
+                f"{self._path}: missing required attribute {name} on {obj.name}"
+            ) from None
+        except OSError as err:
+            raise LayoutError(
+                f"{self._path}: unreadable attribute {name} on {obj.name}: {err}"
+            ) from err
+
+    @staticmethod
+    def _opt(obj: h5py.HLObject, name: str, default: Any) -> Any:
+        try:
+            return obj.attrs[name]
+        except (KeyError, OSError):
+            return default
+
+    def _header(self, g: h5py.Group) -> Header:
+        sec = int(self._req(g, L.ATTR_STAMP_SECONDS))
+        nsec = int(self._req(g, L.ATTR_STAMP_NANOS))
+        frame = L.normalize_frame(_decode(self._req(g, L.ATTR_FRAME_ID)))
+        seq = int(self._opt(g, L.ATTR_HEADER_SEQ, 0))
+        return Header(stamp_ns=L.stamp_to_ns(sec, nsec), frame_id=frame, seq=seq)
+
+    def _group(self, top: str, uuid: str, what: str) -> h5py.Group:
+        try:
+            uid = L.canonical_uuid(uuid)
+        except ValueError as err:
+            raise LayoutError(f"{uuid!r} is not a UUID") from err
+        try:
+            g = self._f[top][uid]
+        except KeyError:
+            raise LayoutError(f"{self._path}: no {what} {uid}") from None
+        except OSError as err:
+            raise LayoutError(f"{self._path}: unreadable {what} {uid}: {err}") from err
+        if not isinstance(g, h5py.Group):
+            raise LayoutError(f"{self._path}: /{top}/{uid} is not a group")
+        return g
+
+    def _uuids(self, top: str) -> list[str]:
+        with H5_LOCK:
+            if top not in self._f:
+                return []
+            return sorted(self._f[top].keys())
+
+    def _labels(self, g: h5py.Group) -> list[Label]:
+        out: list[Label] = []
+        for cat in L.categories_of(list(g.keys())):
+            try:
+                out.extend(read_category(g, cat))
+            except (OSError, KeyError, ValueError) as err:
+                raise LayoutError(
+                    f"{self._path}: unreadable labels {cat!r} on {g.name}: {err}"
+                ) from err
+        return out
+
+    def _data(self, g: h5py.Group, name: str) -> np.ndarray:
+        try:
+            ds = g[name]
+        except KeyError:
+            raise LayoutError(f"{self._path}: missing dataset {name} in {g.name}") from None
+        try:
+            return np.asarray(ds[()], dtype=np.uint8).reshape(-1)
+        except OSError as err:
+            raise LayoutError(f"{self._path}: unreadable dataset {ds.name}: {err}") from err
+
+    # ------------------------------------------------------------ project
+    def info(self) -> ProjectInfo:
+        with H5_LOCK:
+            a = self._f.attrs
+            name = _decode(self._req(self._f, L.ATTR_PROJECT_NAME))
+            frame = L.normalize_frame(_decode(self._req(self._f, L.ATTR_PROJECT_FRAME)))
+            stats: dict[str, dict[str, int]] = {}
+            raw_stats = a.get(L.ATTR_STATS)
+            if raw_stats is not None:
+                try:
+                    parsed = json.loads(_decode(raw_stats))
+                    if isinstance(parsed, dict):
+                        stats = parsed
+                except ValueError:
+                    stats = {}
+            return ProjectInfo(
+                uuid=L.project_uuid_from_filename(self._path.name) or self._path.stem,
+                name=name,
+                frame_id=frame,
+                version=_decode(a.get(L.ATTR_VERSION, "")),
+                mission=_decode(a.get(L.ATTR_MISSION, "")),
+                part=int(a.get(L.ATTR_PART, 0)),
+                stats=stats,
+                closed_cleanly=bool(a.get(L.ATTR_CLOSED_CLEANLY, False)),
+            )
+
+    def root_attr(self, name: str, default: Any = None) -> Any:
+        """A root attribute by its layout name (strings decoded), or ``default``."""
+        with H5_LOCK:
+            value = self._f.attrs.get(name, default)
+        return _decode(value) if isinstance(value, (bytes, str)) else value
+
+    def has_summary(self) -> bool:
+        with H5_LOCK:
+            if L.GROUP_SUMMARY not in self._f:
+                return False
+            grp = self._f[L.GROUP_SUMMARY]
+            return all(
+                n in grp
+                for n in (
+                    L.SUMMARY_IMAGES,
+                    L.SUMMARY_POINTCLOUDS,
+                    L.SUMMARY_INTRINSICS,
+                    L.SUMMARY_LABELS,
+                )
+            )
+
+    def image_uuids(self) -> list[str]:
+        return self._uuids(L.GROUP_IMAGES)
+
+    def pointcloud_uuids(self) -> list[str]:
+        return self._uuids(L.GROUP_POINTCLOUDS)
+
+    def intrinsics_uuids(self) -> list[str]:
+        return self._uuids(L.GROUP_INTRINSICS)
+
+    # ------------------------------------------------------------ records
+    def read_image(self, uuid: str, with_data: bool = True) -> Image:
+        with H5_LOCK:
+            g = self._group(L.GROUP_IMAGES, uuid, "image")
+            header = self._header(g)
+            data = self._data(g, L.DATASET_RAWDATA) if with_data else _EMPTY_U8
+            if not with_data and L.DATASET_RAWDATA not in g:
+                raise LayoutError(f"{self._path}: missing dataset {L.DATASET_RAWDATA} in {g.name}")
+            return Image(
+                uuid=g.name.rsplit("/", 1)[-1],
+                header=header,
+                height=int(self._req(g, L.ATTR_HEIGHT)),
+                width=int(self._req(g, L.ATTR_WIDTH)),
+                encoding=_decode(self._req(g, L.ATTR_ENCODING)),
+                is_bigendian=bool(self._opt(g, L.ATTR_IS_BIGENDIAN, False)),
+                step=int(self._req(g, L.ATTR_STEP)),
+                data=data,
+                camera_intrinsics_uuid=_decode(self._req(g, L.ATTR_CAMERA_INTRINSICS_UUID)),
+                compressed_format=_decode(self._opt(g, L.ATTR_FORMAT, "")),
+                labels=self._labels(g),
+            )
+
+    def read_pointcloud(self, uuid: str, with_data: bool = True) -> PointCloud:
+        with H5_LOCK:
+            g = self._group(L.GROUP_POINTCLOUDS, uuid, "point cloud")
+            header = self._header(g)
+            names = [_decode(v) for v in np.asarray(self._req(g, L.ATTR_FIELD_NAME)).reshape(-1)]
+            offsets = np.asarray(self._req(g, L.ATTR_FIELD_OFFSET)).reshape(-1)
+            types = np.asarray(self._req(g, L.ATTR_FIELD_DATATYPE)).reshape(-1)
+            counts = np.asarray(self._req(g, L.ATTR_FIELD_COUNT)).reshape(-1)
+            if not len(names) == len(offsets) == len(types) == len(counts):
+                raise LayoutError(f"{self._path}: field_* attributes differ in length on {g.name}")
+            bbox = np.asarray(self._req(g, L.ATTR_BOUNDINGBOX), dtype=L.DTYPE_BOUNDINGBOX)
+            bbox = bbox.reshape(-1)
+            if bbox.size != 6:
+                raise LayoutError(f"{self._path}: boundingbox on {g.name} has {bbox.size} values")
+            data = self._data(g, L.DATASET_POINTS) if with_data else _EMPTY_U8
+            if not with_data and L.DATASET_POINTS not in g:
+                raise LayoutError(f"{self._path}: missing dataset {L.DATASET_POINTS} in {g.name}")
+            return PointCloud(
+                uuid=g.name.rsplit("/", 1)[-1],
+                header=header,
+                height=int(self._req(g, L.ATTR_HEIGHT)),
+                width=int(self._req(g, L.ATTR_WIDTH)),
+                fields=[
+                    PointField(n, int(o), int(t), int(c))
+                    for n, o, t, c in zip(names, offsets, types, counts, strict=True)
+                ],
+                is_bigendian=bool(self._opt(g, L.ATTR_IS_BIGENDIAN, False)),
+                point_step=int(self._req(g, L.ATTR_POINT_STEP)),
+                row_step=int(self._req(g, L.ATTR_ROW_STEP)),
+                data=data,
+                is_dense=bool(self._opt(g, L.ATTR_IS_DENSE, False)),
+                boundingbox=bbox,
+                labels=self._labels(g),
+            )
+
+    def read_intrinsics(self, uuid: str) -> CameraIntrinsics:
+        with H5_LOCK:
+            g = self._group(L.GROUP_INTRINSICS, uuid, "camera intrinsics")
+
+            def f64(name: str) -> np.ndarray:
+                return np.asarray(self._opt(g, name, np.empty(0)), dtype=np.float64).reshape(-1)
+
+            k = np.asarray(self._req(g, L.ATTR_INTRINSIC_MATRIX), dtype=np.float64).reshape(-1)
+            return CameraIntrinsics(
+                uuid=g.name.rsplit("/", 1)[-1],
+                header=self._header(g),
+                height=int(self._req(g, L.ATTR_HEIGHT)),
+                width=int(self._req(g, L.ATTR_WIDTH)),
+                distortion_model=_decode(self._opt(g, L.ATTR_DISTORTION_MODEL, "")),
+                distortion=f64(L.ATTR_DISTORTION),
+                k=k,
+                r=f64(L.ATTR_RECTIFICATION_MATRIX),
+                p=f64(L.ATTR_PROJECTION_MATRIX),
+                binning_x=int(self._opt(g, L.ATTR_BINNING_X, 0)),
+                binning_y=int(self._opt(g, L.ATTR_BINNING_Y, 0)),
+                roi_x_offset=int(self._opt(g, L.ATTR_ROI_X_OFFSET, 0)),
+                roi_y_offset=int(self._opt(g, L.ATTR_ROI_Y_OFFSET, 0)),
+                roi_height=int(self._opt(g, L.ATTR_ROI_HEIGHT, 0)),
+                roi_width=int(self._opt(g, L.ATTR_ROI_WIDTH, 0)),
+                roi_do_rectify=bool(self._opt(g, L.ATTR_ROI_DO_RECTIFY, False)),
+                max_viewing_distance=float(
+                    self._opt(g, L.ATTR_MAX_VIEWING_DISTANCE, L.DEFAULT_MAX_VIEWING_DISTANCE)
+                ),
+            )
+
+    def transforms(self) -> list[TransformSeries]:
+        """Every tf / tf_static series, rows sorted by stamp, only the ``size`` valid rows."""
+        out: list[TransformSeries] = []
+        with H5_LOCK:
+            for top, static in ((L.GROUP_TF, False), (L.GROUP_TF_STATIC, True)):
+                if top not in self._f:
+                    continue
+                for name in sorted(self._f[top].keys()):
+                    out.append(self._series(self._f[top][name], static))
+        return out
+
+    def _series(self, g: h5py.Group, static: bool) -> TransformSeries:
+        parent = L.normalize_frame(_decode(self._req(g, L.ATTR_PARENT_FRAME)))
+        child = L.normalize_frame(_decode(self._req(g, L.ATTR_CHILD_FRAME)))
+        try:
+            t = np.asarray(g[L.DATASET_TF_TIME][()], dtype=np.int64).reshape(-1, 2)
+            tr = np.asarray(g[L.DATASET_TF_TRANSLATION][()], dtype=np.float64).reshape(-1, 3)
+            rot = np.asarray(g[L.DATASET_TF_ROTATION][()], dtype=np.float64).reshape(-1, 4)
+        except KeyError as err:
+            raise LayoutError(f"{self._path}: missing tf dataset in {g.name}: {err}") from err
+        except OSError as err:
+            raise LayoutError(f"{self._path}: unreadable tf dataset in {g.name}: {err}") from err
+        n = min(len(t), len(tr), len(rot))
+        n = min(n, int(self._opt(g, L.ATTR_TF_SIZE, n)))
+        stamps = t[:n, 0] * 1_000_000_000 + t[:n, 1]
+        order = np.argsort(stamps, kind="stable")
+        return TransformSeries(
+            parent=parent,
+            child=child,
+            static=static,
+            stamps_ns=stamps[order],
+            translations=tr[:n][order],
+            rotations=rot[:n][order],
+        )
+
+    # ------------------------------------------------------------ index tables
+    def index_tables(self) -> Summary:
+        """The server's index input: from the summary group if present, else by scanning."""
+        info = self.info()
+        transforms = self.transforms()
+        with H5_LOCK:
+            tables = self._summary_tables() if self.has_summary() else None
+            from_summary = tables is not None
+            if tables is None:
+                tables = self.scan_tables()
+        images, pcs, cis, labels = tables
+        return Summary(
+            info=info,
+            images=images,
+            pointclouds=pcs,
+            intrinsics=cis,
+            labels=labels,
+            transforms=transforms,
+            from_summary_tables=from_summary,
+        )
+
+    def _summary_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        grp = self._f[L.GROUP_SUMMARY]
+        out = []
+        for name, dtype in (
+            (L.SUMMARY_IMAGES, L.SUMMARY_IMAGE_DTYPE),
+            (L.SUMMARY_POINTCLOUDS, L.SUMMARY_POINTCLOUD_DTYPE),
+            (L.SUMMARY_INTRINSICS, L.SUMMARY_INTRINSICS_DTYPE),
+            (L.SUMMARY_LABELS, L.SUMMARY_LABEL_DTYPE),
+        ):
+            try:
+                raw = np.asarray(grp[name][()])
+            except (OSError, KeyError):
+                return None
+            table = _normalize_table(raw, dtype)
+            if table is None:
+                return None  # an older/foreign summary: scan instead
+            out.append(table)
+        return out[0], out[1], out[2], out[3]
+
+    def scan_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Build the four summary tables by reading every data group (no summary needed)."""
+        with H5_LOCK:
+            img_rows: list[tuple[Any, ...]] = []
+            pc_rows: list[tuple[Any, ...]] = []
+            ci_rows: list[tuple[Any, ...]] = []
+            lab_rows: list[tuple[Any, ...]] = []
+            for uid in self.image_uuids():
+                g = self._group(L.GROUP_IMAGES, uid, "image")
+                h = self._header(g)
+                img_rows.append(
+                    (
+                        uid.encode(),
+                        h.stamp_seconds,
+                        h.stamp_nanos,
+                        h.frame_id,
+                        _decode(self._req(g, L.ATTR_CAMERA_INTRINSICS_UUID)).encode(
+                            "ascii", "replace"
+                        )[:36],
+                        int(self._req(g, L.ATTR_HEIGHT)),
+                        int(self._req(g, L.ATTR_WIDTH)),
+                        _decode(self._req(g, L.ATTR_ENCODING)),
+                    )
+                )
+                lab_rows.extend(label_rows(uid, KIND_IMAGE, self._labels(g)))
+            for uid in self.pointcloud_uuids():
+                g = self._group(L.GROUP_POINTCLOUDS, uid, "point cloud")
+                h = self._header(g)
+                bbox = np.asarray(self._req(g, L.ATTR_BOUNDINGBOX), dtype=np.float32).reshape(-1)
+                if bbox.size != 6:
+                    raise LayoutError(f"{self._path}: boundingbox on {g.name} has {bbox.size}")
+                pc_rows.append(
+                    (
+                        uid.encode(),
+                        h.stamp_seconds,
+                        h.stamp_nanos,
+                        h.frame_id,
+                        bbox,
+                        int(self._req(g, L.ATTR_HEIGHT)) * int(self._req(g, L.ATTR_WIDTH)),
+                    )
+                )
+                lab_rows.extend(label_rows(uid, KIND_POINTCLOUD, self._labels(g)))
+            for uid in self.intrinsics_uuids():
+                g = self._group(L.GROUP_INTRINSICS, uid, "camera intrinsics")
+                k = np.asarray(self._req(g, L.ATTR_INTRINSIC_MATRIX), np.float64).reshape(-1)
+                k9 = np.zeros(9, np.float64)
+                k9[: min(9, k.size)] = k[:9]
+                ci_rows.append(
+                    (
+                        uid.encode(),
+                        L.normalize_frame(_decode(self._req(g, L.ATTR_FRAME_ID))),
+                        int(self._req(g, L.ATTR_HEIGHT)),
+                        int(self._req(g, L.ATTR_WIDTH)),
+                        k9,
+                        float(
+                            self._opt(
+                                g, L.ATTR_MAX_VIEWING_DISTANCE, L.DEFAULT_MAX_VIEWING_DISTANCE
+                            )
+                        ),
+                    )
+                )
+            return (
+                _table(img_rows, L.SUMMARY_IMAGE_DTYPE),
+                _table(pc_rows, L.SUMMARY_POINTCLOUD_DTYPE),
+                _table(ci_rows, L.SUMMARY_INTRINSICS_DTYPE),
+                _table(lab_rows, L.SUMMARY_LABEL_DTYPE),
+            )
+
+
+def _table(rows: list[tuple[Any, ...]], dtype: np.dtype) -> np.ndarray:
+    table = np.empty(len(rows), dtype=dtype)
+    for i, row in enumerate(rows):
+        table[i] = row
+    return table
+
+
+def _normalize_table(raw: np.ndarray, dtype: np.dtype) -> np.ndarray | None:
+    """``raw`` in exactly ``dtype`` with str (not bytes) in string fields; None if a field
+    is missing."""
+    if raw.dtype.names is None or dtype.names is None:
+        return None
+    if any(n not in raw.dtype.names for n in dtype.names):
+        return None
+    out = np.empty(raw.shape[0] if raw.ndim else 0, dtype=dtype)
+    for name in dtype.names:
+        ftype = dtype.fields[name][0] if dtype.fields else None
+        col = raw[name]
+        if ftype is not None and ftype.kind == "O":
+            out[name] = [_decode(v) for v in col]
+        else:
+            out[name] = col
+    return out

@@ -1,0 +1,875 @@
+"""The HDF5 project writer: the one component that owns an open file for writing.
+
+One :class:`ProjectWriter` writes one SEEREP-layout project file (spec:
+``shared/docs/seerep-hdf5-layout.md``, names in :mod:`recorder.layout`). Every h5py call runs
+under :data:`recorder.h5lock.H5_LOCK`.
+
+Crash safety (checked by ``tests/test_recover.py``): the file is created with
+
+* libver bounds (earliest, v110), so libhdf5 1.10 (Debian h5dump, SEEREP) reads it;
+* file space strategy NONE: freed space is never reused, so the metadata of the last flush
+  never points at space that was overwritten afterwards;
+* metadata cache evictions disabled: no metadata reaches the disk between two flushes.
+
+So after ``kill -9`` the file opens and holds exactly what the last :meth:`ProjectWriter.flush`
+wrote. Per-message groups, datasets and attributes go through h5py's low-level API
+(``h5g``/``h5d``/``h5a``), about three times faster than the high-level one.
+
+Disk full: before each payload write the writer checks the free space and the process file
+size limit against the payload plus a reserve for the metadata and summary tables. When it
+does not fit it raises :class:`DiskFullError` without writing; :meth:`ProjectWriter.close`
+then still closes the file cleanly with everything written so far. If the system refuses a
+write anyway (ENOSPC / EFBIG from libhdf5), the writer detaches the file descriptor so libhdf5
+can write nothing more, releases the file and raises :class:`DiskFullError`: the file then
+holds exactly the last flushed state (run ``sensorvault recover`` to add the summary).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import os
+import re
+import resource
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final, TypeVar
+
+import h5py
+import numpy as np
+from h5py import h5a, h5d, h5f, h5g, h5p, h5s, h5t
+
+from recorder import layout as L
+from recorder.errors import DiskFullError, LayoutError, WriterError
+from recorder.h5lock import H5_LOCK
+from recorder.model import CameraIntrinsics, Image, Label, PointCloud, Transform
+
+_T = TypeVar("_T")
+
+KIND_IMAGE: Final = "image"
+KIND_POINTCLOUD: Final = "pointcloud"
+_KIND_GROUP: Final = {KIND_IMAGE: L.GROUP_IMAGES, KIND_POINTCLOUD: L.GROUP_POINTCLOUDS}
+_KIND_CODE: Final = {KIND_IMAGE: L.SUMMARY_KIND_IMAGE, KIND_POINTCLOUD: L.SUMMARY_KIND_POINTCLOUD}
+
+DEFAULT_DISK_RESERVE: Final = 1 << 20  # bytes kept free for metadata + summary at close
+_META_PER_MESSAGE: Final = 4096  # generous estimate of unflushed metadata per message
+_SUMMARY_PER_ROW: Final = 512
+_TF_ROW_BYTES: Final = 9 * 8
+_DISK_FULL_ERRNOS: Final = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+_ERRNO_RE: Final = re.compile(r"errno = (\d+)")
+
+
+# ---------------------------------------------------------------- low-level helpers
+class _Types:
+    """HDF5 file types, created once."""
+
+    I64 = h5t.STD_I64LE
+    I32 = h5t.STD_I32LE
+    U32 = h5t.STD_U32LE
+    U64 = h5t.STD_U64LE
+    U8 = h5t.STD_U8LE
+    F32 = h5t.IEEE_F32LE
+    F64 = h5t.IEEE_F64LE
+    STR = h5t.py_create(L.STR_DTYPE, logical=True)
+    BOOL = h5t.py_create(L.BOOL_DTYPE, logical=True)
+
+
+_SCALAR = h5s.create(h5s.SCALAR)
+
+
+def _np_str(value: str) -> np.ndarray:
+    return np.array(value, dtype=L.STR_DTYPE)
+
+
+def _attr(gid: Any, name: bytes, tid: Any, value: np.ndarray) -> None:
+    """Create attribute ``name`` of file type ``tid`` on object ``gid`` and write ``value``."""
+    space = _SCALAR if value.ndim == 0 else h5s.create_simple(value.shape)
+    attr = h5a.create(gid, name, tid, space)
+    attr.write(value)
+
+
+def _a_i64(gid: Any, name: str, v: int) -> None:
+    _attr(gid, name.encode(), _Types.I64, np.array(v, np.int64))
+
+
+def _a_i32(gid: Any, name: str, v: int) -> None:
+    _attr(gid, name.encode(), _Types.I32, np.array(v, np.int32))
+
+
+def _a_u32(gid: Any, name: str, v: int) -> None:
+    _attr(gid, name.encode(), _Types.U32, np.array(int(v) & 0xFFFFFFFF, np.uint32))
+
+
+def _a_f64(gid: Any, name: str, v: float) -> None:
+    _attr(gid, name.encode(), _Types.F64, np.array(v, np.float64))
+
+
+def _a_str(gid: Any, name: str, v: str) -> None:
+    _attr(gid, name.encode(), _Types.STR, _np_str(v))
+
+
+def _a_bool(gid: Any, name: str, v: bool) -> None:
+    _attr(gid, name.encode(), _Types.BOOL, np.array(bool(v)))
+
+
+def _a_arr(gid: Any, name: str, tid: Any, v: np.ndarray) -> None:
+    _attr(gid, name.encode(), tid, np.ascontiguousarray(v).reshape(-1))
+
+
+def _as_u8(data: np.ndarray | bytes | memoryview) -> np.ndarray:
+    """A 1-D uint8 view of a payload buffer (no copy for bytes/memoryview/contiguous arrays)."""
+    if isinstance(data, np.ndarray):
+        arr = data if data.dtype == np.uint8 else data.view(np.uint8)
+        return np.ascontiguousarray(arr).reshape(-1)
+    return np.frombuffer(data, dtype=np.uint8)
+
+
+def _raw_dataset(gid: Any, name: str, data: np.ndarray) -> None:
+    """A contiguous, unfiltered uint8 1-D dataset holding ``data``."""
+    space = h5s.create_simple((data.size,))
+    dset = h5d.create(gid, name.encode(), _Types.U8, space)
+    if data.size:
+        dset.write(h5s.ALL, h5s.ALL, data)
+
+
+def _header_attrs(gid: Any, stamp_ns: int, frame_id: str, seq: int) -> None:
+    sec, nsec = L.ns_to_stamp(stamp_ns)
+    _a_i64(gid, L.ATTR_STAMP_SECONDS, sec)
+    _a_i32(gid, L.ATTR_STAMP_NANOS, nsec)
+    _a_str(gid, L.ATTR_FRAME_ID, L.normalize_frame(frame_id))
+    _a_u32(gid, L.ATTR_HEADER_SEQ, seq)
+
+
+def is_disk_full(err: BaseException) -> bool:
+    """Whether an OSError (from os or from libhdf5 via h5py) means "no space / too large"."""
+    if not isinstance(err, OSError):
+        return False
+    if err.errno in _DISK_FULL_ERRNOS:
+        return True
+    text = str(err)
+    for match in _ERRNO_RE.finditer(text):
+        if int(match.group(1)) in _DISK_FULL_ERRNOS:
+            return True
+    return "No space left" in text or "File too large" in text or "Disk quota" in text
+
+
+# ---------------------------------------------------------------- labels (shared with the
+# post-mission label path; high-level h5py, rare)
+def _decode(value: object) -> str:
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "replace")
+    return str(value)
+
+
+def read_category(group: h5py.Group, category: str) -> list[Label]:
+    """The labels of one category of a data group (missing optional datasets tolerated)."""
+    names, ids, inst, inst_ids, _ = L.label_dataset_names(category)
+    label_names = [_decode(v) for v in np.asarray(group[names][()]).reshape(-1)]
+    n = len(label_names)
+
+    def ints(ds: str) -> list[int]:
+        if ds not in group:
+            return []
+        return [int(v) for v in np.asarray(group[ds][()]).reshape(-1)]
+
+    id_vals = ints(ids)
+    inst_vals = (
+        [_decode(v) for v in np.asarray(group[inst][()]).reshape(-1)] if inst in group else []
+    )
+    inst_id_vals = ints(inst_ids)
+    conf_name = L.LABEL_CONFIDENCE_PREFIX + category
+    conf_vals = (
+        [float(v) for v in np.asarray(group[conf_name][()]).reshape(-1)]
+        if conf_name in group
+        else []
+    )
+    out = []
+    for i in range(n):
+        out.append(
+            Label(
+                category=category,
+                name=label_names[i],
+                instance_uuid=inst_vals[i] if i < len(inst_vals) else "",
+                confidence=conf_vals[i] if i < len(conf_vals) else float("nan"),
+                id_datumaro=id_vals[i] if i < len(id_vals) else -1,
+                instance_id_datumaro=inst_id_vals[i] if i < len(inst_id_vals) else -1,
+            )
+        )
+    return out
+
+
+def _category_datasets(labels: list[Label]) -> dict[str, np.ndarray]:
+    """prefix -> array for the five SEEREP label datasets plus our confidence extra."""
+    with_instances = any(lb.instance_uuid or lb.instance_id_datumaro != -1 for lb in labels)
+    n_inst = len(labels) if with_instances else 0
+    return {
+        L.LABEL_PREFIX: np.array([lb.name for lb in labels], dtype=L.STR_DTYPE).reshape(-1),
+        L.LABEL_ID_DATUMARO_PREFIX: np.array(
+            [lb.id_datumaro for lb in labels], dtype=L.DTYPE_LABEL_ID
+        ).reshape(-1),
+        L.LABEL_INSTANCES_PREFIX: np.array(
+            [lb.instance_uuid for lb in labels[:n_inst]], dtype=L.STR_DTYPE
+        ).reshape(-1),
+        L.LABEL_INSTANCES_ID_DATUMARO_PREFIX: np.array(
+            [lb.instance_id_datumaro for lb in labels[:n_inst]], dtype=L.DTYPE_LABEL_ID
+        ).reshape(-1),
+        L.LABEL_DATUMARO_JSON_PREFIX: np.array("{}", dtype=L.STR_DTYPE),
+        L.LABEL_CONFIDENCE_PREFIX: np.array(
+            [lb.confidence for lb in labels], dtype=L.DTYPE_LABEL_CONFIDENCE
+        ).reshape(-1),
+    }
+
+
+_TMP_PREFIX: Final = ".sv_tmp_"
+
+
+def stage_labels(group: h5py.Group, labels: Iterable[Label]) -> list[tuple[str, str]]:
+    """Write merged label datasets under temporary names; return (temp, final) link pairs.
+
+    Existing labels of a category are kept and the new ones appended. Nothing visible changes
+    until :func:`commit_staged` moves the links.
+    """
+    by_cat: dict[str, list[Label]] = {}
+    for lb in labels:
+        cat = L.label_category_name(lb.category)
+        by_cat.setdefault(cat, []).append(lb if lb.category == cat else _with_category(lb, cat))
+    moves: list[tuple[str, str]] = []
+    for cat, new in by_cat.items():
+        old = read_category(group, cat) if (L.LABEL_PREFIX + cat) in group else []
+        for prefix, arr in _category_datasets(old + new).items():
+            final = prefix + cat
+            tmp = _TMP_PREFIX + final
+            if tmp in group:
+                del group[tmp]
+            group.create_dataset(tmp, data=arr)
+            moves.append((tmp, final))
+    return moves
+
+
+def commit_staged(group: h5py.Group, moves: list[tuple[str, str]]) -> None:
+    for tmp, final in moves:
+        if final in group:
+            del group[final]
+        group.move(tmp, final)
+
+
+def _with_category(lb: Label, cat: str) -> Label:
+    return Label(
+        category=cat,
+        name=lb.name,
+        instance_uuid=lb.instance_uuid,
+        confidence=lb.confidence,
+        id_datumaro=lb.id_datumaro,
+        instance_id_datumaro=lb.instance_id_datumaro,
+    )
+
+
+def label_rows(data_uuid: str, kind: str, labels: Iterable[Label]) -> list[tuple[Any, ...]]:
+    """Summary label-table rows (SUMMARY_LABEL_DTYPE order) for labels of one data group."""
+    code = _KIND_CODE[kind]
+    return [
+        (
+            data_uuid.encode(),
+            code,
+            L.label_category_name(lb.category),
+            lb.name,
+            lb.instance_uuid,
+            np.float32(lb.confidence),
+        )
+        for lb in labels
+    ]
+
+
+def write_summary_table(parent: h5py.Group, name: str, table: np.ndarray) -> None:
+    """(Re)write one summary table: the new one under a temp name first, then swap links."""
+    tmp = _TMP_PREFIX + name
+    if tmp in parent:
+        del parent[tmp]
+    parent.create_dataset(tmp, data=table, maxshape=(None,), chunks=True if table.size else None)
+    if name in parent:
+        del parent[name]
+    parent.move(tmp, name)
+
+
+def rows_to_table(rows: list[tuple[Any, ...]], dtype: np.dtype) -> np.ndarray:
+    table = np.empty(len(rows), dtype=dtype)
+    for i, row in enumerate(rows):
+        table[i] = row
+    return table
+
+
+# ---------------------------------------------------------------- the writer
+@dataclass(slots=True)
+class _TfSeries:
+    parent: str
+    child: str
+    static: bool
+    group_name: str
+    created: bool = False
+    size: int = 0
+    pending: list[tuple[int, int, float, float, float, float, float, float, float]] = field(
+        default_factory=list
+    )
+
+
+def _open_crash_safe(path: str, *, create: bool) -> h5py.File:
+    """Open/create ``path`` with the crash-safe settings described in the module docstring."""
+    fapl = h5p.create(h5p.FILE_ACCESS)
+    fapl.set_libver_bounds(h5f.LIBVER_EARLIEST, h5f.LIBVER_V110)
+    if create:
+        fcpl = h5p.create(h5p.FILE_CREATE)
+        fcpl.set_file_space_strategy(h5f.FSPACE_STRATEGY_NONE, False, 1)
+        fid = h5f.create(path.encode(), h5f.ACC_EXCL, fcpl=fcpl, fapl=fapl)
+    else:
+        fid = h5f.open(path.encode(), h5f.ACC_RDWR, fapl=fapl)
+    f = h5py.File(fid)
+    try:
+        cfg = f.id.get_mdc_config()
+        cfg.evictions_enabled = False
+        cfg.incr_mode = 0
+        cfg.flash_incr_mode = 0
+        cfg.decr_mode = 0
+        f.id.set_mdc_config(cfg)
+    except Exception:
+        f.close()
+        raise
+    return f
+
+
+def open_crash_safe(path: str | os.PathLike[str]) -> h5py.File:
+    """Open an existing file r+ with metadata evictions disabled (nothing reaches the disk
+    before the next flush/close). Call under H5_LOCK."""
+    return _open_crash_safe(os.fspath(path), create=False)
+
+
+class ProjectWriter:
+    """Writes one project file; see the module docstring for the crash-safety guarantees."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        project_uuid: str,
+        name: str,
+        frame_id: str,
+        mission: str = "",
+        part: int = 0,
+        disk_reserve: int | None = DEFAULT_DISK_RESERVE,
+    ) -> None:
+        self._path = Path(path)
+        self._project_uuid = L.canonical_uuid(project_uuid)
+        self._disk_reserve = disk_reserve
+        self._bytes = 0
+        self._messages = 0
+        self._since_flush = 0
+        self._closed = False
+        self._broken = False  # a write failed: never let libhdf5 write again
+        self._full = False
+        self._kinds: dict[str, str] = {}  # data uuid -> "image" | "pointcloud" | "intrinsics"
+        self._image_rows: list[tuple[Any, ...]] = []
+        self._pc_rows: list[tuple[Any, ...]] = []
+        self._ci_rows: list[tuple[Any, ...]] = []
+        self._label_rows: list[tuple[Any, ...]] = []
+        self._tf: dict[tuple[str, str, bool], _TfSeries] = {}
+        self._tf_taken: dict[bool, set[str]] = {False: set(), True: set()}
+        self._devnull_fd: int | None = None
+        if self._path.exists():
+            raise WriterError(f"{self._path}: file exists; the writer never overwrites a file")
+        with H5_LOCK:
+            try:
+                self._f = _open_crash_safe(os.fspath(self._path), create=True)
+            except (OSError, ValueError) as err:
+                if is_disk_full(err):
+                    raise DiskFullError(f"{self._path}: no space to create the file") from err
+                raise WriterError(f"{self._path}: cannot create HDF5 file: {err}") from err
+            try:
+                self._fd = int(self._f.id.get_vfd_handle())
+                root = self._f.id
+                _a_str(root, L.ATTR_PROJECT_NAME, name)
+                _a_str(root, L.ATTR_PROJECT_FRAME, L.normalize_frame(frame_id))
+                _a_str(root, L.ATTR_VERSION, L.LAYOUT_VERSION)
+                _a_str(root, L.ATTR_MISSION, mission)
+                _a_i64(root, L.ATTR_PART, int(part))
+                _a_i64(root, L.ATTR_STARTED_NS, time.time_ns())
+                _a_bool(root, L.ATTR_CLOSED_CLEANLY, False)
+                self._g: dict[str, Any] = {}
+                for gname in (
+                    L.GROUP_IMAGES,
+                    L.GROUP_POINTCLOUDS,
+                    L.GROUP_INTRINSICS,
+                    L.GROUP_TF,
+                    L.GROUP_TF_STATIC,
+                ):
+                    self._g[gname] = h5g.create(root, gname.encode())
+                self._flush_locked()
+            except BaseException as err:
+                self._abandon()
+                with contextlib.suppress(OSError):
+                    self._path.unlink()
+                if isinstance(err, OSError) and is_disk_full(err):
+                    raise DiskFullError(f"{self._path}: no space to create the file") from err
+                if isinstance(err, (OSError, ValueError)):
+                    raise WriterError(f"{self._path}: cannot create HDF5 file: {err}") from err
+                raise
+
+    # ------------------------------------------------------------ properties
+    @property
+    def path(self) -> Path:
+        return self._path
+
+    @property
+    def project_uuid(self) -> str:
+        return self._project_uuid
+
+    @property
+    def bytes_written(self) -> int:
+        """Payload bytes accepted: image/point cloud data plus 72 bytes per transform row."""
+        return self._bytes
+
+    @property
+    def messages_written(self) -> int:
+        """Images, point clouds, intrinsics and transform rows accepted so far."""
+        return self._messages
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def file_size(self) -> int:
+        try:
+            return self._path.stat().st_size
+        except OSError:
+            return 0
+
+    # ------------------------------------------------------------ guards
+    def _ensure_open(self) -> None:
+        if self._closed:
+            raise WriterError(f"{self._path}: writer is closed")
+        if self._full:
+            raise DiskFullError(f"{self._path}: disk full; close the writer")
+
+    def _check_space(self, nbytes: int) -> None:
+        """Raise DiskFullError (nothing written) if ``nbytes`` plus the reserve do not fit."""
+        if self._disk_reserve is None:
+            return
+        need = (
+            nbytes
+            + self._disk_reserve
+            + _META_PER_MESSAGE * (self._since_flush + 1)
+            + _SUMMARY_PER_ROW * (len(self._image_rows) + len(self._pc_rows) + len(self._tf))
+        )
+        try:
+            size = os.fstat(self._fd).st_size
+            limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+            st = os.statvfs(self._path.parent)
+        except OSError:
+            return
+        free = st.f_bavail * st.f_frsize
+        too_big = limit != resource.RLIM_INFINITY and size + need > limit
+        if too_big or need > free:
+            self._full = True
+            what = f"file size limit {limit} B" if too_big else f"{free} B free on the device"
+            raise DiskFullError(
+                f"{self._path}: disk full ({what}; {nbytes} B message refused); "
+                f"{self._messages} messages kept, close the writer"
+            )
+
+    def _guard(self, what: str, fn: Callable[[], _T]) -> _T:
+        """Run an h5py operation; map disk-full and other failures to writer errors."""
+        try:
+            return fn()
+        except (OSError, ValueError, KeyError, RuntimeError, TypeError) as err:
+            if is_disk_full(err):
+                self._detach_and_release()
+                raise DiskFullError(
+                    f"{self._path}: disk full while writing {what}; the file keeps the "
+                    f"messages of the last flush (run `sensorvault recover`)"
+                ) from err
+            if isinstance(err, OSError):
+                self._detach_and_release()
+                raise WriterError(
+                    f"{self._path}: write of {what} failed: {err}; the file keeps the "
+                    f"messages of the last flush"
+                ) from err
+            raise WriterError(f"{self._path}: cannot write {what}: {err}") from err
+
+    def _detach_and_release(self) -> None:
+        """After a failed write: point libhdf5's fd at /dev/null (read-only) so it cannot
+        change the file any more, then release the handle. The file keeps its last flush."""
+        self._broken = True
+        with contextlib.suppress(OSError):
+            self._devnull_fd = os.open(os.devnull, os.O_RDONLY)
+            os.dup2(self._devnull_fd, self._fd)
+        self._abandon()
+
+    def _abandon(self) -> None:
+        self._closed = True
+        with contextlib.suppress(Exception):
+            for gid in getattr(self, "_g", {}).values():
+                gid.close()
+        with contextlib.suppress(Exception):
+            self._f.close()
+        if self._devnull_fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._devnull_fd)
+            self._devnull_fd = None
+
+    def _new_data_group(self, top: str, uuid: str, kind: str) -> Any:
+        uid = L.canonical_uuid(uuid)
+        if uid in self._kinds:
+            raise WriterError(f"{self._path}: uuid {uid} already written ({self._kinds[uid]})")
+        gid = h5g.create(self._g[top], uid.encode())
+        self._kinds[uid] = kind
+        return gid
+
+    # ------------------------------------------------------------ messages
+    def write_intrinsics(self, ci: CameraIntrinsics) -> None:
+        with H5_LOCK:
+            self._ensure_open()
+            self._check_space(1024)
+            self._guard("camera intrinsics", lambda: self._write_intrinsics(ci))
+            self._messages += 1
+            self._since_flush += 1
+
+    def _write_intrinsics(self, ci: CameraIntrinsics) -> None:
+        gid = self._new_data_group(L.GROUP_INTRINSICS, ci.uuid, "intrinsics")
+        h = ci.header
+        _header_attrs(gid, h.stamp_ns, h.frame_id, h.seq)
+        _a_u32(gid, L.ATTR_HEIGHT, ci.height)
+        _a_u32(gid, L.ATTR_WIDTH, ci.width)
+        _a_str(gid, L.ATTR_DISTORTION_MODEL, ci.distortion_model)
+        _a_arr(gid, L.ATTR_DISTORTION, _Types.F64, np.asarray(ci.distortion, np.float64))
+        k = np.asarray(ci.k, np.float64)
+        _a_arr(gid, L.ATTR_INTRINSIC_MATRIX, _Types.F64, k)
+        _a_arr(gid, L.ATTR_RECTIFICATION_MATRIX, _Types.F64, np.asarray(ci.r, np.float64))
+        _a_arr(gid, L.ATTR_PROJECTION_MATRIX, _Types.F64, np.asarray(ci.p, np.float64))
+        _a_u32(gid, L.ATTR_BINNING_X, ci.binning_x)
+        _a_u32(gid, L.ATTR_BINNING_Y, ci.binning_y)
+        _a_u32(gid, L.ATTR_ROI_X_OFFSET, ci.roi_x_offset)
+        _a_u32(gid, L.ATTR_ROI_Y_OFFSET, ci.roi_y_offset)
+        _a_u32(gid, L.ATTR_ROI_HEIGHT, ci.roi_height)
+        _a_u32(gid, L.ATTR_ROI_WIDTH, ci.roi_width)
+        _a_bool(gid, L.ATTR_ROI_DO_RECTIFY, ci.roi_do_rectify)
+        _a_f64(gid, L.ATTR_MAX_VIEWING_DISTANCE, float(ci.max_viewing_distance))
+        k9 = np.zeros(9, np.float64)
+        k9[: min(9, k.size)] = k.reshape(-1)[:9]
+        self._ci_rows.append(
+            (
+                L.canonical_uuid(ci.uuid).encode(),
+                L.normalize_frame(h.frame_id),
+                ci.height,
+                ci.width,
+                k9,
+                float(ci.max_viewing_distance),
+            )
+        )
+
+    def write_image(self, img: Image) -> None:
+        data = _as_u8(img.data)
+        with H5_LOCK:
+            self._ensure_open()
+            self._check_space(data.size)
+            self._guard("image", lambda: self._write_image(img, data))
+            self._messages += 1
+            self._since_flush += 1
+            self._bytes += int(data.size)
+
+    def _write_image(self, img: Image, data: np.ndarray) -> None:
+        uid = L.canonical_uuid(img.uuid)
+        gid = self._new_data_group(L.GROUP_IMAGES, uid, KIND_IMAGE)
+        h = img.header
+        _header_attrs(gid, h.stamp_ns, h.frame_id, h.seq)
+        _a_u32(gid, L.ATTR_HEIGHT, img.height)
+        _a_u32(gid, L.ATTR_WIDTH, img.width)
+        _a_u32(gid, L.ATTR_STEP, img.step)
+        _a_str(gid, L.ATTR_ENCODING, img.encoding)
+        _a_bool(gid, L.ATTR_IS_BIGENDIAN, img.is_bigendian)
+        _a_str(gid, L.ATTR_CAMERA_INTRINSICS_UUID, img.camera_intrinsics_uuid)
+        if img.compressed_format:
+            _a_str(gid, L.ATTR_FORMAT, img.compressed_format)
+        _raw_dataset(gid, L.DATASET_RAWDATA, data)
+        intr = img.camera_intrinsics_uuid
+        self._image_rows.append(
+            (
+                uid.encode(),
+                h.stamp_seconds,
+                h.stamp_nanos,
+                L.normalize_frame(h.frame_id),
+                intr.encode("ascii", "replace")[:36],
+                img.height,
+                img.width,
+                img.encoding,
+            )
+        )
+        if img.labels:
+            self._add_labels_locked(uid, KIND_IMAGE, img.labels)
+
+    def write_pointcloud(self, pc: PointCloud) -> None:
+        data = _as_u8(pc.data)
+        with H5_LOCK:
+            self._ensure_open()
+            self._check_space(data.size)
+            self._guard("point cloud", lambda: self._write_pointcloud(pc, data))
+            self._messages += 1
+            self._since_flush += 1
+            self._bytes += int(data.size)
+
+    def _write_pointcloud(self, pc: PointCloud, data: np.ndarray) -> None:
+        uid = L.canonical_uuid(pc.uuid)
+        gid = self._new_data_group(L.GROUP_POINTCLOUDS, uid, KIND_POINTCLOUD)
+        h = pc.header
+        _header_attrs(gid, h.stamp_ns, h.frame_id, h.seq)
+        _a_u32(gid, L.ATTR_HEIGHT, pc.height)
+        _a_u32(gid, L.ATTR_WIDTH, pc.width)
+        _a_u32(gid, L.ATTR_POINT_STEP, pc.point_step)
+        _a_u32(gid, L.ATTR_ROW_STEP, pc.row_step)
+        _a_bool(gid, L.ATTR_IS_BIGENDIAN, pc.is_bigendian)
+        _a_bool(gid, L.ATTR_IS_DENSE, pc.is_dense)
+        _a_arr(
+            gid,
+            L.ATTR_FIELD_NAME,
+            _Types.STR,
+            np.array([f.name for f in pc.fields], dtype=L.STR_DTYPE).reshape(-1),
+        )
+        _a_arr(
+            gid, L.ATTR_FIELD_OFFSET, _Types.U32, np.array([f.offset for f in pc.fields], np.uint32)
+        )
+        _a_arr(
+            gid,
+            L.ATTR_FIELD_DATATYPE,
+            _Types.U8,
+            np.array([f.datatype for f in pc.fields], L.DTYPE_FIELD_DATATYPE),
+        )
+        _a_arr(
+            gid, L.ATTR_FIELD_COUNT, _Types.U32, np.array([f.count for f in pc.fields], np.uint32)
+        )
+        bbox = np.asarray(pc.boundingbox, L.DTYPE_BOUNDINGBOX).reshape(-1)
+        if bbox.size != 6:
+            raise WriterError(f"point cloud {uid}: boundingbox needs 6 values, got {bbox.size}")
+        _a_arr(gid, L.ATTR_BOUNDINGBOX, _Types.F32, bbox)
+        _raw_dataset(gid, L.DATASET_POINTS, data)
+        self._pc_rows.append(
+            (
+                uid.encode(),
+                h.stamp_seconds,
+                h.stamp_nanos,
+                L.normalize_frame(h.frame_id),
+                bbox,
+                int(pc.height) * int(pc.width),
+            )
+        )
+        if pc.labels:
+            self._add_labels_locked(uid, KIND_POINTCLOUD, pc.labels)
+
+    def write_transform(self, tf: Transform) -> None:
+        """Buffer one transform row; rows reach the file at the next flush (or close)."""
+        parent = L.normalize_frame(tf.parent)
+        child = L.normalize_frame(tf.child)
+        key = (parent, child, bool(tf.static))
+        sec, nsec = L.ns_to_stamp(tf.stamp_ns)
+        tx, ty, tz = (float(v) for v in tf.translation)
+        rx, ry, rz, rw = (float(v) for v in tf.rotation)
+        with H5_LOCK:
+            self._ensure_open()
+            series = self._tf.get(key)
+            if series is None:
+                taken = self._tf_taken[key[2]]
+                gname = L.tf_group_name_unique(parent, child, taken)
+                taken.add(gname)
+                series = _TfSeries(parent, child, key[2], gname)
+                self._tf[key] = series
+            series.pending.append((sec, nsec, tx, ty, tz, rx, ry, rz, rw))
+            self._messages += 1
+            self._since_flush += 1
+            self._bytes += _TF_ROW_BYTES
+
+    def _write_pending_tf(self) -> None:
+        for series in self._tf.values():
+            if not series.pending:
+                continue
+            rows = np.array(series.pending, dtype=np.float64)
+            times = np.array([(r[0], r[1]) for r in series.pending], dtype=L.DTYPE_TF_TIME)
+            top = self._f[L.GROUP_TF_STATIC if series.static else L.GROUP_TF]
+            if not series.created:
+                grp = top.create_group(series.group_name)
+                _a_str(grp.id, L.ATTR_PARENT_FRAME, series.parent)
+                _a_str(grp.id, L.ATTR_CHILD_FRAME, series.child)
+                _attr(grp.id, L.ATTR_TF_SIZE.encode(), _Types.U64, np.array(0, np.uint64))
+                for name, width, dt in (
+                    (L.DATASET_TF_TIME, 2, L.DTYPE_TF_TIME),
+                    (L.DATASET_TF_TRANSLATION, 3, L.DTYPE_FLOAT64),
+                    (L.DATASET_TF_ROTATION, 4, L.DTYPE_FLOAT64),
+                ):
+                    grp.create_dataset(
+                        name,
+                        shape=(0, width),
+                        maxshape=(None, width),
+                        chunks=(L.TF_CHUNK_ROWS, width),
+                        dtype=dt,
+                    )
+                series.created = True
+            grp = top[series.group_name]
+            n0, n = series.size, len(series.pending)
+            for name, block in (
+                (L.DATASET_TF_TIME, times),
+                (L.DATASET_TF_TRANSLATION, rows[:, 2:5]),
+                (L.DATASET_TF_ROTATION, rows[:, 5:9]),
+            ):
+                ds = grp[name]
+                ds.resize((n0 + n, ds.shape[1]))
+                ds[n0 : n0 + n] = block
+            grp.attrs.modify(L.ATTR_TF_SIZE, np.uint64(n0 + n))
+            series.size = n0 + n
+            series.pending.clear()
+
+    # ------------------------------------------------------------ labels
+    def add_labels(self, data_uuid: str, kind: str, labels: list[Label]) -> None:
+        """Append labels to an image or point cloud written earlier in this file."""
+        if kind not in _KIND_GROUP:
+            raise WriterError(f"label kind must be 'image' or 'pointcloud', got {kind!r}")
+        with H5_LOCK:
+            self._ensure_open()
+            uid = L.canonical_uuid(data_uuid)
+            if self._kinds.get(uid) != kind:
+                raise WriterError(f"{self._path}: no {kind} {uid} in this file")
+            self._guard("labels", lambda: self._add_labels_locked(uid, kind, labels))
+
+    def _add_labels_locked(self, uid: str, kind: str, labels: list[Label]) -> None:
+        if not labels:
+            return
+        group = self._f[_KIND_GROUP[kind]][uid]
+        commit_staged(group, stage_labels(group, labels))
+        self._label_rows.extend(label_rows(uid, kind, labels))
+
+    # ------------------------------------------------------------ flush / close
+    def flush(self) -> None:
+        """Make everything written so far durable: raw data, pending tf rows, metadata."""
+        with H5_LOCK:
+            self._ensure_open()
+            self._guard("flush", self._flush_locked)
+
+    def _flush_locked(self) -> None:
+        self._write_pending_tf()
+        os.fsync(self._fd)  # raw data first
+        self._f.flush()
+        os.fsync(self._fd)
+        self._since_flush = 0
+
+    def close(self, stats: dict[str, Any] | None = None) -> None:
+        """Write the summary tables and root attributes, flush and close. Idempotent."""
+        with H5_LOCK:
+            if self._closed:
+                return
+            self._guard("summary at close", lambda: self._close_locked(stats))
+
+    def _close_locked(self, stats: dict[str, Any] | None) -> None:
+        self._write_pending_tf()
+        summary = self._f.require_group(L.GROUP_SUMMARY)
+        for name, rows, dtype in (
+            (L.SUMMARY_IMAGES, self._image_rows, L.SUMMARY_IMAGE_DTYPE),
+            (L.SUMMARY_POINTCLOUDS, self._pc_rows, L.SUMMARY_POINTCLOUD_DTYPE),
+            (L.SUMMARY_INTRINSICS, self._ci_rows, L.SUMMARY_INTRINSICS_DTYPE),
+            (L.SUMMARY_LABELS, self._label_rows, L.SUMMARY_LABEL_DTYPE),
+        ):
+            write_summary_table(summary, name, rows_to_table(rows, dtype))
+        attrs = self._f.attrs
+        attrs.create(L.ATTR_STATS, json.dumps(stats or {}, sort_keys=True), dtype=L.STR_DTYPE)
+        attrs.create(L.ATTR_CLOSED_NS, time.time_ns(), dtype=np.int64)
+        attrs.create(L.ATTR_CLOSED_CLEANLY, True, dtype=L.BOOL_DTYPE)
+        self._flush_locked()
+        for gid in self._g.values():
+            gid.close()
+        self._g = {}
+        self._f.close()
+        self._closed = True
+
+    def __enter__(self) -> ProjectWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------- after the mission
+def find_data_kind(f: h5py.File, data_uuid: str) -> str:
+    """Return "image" or "pointcloud" for a data uuid in an open file; LayoutError when absent."""
+    for kind, top in _KIND_GROUP.items():
+        if top in f and data_uuid in f[top]:
+            return kind
+    raise LayoutError(f"no image or point cloud {data_uuid} in {f.filename}")
+
+
+@contextlib.contextmanager
+def _locked_rw(path: str | os.PathLike[str]) -> Iterator[h5py.File]:
+    with H5_LOCK:
+        try:
+            f = open_crash_safe(path)
+        except FileNotFoundError as err:
+            raise LayoutError(f"{path}: no such file") from err
+        except OSError as err:
+            raise LayoutError(f"{path}: cannot open for writing: {err}") from err
+        try:
+            yield f
+        finally:
+            f.close()
+
+
+def _drop_temps(group: h5py.Group) -> None:
+    for name in list(group):
+        if name.startswith(_TMP_PREFIX):
+            with contextlib.suppress(Exception):
+                del group[name]
+
+
+def add_labels_to_file(path: str | os.PathLike[str], data_uuid: str, labels: list[Label]) -> str:
+    """Add labels to an image or point cloud of a closed file; returns its kind.
+
+    Labels are merged (appended) per category, and the summary labels table, when present,
+    gets the new rows, so a reload sees them.
+
+    Guarantee: the file is opened with metadata evictions disabled, and all new datasets
+    (merged label datasets and the new summary table) are first written under temporary
+    names into fresh space; only then are the old links replaced. Nothing reaches the disk
+    before the final flush, so an interruption before it leaves the old labels. An
+    interruption during the final metadata flush itself (milliseconds) is not covered; on a
+    sensorvault file, whose free space is never reused, the old objects stay intact on disk
+    even then. A failure (exception) before the commit removes the temporary datasets.
+    """
+    uid = L.canonical_uuid(data_uuid)
+    try:
+        with _locked_rw(path) as f:
+            kind = find_data_kind(f, uid)
+            group = f[_KIND_GROUP[kind]][uid]
+            try:
+                moves = stage_labels(group, labels)
+            except BaseException:
+                _drop_temps(group)
+                raise
+            summary_moves: list[tuple[h5py.Group, np.ndarray]] = []
+            if L.GROUP_SUMMARY in f and L.SUMMARY_LABELS in f[L.GROUP_SUMMARY]:
+                sgrp = f[L.GROUP_SUMMARY]
+                old = np.asarray(sgrp[L.SUMMARY_LABELS][()])
+                new = rows_to_table(label_rows(uid, kind, labels), L.SUMMARY_LABEL_DTYPE)
+                table = np.concatenate([old.astype(L.SUMMARY_LABEL_DTYPE), new])
+                tmp = _TMP_PREFIX + L.SUMMARY_LABELS
+                if tmp in sgrp:
+                    del sgrp[tmp]
+                try:
+                    sgrp.create_dataset(tmp, data=table, maxshape=(None,), chunks=True)
+                except BaseException:
+                    _drop_temps(group)
+                    _drop_temps(sgrp)
+                    raise
+                summary_moves.append((sgrp, table))
+            commit_staged(group, moves)
+            for sgrp, _ in summary_moves:
+                commit_staged(sgrp, [(_TMP_PREFIX + L.SUMMARY_LABELS, L.SUMMARY_LABELS)])
+            f.flush()
+    except (OSError, ValueError, KeyError) as err:
+        if is_disk_full(err):
+            raise DiskFullError(f"{path}: disk full while adding labels") from err
+        raise WriterError(f"{path}: cannot add labels to {uid}: {err}") from err
+    return kind
