@@ -58,6 +58,7 @@ GROUP_TF: Final = "tf"
 GROUP_TF_STATIC: Final = "tf_static"
 GROUP_SENSORVAULT: Final = "sensorvault"  # reserved place for our extras
 GROUP_SUMMARY: Final = "sensorvault/summary"
+GROUP_QUARANTINE: Final = "sensorvault/quarantine"  # groups `recover` found unreadable
 
 # ---------------------------------------------------------------- header attributes
 ATTR_STAMP_SECONDS: Final = "stamp_seconds"
