@@ -308,7 +308,7 @@ class SyntheticRobot:
 
     # ------------------------------------------------------------ timing
     def _stamps(self, rate_hz: float, duration_s: float) -> Iterator[tuple[int, int]]:
-        end = round(duration_s * NS)
+        end = math.inf if math.isinf(duration_s) else round(duration_s * NS)
         k = 0
         while True:
             offset = round(k * NS / rate_hz)
@@ -649,6 +649,8 @@ class SyntheticRobot:
 
     def messages(self, duration_s: float) -> Iterator[SyntheticMessage]:
         """Every message with a stamp in ``[start_ns, start_ns + duration_s)``, in stamp order.
+
+        ``duration_s`` may be ``math.inf`` (an endless, lazily generated stream).
 
         Ties are broken by a fixed stream order (tf_static, tf, cameras by index, lidar), so
         the sequence is fully deterministic.
