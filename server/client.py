@@ -1,0 +1,207 @@
+"""Python client of a sensorvault server (blocking; used by the CLI).
+
+::
+
+    with Client("127.0.0.1:9090") as client:
+        for project in client.projects():
+            print(project.uuid, project.name)
+        for result in client.query(Query(kind=DataKind.IMAGE, sort_by_time=True)):
+            print(result.uuid, result.stamp_ns)
+
+Results are the wire messages (``server.api.v1.query_pb2.Result`` etc.). Every failed call
+raises :class:`RemoteError` carrying the gRPC status code name and the server's message.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from types import TracebackType
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from server.api.v1 import (
+    common_pb2,
+    labels_pb2,
+    labels_pb2_grpc,
+    meta_pb2,
+    meta_pb2_grpc,
+    query_pb2,
+    query_pb2_grpc,
+)
+from server.errors import ServerError
+from server.query import DataKind, Polygon, Query
+
+MIB = 1 << 20
+DEFAULT_MAX_MESSAGE_BYTES = 64 * MIB
+
+
+class RemoteError(ServerError):
+    """A call to the server failed; ``code`` is the gRPC status code name."""
+
+    def __init__(self, code: str, details: str) -> None:
+        super().__init__(f"{code}: {details}")
+        self.code = code
+        self.details = details
+
+
+def _remote(err: grpc.RpcError) -> RemoteError:
+    code = err.code() if hasattr(err, "code") else None
+    details = err.details() if hasattr(err, "details") else str(err)
+    return RemoteError(code.name if code is not None else "UNKNOWN", details or "")
+
+
+def polygon_to_wire(poly: Polygon) -> common_pb2.Polygon:
+    return common_pb2.Polygon(
+        vertices=[common_pb2.Point2(x=x, y=y) for x, y in poly.vertices],
+        z=poly.z,
+        height=poly.height,
+    )
+
+
+_TYPE_BY_KIND = {
+    DataKind.IMAGE: common_pb2.DATA_TYPE_IMAGE,
+    DataKind.POINTCLOUD: common_pb2.DATA_TYPE_POINTCLOUD,
+}
+
+
+def query_to_wire(q: Query) -> query_pb2.Query:
+    msg = query_pb2.Query(
+        projects=list(q.projects),
+        type=_TYPE_BY_KIND[q.kind] if q.kind is not None else common_pb2.DATA_TYPE_UNSPECIFIED,
+        fully_inside=q.fully_inside,
+        intervals=[
+            common_pb2.TimeInterval(from_ns=iv.start_ns, to_ns=iv.end_ns) for iv in q.intervals
+        ],
+        labels=[query_pb2.LabelFilter(category=lf.category, name=lf.name) for lf in q.labels],
+        must_have_all_labels=q.must_have_all_labels,
+        uuids=list(q.uuids),
+        instance_uuids=list(q.instance_uuids),
+        max_results=q.max_results,
+        sort_by_time=q.sort_by_time,
+        with_data=q.with_data,
+    )
+    if q.polygon is not None:
+        msg.polygon.CopyFrom(polygon_to_wire(q.polygon))
+    if q.sensor_polygon is not None:
+        msg.sensor_polygon.CopyFrom(polygon_to_wire(q.sensor_polygon))
+    return msg
+
+
+def new_label(
+    name: str, instance_uuid: str = "", confidence: float = float("nan")
+) -> labels_pb2.NewLabel:
+    msg = labels_pb2.NewLabel(name=name, instance_uuid=instance_uuid)
+    if not math.isnan(confidence):
+        msg.confidence = confidence
+    return msg
+
+
+class Client:
+    """A connection to one server (``HOST:PORT``); use as a context manager or ``close()``."""
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout: float | None = 30.0,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        metadata: Sequence[tuple[str, str]] = (),
+    ) -> None:
+        self.target = target
+        self.timeout = timeout
+        self._metadata = tuple(metadata)
+        self._channel = grpc.insecure_channel(
+            target,
+            options=[
+                ("grpc.max_send_message_length", max_message_bytes),
+                ("grpc.max_receive_message_length", max_message_bytes),
+            ],
+        )
+        self._query = query_pb2_grpc.QueryServiceStub(self._channel)
+        self._meta = meta_pb2_grpc.MetaServiceStub(self._channel)
+        self._labels = labels_pb2_grpc.LabelServiceStub(self._channel)
+        self._health = health_pb2_grpc.HealthStub(self._channel)
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._channel.close()
+
+    # ---------------------------------------------------------------- calls
+    def health(self, service: str = "") -> str:
+        """The serving status name (``SERVING``, ``NOT_SERVING``, ...) of ``service``."""
+        try:
+            resp = self._health.Check(
+                health_pb2.HealthCheckRequest(service=service), timeout=self.timeout
+            )
+        except grpc.RpcError as err:
+            raise _remote(err) from None
+        return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
+
+    def projects(self) -> list[meta_pb2.ProjectSummary]:
+        try:
+            resp = self._meta.ListProjects(meta_pb2.ListProjectsRequest(), timeout=self.timeout)
+        except grpc.RpcError as err:
+            raise _remote(err) from None
+        return list(resp.projects)
+
+    def frames(self, project: str) -> meta_pb2.GetFramesResponse:
+        try:
+            return self._meta.GetFrames(
+                meta_pb2.GetFramesRequest(project=project), timeout=self.timeout
+            )
+        except grpc.RpcError as err:
+            raise _remote(err) from None
+
+    def lookup_transform(
+        self, project: str, target: str, source: str, stamp_ns: int
+    ) -> meta_pb2.LookupTransformResponse:
+        try:
+            return self._meta.LookupTransform(
+                meta_pb2.LookupTransformRequest(
+                    project=project, target_frame=target, source_frame=source, stamp_ns=stamp_ns
+                ),
+                timeout=self.timeout,
+            )
+        except grpc.RpcError as err:
+            raise _remote(err) from None
+
+    def query(self, q: Query | query_pb2.Query) -> Iterator[query_pb2.Result]:
+        """Stream the results of ``q`` (a domain Query or a wire message), in server order."""
+        msg = q if isinstance(q, query_pb2.Query) else query_to_wire(q)
+        try:
+            yield from self._query.Query(msg)  # no deadline: a stream may be long
+        except grpc.RpcError as err:
+            raise _remote(err) from None
+
+    def add_labels(
+        self,
+        data_uuid: str,
+        category: str,
+        labels: Sequence[labels_pb2.NewLabel | str],
+        *,
+        project: str = "",
+    ) -> labels_pb2.AddLabelsResponse:
+        request = labels_pb2.AddLabelsRequest(
+            project=project,
+            data_uuid=data_uuid,
+            category=category,
+            labels=[new_label(lb) if isinstance(lb, str) else lb for lb in labels],
+        )
+        try:
+            return self._labels.AddLabels(
+                request, timeout=self.timeout, metadata=self._metadata or None
+            )
+        except grpc.RpcError as err:
+            raise _remote(err) from None

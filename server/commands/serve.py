@@ -1,0 +1,84 @@
+"""``sensorvault serve``: load a data folder and answer gRPC queries until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from recorder.errors import UsageError
+from server.app import DEFAULT_LISTEN, RunningServer, parse_listen, serve
+from server.loader import LoadReport
+from server.vault import DEFAULT_MAX_MESSAGE_BYTES, MIB
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, type=Path, help="folder of <uuid>.h5 projects")
+    parser.add_argument(
+        "--listen",
+        default=DEFAULT_LISTEN,
+        help=f"HOST:PORT to listen on (default {DEFAULT_LISTEN}; port 0 picks a free port)",
+    )
+    parser.add_argument(
+        "--max-message-mib",
+        type=int,
+        default=DEFAULT_MAX_MESSAGE_BYTES // MIB,
+        help="gRPC send/receive message limit in MiB (default %(default)s)",
+    )
+    parser.add_argument(
+        "--json-ready",
+        action="store_true",
+        help="print the ready line as one JSON object (with the bound port and the load report)",
+    )
+    parser.add_argument("--verbose", "-v", action="store_true", help="log every loaded file")
+
+
+def ready_line(running: RunningServer, report: LoadReport, as_json: bool) -> str:
+    if as_json:
+        return json.dumps(
+            {
+                "event": "ready",
+                "address": running.address,
+                "port": running.port,
+                "services": running.services,
+                **report.to_dict(),
+            }
+        )
+    return f"sensorvault serve: ready on {running.address}: {report.describe()}"
+
+
+def run(args: argparse.Namespace) -> int:
+    parse_listen(args.listen)
+    if not args.data.is_dir():
+        raise UsageError(f"--data {args.data} is not a folder")
+    if args.max_message_mib <= 0:
+        raise UsageError("--max-message-mib must be positive")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="sensorvault serve: %(message)s",
+        stream=sys.stderr,
+    )
+
+    def on_ready(running: RunningServer, report: LoadReport) -> None:
+        print(ready_line(running, report, args.json_ready), flush=True)
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await serve(
+            args.data,
+            args.listen,
+            max_message_bytes=args.max_message_mib * MIB,
+            stop=stop,
+            on_ready=on_ready,
+        )
+
+    asyncio.run(main())
+    print("sensorvault serve: stopped", file=sys.stderr, flush=True)
+    return 0

@@ -1,0 +1,416 @@
+"""Thin gRPC servicers: wire <-> domain translation and ONE error -> status table.
+
+The servicers decode requests into ``server.query`` objects, call :class:`server.vault.Vault`
+and encode its answers. They hold no logic of their own. Every domain error is mapped to a
+``grpc.StatusCode`` by :data:`STATUS_BY_ERROR`, looked up along the exception's MRO (so
+subclasses map like their base); anything else is a bug: it is logged with its traceback and
+the client gets INTERNAL with a generic message, and the server keeps running.
+
+Blocking work (HDF5 reads and writes) runs in worker threads via ``asyncio.to_thread``; the
+index is consulted on the event loop (metadata queries take milliseconds).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import logging
+import math
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from typing import Any, TypeVar
+
+import grpc
+import numpy as np
+
+from recorder import errors as rec_errors
+from recorder.model import CameraIntrinsics, Image, Label, PointCloud
+from server import errors
+from server.api.v1 import (
+    common_pb2,
+    labels_pb2,
+    labels_pb2_grpc,
+    meta_pb2,
+    meta_pb2_grpc,
+    query_pb2,
+    query_pb2_grpc,
+)
+from server.query import DataKind, LabelFilter, Polygon, Query, TimeInterval
+from server.vault import NewLabel, ProjectStats, QueryResult, Vault
+
+log = logging.getLogger("sensorvault.server")
+
+# ------------------------------------------------------------------ the one error table
+STATUS_BY_ERROR: dict[type[BaseException], grpc.StatusCode] = {
+    errors.InvalidArgument: grpc.StatusCode.INVALID_ARGUMENT,
+    errors.NotFound: grpc.StatusCode.NOT_FOUND,
+    errors.AlreadyExists: grpc.StatusCode.ALREADY_EXISTS,
+    errors.Unauthenticated: grpc.StatusCode.UNAUTHENTICATED,
+    errors.PermissionDenied: grpc.StatusCode.PERMISSION_DENIED,
+    errors.ResourceExhausted: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    errors.FailedPrecondition: grpc.StatusCode.FAILED_PRECONDITION,
+    errors.MissingTransform: grpc.StatusCode.NOT_FOUND,
+    errors.LoadFailed: grpc.StatusCode.DATA_LOSS,
+    errors.ServerError: grpc.StatusCode.UNKNOWN,
+    # The recorder's errors surface when a project file cannot be read or written.
+    rec_errors.UsageError: grpc.StatusCode.INVALID_ARGUMENT,
+    rec_errors.LayoutError: grpc.StatusCode.DATA_LOSS,
+    rec_errors.WriterError: grpc.StatusCode.UNAVAILABLE,
+    rec_errors.SensorvaultError: grpc.StatusCode.UNKNOWN,
+}
+INTERNAL_MESSAGE = "internal server error (logged on the server)"
+
+
+def status_for(err: BaseException) -> grpc.StatusCode | None:
+    """The status of a domain error (first match along its MRO), None for unexpected ones."""
+    for cls in type(err).__mro__:
+        code = STATUS_BY_ERROR.get(cls)
+        if code is not None:
+            return code
+    return None
+
+
+def _status_and_message(err: Exception, method: str) -> tuple[grpc.StatusCode, str]:
+    code = status_for(err)
+    if code is None:
+        log.exception("unexpected error in %s", method)
+        return grpc.StatusCode.INTERNAL, INTERNAL_MESSAGE
+    return code, str(err) or type(err).__name__
+
+
+_Req = TypeVar("_Req")
+_Resp = TypeVar("_Resp")
+
+
+def _unary(
+    fn: Callable[[Any, _Req, grpc.aio.ServicerContext], Awaitable[_Resp]],
+) -> Callable[[Any, _Req, grpc.aio.ServicerContext], Awaitable[_Resp]]:
+    @functools.wraps(fn)
+    async def wrapper(self: Any, request: _Req, context: grpc.aio.ServicerContext) -> _Resp:
+        try:
+            return await fn(self, request, context)
+        except grpc.aio.AbortError:
+            raise
+        except Exception as err:  # every error becomes a status; the server keeps running
+            code, message = _status_and_message(err, fn.__name__)
+        await context.abort(code, message)
+        raise AssertionError("unreachable")  # context.abort raises
+
+    return wrapper
+
+
+def _stream(
+    fn: Callable[[Any, _Req, grpc.aio.ServicerContext], AsyncIterator[_Resp]],
+) -> Callable[[Any, _Req, grpc.aio.ServicerContext], AsyncIterator[_Resp]]:
+    @functools.wraps(fn)
+    async def wrapper(
+        self: Any, request: _Req, context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[_Resp]:
+        try:
+            async for item in fn(self, request, context):
+                yield item
+            return
+        except grpc.aio.AbortError:
+            raise
+        except Exception as err:  # every error becomes a status; the server keeps running
+            code, message = _status_and_message(err, fn.__name__)
+        await context.abort(code, message)
+
+    return wrapper
+
+
+# ------------------------------------------------------------------ wire -> domain
+_KIND_BY_TYPE = {
+    common_pb2.DATA_TYPE_IMAGE: DataKind.IMAGE,
+    common_pb2.DATA_TYPE_POINTCLOUD: DataKind.POINTCLOUD,
+}
+_TYPE_BY_KIND = {kind: t for t, kind in _KIND_BY_TYPE.items()}
+
+
+def kind_from_wire(value: int) -> DataKind | None:
+    if value == common_pb2.DATA_TYPE_UNSPECIFIED:
+        return None
+    kind = _KIND_BY_TYPE.get(value)  # type: ignore[call-overload]
+    if kind is None:
+        raise errors.InvalidArgument(
+            f"unknown data type {value} (expected DATA_TYPE_IMAGE=1 or DATA_TYPE_POINTCLOUD=2)"
+        )
+    return kind
+
+
+def polygon_from_wire(msg: common_pb2.Polygon, what: str) -> Polygon:
+    poly = Polygon(
+        vertices=tuple((float(v.x), float(v.y)) for v in msg.vertices),
+        z=float(msg.z),
+        height=float(msg.height),
+    )
+    try:
+        poly.validate()
+    except errors.InvalidArgument as err:
+        raise errors.InvalidArgument(f"{what}: {err}") from err
+    return poly
+
+
+def query_from_wire(msg: query_pb2.Query, forced: DataKind | None = None) -> Query:
+    """The domain query of a request; ``forced`` is the kind a typed RPC implies."""
+    kind = kind_from_wire(msg.type)
+    if forced is not None:
+        if kind is not None and kind is not forced:
+            raise errors.InvalidArgument(
+                f"data type {common_pb2.DataType.Name(msg.type)} does not match this RPC, "
+                f"which returns {forced.name.lower()} data only"
+            )
+        kind = forced
+    intervals = []
+    for i, iv in enumerate(msg.intervals):
+        if iv.to_ns < iv.from_ns:
+            raise errors.InvalidArgument(
+                f"time interval {i}: to ({iv.to_ns}) is before from ({iv.from_ns})"
+            )
+        intervals.append(TimeInterval(int(iv.from_ns), int(iv.to_ns)))
+    query = Query(
+        projects=tuple(msg.projects),
+        kind=kind,
+        polygon=polygon_from_wire(msg.polygon, "polygon") if msg.HasField("polygon") else None,
+        fully_inside=bool(msg.fully_inside),
+        sensor_polygon=(
+            polygon_from_wire(msg.sensor_polygon, "sensor_polygon")
+            if msg.HasField("sensor_polygon")
+            else None
+        ),
+        intervals=tuple(intervals),
+        labels=tuple(LabelFilter(lf.category, lf.name) for lf in msg.labels),
+        must_have_all_labels=bool(msg.must_have_all_labels),
+        uuids=tuple(msg.uuids),
+        instance_uuids=tuple(msg.instance_uuids),
+        max_results=int(msg.max_results),
+        sort_by_time=bool(msg.sort_by_time),
+        with_data=bool(msg.with_data),
+    )
+    return query.validate()
+
+
+# ------------------------------------------------------------------ domain -> wire
+def _point3(p: Iterable[float]) -> common_pb2.Point3:
+    x, y, z = (float(v) for v in p)
+    return common_pb2.Point3(x=x, y=y, z=z)
+
+
+def _aabb(box: np.ndarray) -> common_pb2.AxisAlignedBox:
+    b = np.asarray(box, dtype=np.float64).reshape(6)
+    return common_pb2.AxisAlignedBox(min=_point3(b[:3]), max=_point3(b[3:]))
+
+
+def label_to_wire(label: Label) -> common_pb2.Label:
+    msg = common_pb2.Label(
+        category=label.category, name=label.name, instance_uuid=label.instance_uuid
+    )
+    if not math.isnan(label.confidence):
+        msg.confidence = float(label.confidence)
+    return msg
+
+
+def _image_payload(img: Image) -> query_pb2.ImagePayload:
+    return query_pb2.ImagePayload(
+        height=img.height,
+        width=img.width,
+        encoding=img.encoding,
+        step=img.step,
+        is_bigendian=bool(img.is_bigendian),
+        data=bytes(img.data),
+        compressed_format=img.compressed_format,
+    )
+
+
+def _cloud_payload(pc: PointCloud) -> query_pb2.PointCloudPayload:
+    return query_pb2.PointCloudPayload(
+        height=pc.height,
+        width=pc.width,
+        fields=[
+            query_pb2.PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
+            for f in pc.fields
+        ],
+        is_bigendian=bool(pc.is_bigendian),
+        point_step=pc.point_step,
+        row_step=pc.row_step,
+        is_dense=bool(pc.is_dense),
+        data=bytes(pc.data),
+        boundingbox=[float(v) for v in np.asarray(pc.boundingbox).reshape(-1)],
+    )
+
+
+def _intrinsics(ci: CameraIntrinsics) -> query_pb2.CameraIntrinsics:
+    return query_pb2.CameraIntrinsics(
+        uuid=ci.uuid,
+        frame_id=ci.header.frame_id,
+        height=ci.height,
+        width=ci.width,
+        distortion_model=ci.distortion_model,
+        distortion=np.asarray(ci.distortion, dtype=np.float64).tolist(),
+        k=np.asarray(ci.k, dtype=np.float64).tolist(),
+        r=np.asarray(ci.r, dtype=np.float64).tolist(),
+        p=np.asarray(ci.p, dtype=np.float64).tolist(),
+        max_viewing_distance=float(ci.max_viewing_distance),
+    )
+
+
+def result_to_wire(res: QueryResult) -> query_pb2.Result:
+    rec = res.record
+    sec, nsec = divmod(int(rec.stamp_ns), 1_000_000_000)
+    msg = query_pb2.Result(
+        uuid=rec.uuid,
+        project=rec.project,
+        type=_TYPE_BY_KIND[rec.kind],
+        stamp=common_pb2.Timestamp(seconds=sec, nanos=nsec),
+        stamp_ns=int(rec.stamp_ns),
+        frame_id=rec.frame_id,
+        labels=[label_to_wire(lb) for lb in rec.labels],
+        missing_tf=rec.extent is None,
+        intrinsics_uuid=rec.intrinsics_uuid or "",
+    )
+    if rec.extent is not None:
+        msg.extent.points.extend(_point3(p) for p in np.asarray(rec.extent))
+        msg.extent.aabb.CopyFrom(_aabb(rec.aabb))
+        if rec.sensor_position is not None:
+            msg.extent.sensor_position.CopyFrom(_point3(rec.sensor_position))
+    if isinstance(res.payload, Image):
+        msg.image.CopyFrom(_image_payload(res.payload))
+    elif isinstance(res.payload, PointCloud):
+        msg.pointcloud.CopyFrom(_cloud_payload(res.payload))
+    if res.intrinsics is not None:
+        msg.intrinsics.CopyFrom(_intrinsics(res.intrinsics))
+    return msg
+
+
+def project_to_wire(st: ProjectStats) -> meta_pb2.ProjectSummary:
+    msg = meta_pb2.ProjectSummary(
+        uuid=st.uuid,
+        name=st.name,
+        frame_id=st.frame_id,
+        image_count=st.image_count,
+        pointcloud_count=st.pointcloud_count,
+        missing_tf_count=st.missing_tf_count,
+        from_summary_tables=st.from_summary_tables,
+        categories=[
+            meta_pb2.Category(name=cat, labels=sorted(names))
+            for cat, names in sorted(st.categories.items())
+        ],
+    )
+    if st.time_range is not None:
+        msg.has_time_range = True
+        msg.start_ns, msg.end_ns = (int(v) for v in st.time_range)
+    if st.bbox is not None:
+        msg.has_bbox = True
+        msg.bbox.CopyFrom(_aabb(st.bbox))
+    return msg
+
+
+# ------------------------------------------------------------------ servicers
+class QueryServicer(query_pb2_grpc.QueryServiceServicer):
+    def __init__(self, vault: Vault) -> None:
+        self._vault = vault
+
+    async def _run(self, request: query_pb2.Query, forced: DataKind | None) -> AsyncIterator[
+        query_pb2.Result
+    ]:
+        query = query_from_wire(request, forced)
+        records = self._vault.select(query)
+        for rec in records:
+            if query.with_data:
+                res = await asyncio.to_thread(self._vault.load, rec)
+            else:
+                res = QueryResult(rec)
+            yield result_to_wire(res)
+
+    @_stream
+    async def Query(
+        self, request: query_pb2.Query, context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[query_pb2.Result]:
+        async for item in self._run(request, None):
+            yield item
+
+    @_stream
+    async def QueryImages(
+        self, request: query_pb2.Query, context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[query_pb2.Result]:
+        async for item in self._run(request, DataKind.IMAGE):
+            yield item
+
+    @_stream
+    async def QueryPointClouds(
+        self, request: query_pb2.Query, context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[query_pb2.Result]:
+        async for item in self._run(request, DataKind.POINTCLOUD):
+            yield item
+
+
+class MetaServicer(meta_pb2_grpc.MetaServiceServicer):
+    def __init__(self, vault: Vault) -> None:
+        self._vault = vault
+
+    @_unary
+    async def ListProjects(
+        self, request: meta_pb2.ListProjectsRequest, context: grpc.aio.ServicerContext
+    ) -> meta_pb2.ListProjectsResponse:
+        return meta_pb2.ListProjectsResponse(
+            projects=[project_to_wire(st) for st in self._vault.projects()]
+        )
+
+    @_unary
+    async def GetFrames(
+        self, request: meta_pb2.GetFramesRequest, context: grpc.aio.ServicerContext
+    ) -> meta_pb2.GetFramesResponse:
+        project_frame, frames = self._vault.frames(request.project)
+        return meta_pb2.GetFramesResponse(project_frame=project_frame, frames=frames)
+
+    @_unary
+    async def LookupTransform(
+        self, request: meta_pb2.LookupTransformRequest, context: grpc.aio.ServicerContext
+    ) -> meta_pb2.LookupTransformResponse:
+        tf = self._vault.lookup_transform(
+            request.project, request.target_frame, request.source_frame, int(request.stamp_ns)
+        )
+        x, y, z, w = tf.rotation
+        return meta_pb2.LookupTransformResponse(
+            translation=_point3(tf.translation),
+            rotation=common_pb2.Quaternion(x=x, y=y, z=z, w=w),
+            matrix=np.asarray(tf.matrix, dtype=np.float64).reshape(16).tolist(),
+        )
+
+
+class LabelServicer(labels_pb2_grpc.LabelServiceServicer):
+    def __init__(self, vault: Vault) -> None:
+        self._vault = vault
+
+    @_unary
+    async def AddLabels(
+        self, request: labels_pb2.AddLabelsRequest, context: grpc.aio.ServicerContext
+    ) -> labels_pb2.AddLabelsResponse:
+        new = [
+            NewLabel(
+                name=lb.name,
+                instance_uuid=lb.instance_uuid,
+                confidence=lb.confidence if lb.HasField("confidence") else float("nan"),
+            )
+            for lb in request.labels
+        ]
+        outcome = await asyncio.to_thread(
+            self._vault.add_labels, request.project, request.data_uuid, request.category, new
+        )
+        return labels_pb2.AddLabelsResponse(
+            project=outcome.project,
+            data_uuid=outcome.data_uuid,
+            type=_TYPE_BY_KIND[outcome.kind],
+            labels=[label_to_wire(lb) for lb in outcome.labels],
+        )
+
+
+def add_servicers(server: grpc.aio.Server, vault: Vault) -> list[str]:
+    """Register the sensorvault services; returns their full names (for health/reflection)."""
+    query_pb2_grpc.add_QueryServiceServicer_to_server(QueryServicer(vault), server)
+    meta_pb2_grpc.add_MetaServiceServicer_to_server(MetaServicer(vault), server)
+    labels_pb2_grpc.add_LabelServiceServicer_to_server(LabelServicer(vault), server)
+    return [
+        query_pb2.DESCRIPTOR.services_by_name["QueryService"].full_name,
+        meta_pb2.DESCRIPTOR.services_by_name["MetaService"].full_name,
+        labels_pb2.DESCRIPTOR.services_by_name["LabelService"].full_name,
+    ]
