@@ -1,0 +1,97 @@
+"""Thin gRPC servicer of ``sensorvault.v1.HandoffService`` over ``server.handoff``.
+
+Wire <-> domain only. Errors map to status codes through the one table in
+``server.grpc_api`` (``UploadCorrupted`` is a ``LoadFailed`` -> DATA_LOSS). File work runs in
+worker threads, so the event loop keeps serving queries during an upload.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator, Callable
+
+import grpc
+
+from server.api.v1 import handoff_pb2, handoff_pb2_grpc
+from server.errors import InvalidArgument
+from server.grpc_api import _unary, project_to_wire
+from server.handoff import (
+    DEFAULT_MAX_UPLOAD_BYTES,
+    HandoffResult,
+    HandoffService,
+    UploadHeader,
+    UploadSession,
+)
+from server.vault import Vault
+
+SERVICE_NAME = handoff_pb2.DESCRIPTOR.services_by_name["HandoffService"].full_name
+
+
+def _response(result: HandoffResult) -> handoff_pb2.UploadResponse:
+    return handoff_pb2.UploadResponse(
+        project=project_to_wire(result.summary),  # type: ignore[arg-type]
+        already_present=result.already_present,
+        received_bytes=result.received_bytes,
+    )
+
+
+class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
+    def __init__(self, service: HandoffService) -> None:
+        self._service = service
+
+    @_unary
+    async def GetUploadStatus(
+        self, request: handoff_pb2.UploadStatusRequest, context: grpc.aio.ServicerContext
+    ) -> handoff_pb2.UploadStatusResponse:
+        st = await asyncio.to_thread(self._service.status, request.sha256, int(request.size))
+        return handoff_pb2.UploadStatusResponse(
+            received_bytes=st.received_bytes, complete=st.complete, project_uuid=st.project_uuid
+        )
+
+    @_unary
+    async def Upload(
+        self,
+        request_iterator: AsyncIterator[handoff_pb2.UploadChunk],
+        context: grpc.aio.ServicerContext,
+    ) -> handoff_pb2.UploadResponse:
+        session: UploadSession | None = None
+        try:
+            async for chunk in request_iterator:
+                if session is None:
+                    if not chunk.HasField("header"):
+                        raise InvalidArgument("the first UploadChunk must carry the header")
+                    h = chunk.header
+                    header = UploadHeader(name=h.name, sha256=h.sha256, size=int(h.size))
+                    present = await asyncio.to_thread(self._service.already_present, header)
+                    if present is not None:
+                        return _response(present)
+                    session = await asyncio.to_thread(
+                        self._service.begin, header, int(chunk.offset)
+                    )
+                await asyncio.to_thread(
+                    session.write, int(chunk.offset), chunk.data, int(chunk.crc32)
+                )
+            if session is None:
+                raise InvalidArgument("empty upload: no UploadChunk was sent")
+            return _response(await asyncio.to_thread(session.commit))
+        finally:
+            if session is not None:
+                session.close()
+
+
+def add_handoff_servicer(server: grpc.aio.Server, service: HandoffService) -> str:
+    """Registers the servicer; returns the service's full name (for health/reflection)."""
+    handoff_pb2_grpc.add_HandoffServiceServicer_to_server(HandoffServicer(service), server)
+    return SERVICE_NAME
+
+
+def handoff_services(
+    max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
+) -> Callable[[grpc.aio.Server, Vault], list[str]]:
+    """An ``extra_services`` hook for ``server.app.start``: the handoff into the vault's folder."""
+
+    def hook(server: grpc.aio.Server, vault: Vault) -> list[str]:
+        service = HandoffService(vault.data_dir, vault, max_upload_bytes=max_upload_bytes)
+        return [add_handoff_servicer(server, service)]
+
+    return hook

@@ -1,0 +1,474 @@
+"""Receiving handed-off project files: upload sessions, verification, atomic placement.
+
+One upload is one ``<uuid>.h5`` project file, known by the sha256 of its whole content and
+its size. The flow on the server::
+
+    status(sha256, size)     -> bytes already held for this upload (resume point), or
+                                "complete" when this exact file is already served
+    begin(header, offset)    -> UploadSession (offset = the resume point, or less)
+    session.write(off, data, crc32) ... in offset order
+    session.commit()         -> HandoffResult (verified, in place, loaded and indexed)
+
+Guarantees:
+
+- What arrives is appended to ``DATA/.incoming/<sha256>-<size>.part``; the loader only loads
+  ``<uuid>.h5`` files in DATA itself, so nothing half-received is ever served.
+- A chunk whose crc32 does not match, or a whole file whose sha256 does not match, rejects
+  the upload (``UploadCorrupted``) and discards the partial file.
+- The file must open as a project in the layout (``ProjectReader.index_tables``) before it is
+  placed; the project uuid is the stem of the declared name, validated with
+  ``layout.project_uuid_from_filename`` -- a path-like name (``../x``, ``/etc/passwd``) is
+  rejected, and every path is built from a canonical uuid or a hex digest, never from input.
+- Placement is atomic and never overwrites: a hard link from the partial file to
+  ``DATA/<uuid>.h5`` (fails when the name exists), then the partial is unlinked and the
+  directory fsynced. Same uuid with other content -> ``AlreadyExists``; the same file again
+  -> ``already_present`` (one project, nothing changed).
+- A newer session for the same upload (a client that reconnected before the server noticed
+  the old stream died) takes over; the old one fails at its next write.
+
+The module does no gRPC; its only file operations live in :class:`IncomingStorage`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import threading
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO, Protocol
+
+from recorder import layout
+from server.errors import (
+    AlreadyExists,
+    FailedPrecondition,
+    InvalidArgument,
+    LoadFailed,
+    ResourceExhausted,
+)
+
+MIB = 1 << 20
+GIB = 1 << 30
+CHUNK_SIZE = 4 * MIB  # what the client sends per message
+DEFAULT_MAX_UPLOAD_BYTES = 64 * GIB
+INCOMING_DIR = ".incoming"
+PART_SUFFIX = ".part"
+DONE_SUFFIX = ".done"
+
+_SHA256_RE = re.compile(r"[0-9a-f]{64}")
+_HASH_BLOCK = 8 * MIB
+
+
+class UploadCorrupted(LoadFailed):
+    """The bytes received differ from what the client sent (chunk crc32 or file sha256)."""
+
+
+# ---------------------------------------------------------------- pure checks
+
+
+@dataclass(frozen=True, slots=True)
+class UploadHeader:
+    name: str  # declared file name, `<uuid>.h5`
+    sha256: str  # lowercase hex digest of the whole file
+    size: int  # bytes
+
+
+@dataclass(frozen=True, slots=True)
+class UploadStatus:
+    received_bytes: int
+    complete: bool = False
+    project_uuid: str = ""
+
+
+def validate_digest(sha256: str, size: int) -> None:
+    if not _SHA256_RE.fullmatch(sha256):
+        raise InvalidArgument(f"sha256 must be 64 lowercase hex digits, got {sha256[:80]!r}")
+    if size <= 0:
+        raise InvalidArgument(f"file size must be positive, got {size}")
+
+
+def project_uuid_of_name(name: str) -> str:
+    """The project uuid declared by an uploaded file's name; InvalidArgument for anything else.
+
+    Only a bare ``<canonical uuid>.h5`` is accepted: no directory part, no other suffix.
+    """
+    bare = name.rsplit("/", 1)[-1].rsplit("\\", 1)[-1]
+    uuid = layout.project_uuid_from_filename(name) if bare == name else None
+    if uuid is None:
+        raise InvalidArgument(
+            f"upload name must be '<uuid>{layout.FILE_SUFFIX}' (canonical lowercase uuid, no "
+            f"directory), got {name[:120]!r}"
+        )
+    return layout.canonical_uuid(uuid)
+
+
+def validate_header(header: UploadHeader, max_upload_bytes: int) -> str:
+    """Checks an upload header; returns the project uuid."""
+    validate_digest(header.sha256, header.size)
+    if header.size > max_upload_bytes:
+        raise ResourceExhausted(
+            f"upload of {header.size} bytes exceeds the server's limit of {max_upload_bytes} bytes"
+        )
+    return project_uuid_of_name(header.name)
+
+
+def check_chunk(expected_offset: int, size: int, offset: int, data: bytes, crc32: int) -> int:
+    """Validates one chunk against the session's position; returns the next offset."""
+    if offset != expected_offset:
+        raise InvalidArgument(f"chunk at offset {offset}, expected offset {expected_offset}")
+    end = offset + len(data)
+    if end > size:
+        raise InvalidArgument(f"chunk ends at byte {end}, beyond the declared size {size}")
+    if zlib.crc32(data) != crc32:
+        raise UploadCorrupted(
+            f"chunk at offset {offset} ({len(data)} bytes) is corrupted: crc32 differs"
+        )
+    return end
+
+
+# ---------------------------------------------------------------- collaborators
+
+
+class ProjectSink(Protocol):
+    """Where a verified project goes: the vault that loads, indexes and serves it."""
+
+    def add_project(self, path: Path) -> object:
+        """Loads and indexes ``path`` (a placed ``<uuid>.h5``); returns its summary."""
+        ...
+
+    def project_summary(self, project_uuid: str) -> object | None:
+        """The summary of a served project, or None when it is not served."""
+        ...
+
+
+Verifier = Callable[[Path], object]
+
+
+def verify_project(path: Path) -> object:
+    """Opens ``path`` as a project in the layout and reads its index tables (raises if not)."""
+    from recorder.h5lock import H5_LOCK
+    from recorder.h5reader import ProjectReader
+
+    with H5_LOCK, ProjectReader(path) as reader:
+        return reader.index_tables()
+
+
+@dataclass(frozen=True, slots=True)
+class HandoffResult:
+    project_uuid: str
+    path: Path
+    summary: object  # what the sink returned
+    already_present: bool
+    received_bytes: int  # bytes received by this session
+
+
+# ---------------------------------------------------------------- file operations
+
+
+class IncomingStorage:
+    """The file operations of the handoff: partial files, digests, atomic placement."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.data_dir = Path(data_dir).resolve()
+        self.incoming = self.data_dir / INCOMING_DIR
+
+    def _inside(self, path: Path, folder: Path) -> Path:
+        if path.parent != folder:
+            raise InvalidArgument(f"refusing a path outside the data folder: {path}")
+        return path
+
+    def part_path(self, sha256: str, size: int) -> Path:
+        validate_digest(sha256, size)
+        return self._inside(self.incoming / f"{sha256}-{size}{PART_SUFFIX}", self.incoming)
+
+    def done_path(self, sha256: str) -> Path:
+        validate_digest(sha256, 1)
+        return self._inside(self.incoming / f"{sha256}{DONE_SUFFIX}", self.incoming)
+
+    def final_path(self, project_uuid: str) -> Path:
+        return self._inside(self.data_dir / layout.file_name(project_uuid), self.data_dir)
+
+    def held(self, sha256: str, size: int) -> int:
+        try:
+            return self.part_path(sha256, size).stat().st_size
+        except FileNotFoundError:
+            return 0
+
+    def check_space(self, needed: int) -> None:
+        self.incoming.mkdir(parents=True, exist_ok=True)
+        free = shutil.disk_usage(self.incoming).free
+        if needed > free:
+            raise ResourceExhausted(f"upload needs {needed} more bytes, the disk has {free} free")
+
+    def open_at(self, sha256: str, size: int, offset: int) -> BinaryIO:
+        """The partial file, truncated to ``offset`` and positioned there for appending."""
+        self.incoming.mkdir(parents=True, exist_ok=True)
+        path = self.part_path(sha256, size)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        f = os.fdopen(fd, "r+b")
+        f.truncate(offset)
+        f.seek(offset)
+        return f
+
+    def hash_prefix(self, sha256: str, size: int, length: int) -> hashlib._Hash:
+        """A sha256 object fed with the first ``length`` bytes of the partial file."""
+        digest = hashlib.sha256()
+        if length:
+            with open(self.part_path(sha256, size), "rb") as f:
+                remaining = length
+                while remaining:
+                    block = f.read(min(_HASH_BLOCK, remaining))
+                    if not block:
+                        raise FailedPrecondition("the partial upload shrank while resuming")
+                    digest.update(block)
+                    remaining -= len(block)
+        return digest
+
+    def discard(self, sha256: str, size: int) -> None:
+        self.part_path(sha256, size).unlink(missing_ok=True)
+
+    @staticmethod
+    def file_sha256(path: Path) -> str:
+        digest = hashlib.sha256()
+        with open(path, "rb") as f:
+            while block := f.read(_HASH_BLOCK):
+                digest.update(block)
+        return digest.hexdigest()
+
+    def place(self, sha256: str, size: int, project_uuid: str) -> bool:
+        """Moves the complete partial file to ``DATA/<uuid>.h5`` atomically, never overwriting.
+
+        Returns False (and leaves everything as it was) when ``DATA/<uuid>.h5`` exists.
+        """
+        part = self.part_path(sha256, size)
+        final = self.final_path(project_uuid)
+        with open(part, "rb") as f:
+            os.fsync(f.fileno())
+        try:
+            os.link(part, final)
+        except FileExistsError:
+            return False
+        part.unlink()
+        _fsync_dir(self.data_dir)
+        _fsync_dir(self.incoming)
+        return True
+
+    def mark_done(self, sha256: str, project_uuid: str) -> None:
+        path = self.done_path(sha256)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps({"project_uuid": project_uuid}))
+        os.replace(tmp, path)
+
+    def done_uuid(self, sha256: str) -> str | None:
+        """The project a previous upload of this digest became, if its file is still there."""
+        try:
+            record = json.loads(self.done_path(sha256).read_text())
+            project_uuid = layout.canonical_uuid(str(record["project_uuid"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        return project_uuid if self.final_path(project_uuid).exists() else None
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# ---------------------------------------------------------------- sessions
+
+
+class _Slot:
+    """Per-upload (digest, size) coordination: one lock, and which session owns it."""
+
+    def __init__(self) -> None:
+        self.lock = threading.RLock()
+        self.generation = 0
+
+
+class HandoffService:
+    """Accepts uploads into ``data_dir`` and hands verified projects to ``sink``."""
+
+    def __init__(
+        self,
+        data_dir: Path,
+        sink: ProjectSink,
+        *,
+        max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
+        verify: Verifier = verify_project,
+    ) -> None:
+        self.storage = IncomingStorage(data_dir)
+        self.sink = sink
+        self.max_upload_bytes = max_upload_bytes
+        self.verify = verify
+        self._slots: dict[tuple[str, int], _Slot] = {}
+        self._slots_lock = threading.Lock()
+        self._place_lock = threading.Lock()
+
+    def _slot(self, sha256: str, size: int) -> _Slot:
+        with self._slots_lock:
+            return self._slots.setdefault((sha256, size), _Slot())
+
+    def status(self, sha256: str, size: int) -> UploadStatus:
+        validate_digest(sha256, size)
+        done = self.storage.done_uuid(sha256)
+        if done is not None:
+            return UploadStatus(received_bytes=size, complete=True, project_uuid=done)
+        return UploadStatus(received_bytes=min(self.storage.held(sha256, size), size))
+
+    def begin(self, header: UploadHeader, offset: int) -> UploadSession:
+        """Starts (or resumes at ``offset``) an upload; a previous session of it is superseded."""
+        project_uuid = validate_header(header, self.max_upload_bytes)
+        slot = self._slot(header.sha256, header.size)
+        with slot.lock:
+            slot.generation += 1
+            held = min(self.storage.held(header.sha256, header.size), header.size)
+            if offset > held:
+                raise FailedPrecondition(
+                    f"cannot resume at byte {offset}: the server holds {held} bytes of this upload"
+                )
+            self._check_target(header, project_uuid)
+            self.storage.check_space(header.size - offset)
+            hasher = self.storage.hash_prefix(header.sha256, header.size, offset)
+            f = self.storage.open_at(header.sha256, header.size, offset)
+            return UploadSession(
+                self, slot, slot.generation, header, project_uuid, offset, f, hasher
+            )
+
+    def _check_target(self, header: UploadHeader, project_uuid: str) -> None:
+        """Fails early when another file already is this project (no point in uploading)."""
+        final = self.storage.final_path(project_uuid)
+        if not final.exists() or self.storage.done_uuid(header.sha256) == project_uuid:
+            return
+        if final.stat().st_size != header.size or self.storage.file_sha256(final) != header.sha256:
+            raise AlreadyExists(
+                f"project {project_uuid} already exists on the server with different content"
+            )
+
+    def _finish(self, header: UploadHeader, project_uuid: str, received: int) -> HandoffResult:
+        """Verifies the complete partial file, places it, loads it (called with the slot lock)."""
+        sha, size = header.sha256, header.size
+        part = self.storage.part_path(sha, size)
+        try:
+            self.verify(part)
+        except Exception as err:
+            self.storage.discard(sha, size)
+            raise InvalidArgument(
+                f"{header.name} is not a readable project in the layout: {err}"
+            ) from err
+        final = self.storage.final_path(project_uuid)
+        with self._place_lock:
+            placed = self.storage.place(sha, size, project_uuid)
+            if not placed:
+                same = (
+                    self.storage.done_uuid(sha) == project_uuid
+                    or self.storage.file_sha256(final) == sha
+                )
+                self.storage.discard(sha, size)
+                if not same:
+                    raise AlreadyExists(
+                        f"project {project_uuid} already exists on the server with different "
+                        "content"
+                    )
+            self.storage.mark_done(sha, project_uuid)
+            summary = None if placed else self.sink.project_summary(project_uuid)
+            if summary is None:
+                summary = self.sink.add_project(final)
+        return HandoffResult(project_uuid, final, summary, not placed, received)
+
+    def already_present(self, header: UploadHeader) -> HandoffResult | None:
+        """The result for an upload whose exact file is already served, else None."""
+        project_uuid = validate_header(header, self.max_upload_bytes)
+        if self.storage.done_uuid(header.sha256) != project_uuid:
+            return None
+        final = self.storage.final_path(project_uuid)
+        with self._place_lock:
+            summary = self.sink.project_summary(project_uuid)
+            if summary is None:
+                summary = self.sink.add_project(final)
+        return HandoffResult(project_uuid, final, summary, True, 0)
+
+
+class UploadSession:
+    """One stream of chunks into the partial file of one upload."""
+
+    def __init__(
+        self,
+        service: HandoffService,
+        slot: _Slot,
+        generation: int,
+        header: UploadHeader,
+        project_uuid: str,
+        offset: int,
+        f: BinaryIO,
+        hasher: hashlib._Hash,
+    ) -> None:
+        self._service = service
+        self._slot = slot
+        self._generation = generation
+        self.header = header
+        self.project_uuid = project_uuid
+        self.start_offset = offset
+        self.offset = offset
+        self._f: BinaryIO | None = f
+        self._hasher = hasher
+
+    @property
+    def received_bytes(self) -> int:
+        return self.offset - self.start_offset
+
+    def _own(self) -> BinaryIO:
+        if self._slot.generation != self._generation or self._f is None:
+            self.close()
+            raise FailedPrecondition(
+                f"upload of {self.header.name} was taken over by a newer session"
+            )
+        return self._f
+
+    def _reject(self) -> None:
+        self.close()
+        self._service.storage.discard(self.header.sha256, self.header.size)
+
+    def write(self, offset: int, data: bytes, crc32: int) -> None:
+        with self._slot.lock:
+            f = self._own()
+            try:
+                end = check_chunk(self.offset, self.header.size, offset, data, crc32)
+            except UploadCorrupted:
+                self._reject()
+                raise
+            f.write(data)
+            f.flush()
+            self._hasher.update(data)
+            self.offset = end
+
+    def commit(self) -> HandoffResult:
+        with self._slot.lock:
+            self._own()
+            self.close()
+            if self.offset != self.header.size:
+                raise InvalidArgument(
+                    f"upload of {self.header.name} ended at byte {self.offset} of "
+                    f"{self.header.size}"
+                )
+            if self._hasher.hexdigest() != self.header.sha256:
+                self._service.storage.discard(self.header.sha256, self.header.size)
+                raise UploadCorrupted(
+                    f"{self.header.name}: sha256 of the received bytes differs from the declared "
+                    "digest; upload discarded"
+                )
+            return self._service._finish(self.header, self.project_uuid, self.received_bytes)
+
+    def close(self) -> None:
+        """Closes the partial file, keeping it for a later resume."""
+        with self._slot.lock:
+            if self._f is not None:
+                self._f.close()
+                self._f = None

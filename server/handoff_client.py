@@ -1,0 +1,291 @@
+"""Client side of the handoff: stream a project file to a server, resuming and retrying.
+
+:meth:`HandoffClient.handoff` computes the file's sha256 first, then per attempt: opens a
+channel, asks ``GetUploadStatus`` how many bytes the server already holds of this upload,
+and streams the rest in ``chunk_size`` pieces (each with its crc32; the first one carries
+the header and the resume offset). While the server is unreachable (UNAVAILABLE and the
+other transient codes in :data:`RETRYABLE`) it waits with capped exponential backoff and
+tries again -- a robot in the field keeps trying until it reaches its base station. Any
+other status ends the handoff with :class:`HandoffFailed`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import inspect
+import time
+import zlib
+from collections.abc import Awaitable, Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO
+
+import grpc
+
+from recorder import layout
+from recorder.errors import UsageError
+from server.api.v1 import handoff_pb2, handoff_pb2_grpc, meta_pb2
+from server.auth import bearer_metadata
+from server.errors import ServerError
+from server.handoff import CHUNK_SIZE
+
+RETRYABLE: frozenset[grpc.StatusCode] = frozenset(
+    {
+        grpc.StatusCode.UNAVAILABLE,
+        grpc.StatusCode.DEADLINE_EXCEEDED,
+        grpc.StatusCode.ABORTED,
+        grpc.StatusCode.CANCELLED,  # the server went away mid-stream
+        grpc.StatusCode.FAILED_PRECONDITION,  # resume point moved (a newer session); re-ask
+    }
+)
+# FAILED_PRECONDITION is retried at most this many times in a row (it is not a network state).
+MAX_PRECONDITION_RETRIES = 5
+_MESSAGE_OVERHEAD = 64 * 1024
+
+
+class HandoffFailed(ServerError):
+    """The server refused the upload (or the client gave up waiting for it)."""
+
+    def __init__(self, message: str, code: grpc.StatusCode | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True, slots=True)
+class Backoff:
+    """Capped exponential backoff: initial, initial*factor, ... up to ``cap`` seconds."""
+
+    initial: float = 0.2
+    factor: float = 2.0
+    cap: float = 10.0
+
+    def delays(self) -> Iterator[float]:
+        delay = self.initial
+        while True:
+            yield min(delay, self.cap)
+            delay = min(delay * self.factor, self.cap)
+
+
+@dataclass(frozen=True, slots=True)
+class Attempt:
+    offset: int  # where this attempt started sending
+    sent: int  # payload bytes written to the stream by this attempt
+    error: str = ""  # status of a failed attempt, "" for the one that succeeded
+
+
+@dataclass(slots=True)
+class HandoffOutcome:
+    path: Path
+    project_uuid: str
+    size: int
+    sha256: str
+    seconds: float = 0.0
+    hash_seconds: float = 0.0
+    already_present: bool = False
+    summary: meta_pb2.ProjectSummary | None = None
+    attempts: list[Attempt] = field(default_factory=list)
+
+    @property
+    def bytes_sent(self) -> int:
+        return sum(a.sent for a in self.attempts)
+
+    @property
+    def mib_per_s(self) -> float:
+        return self.bytes_sent / (1 << 20) / self.seconds if self.seconds > 0 else 0.0
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "path": str(self.path),
+            "project_uuid": self.project_uuid,
+            "size": self.size,
+            "sha256": self.sha256,
+            "bytes_sent": self.bytes_sent,
+            "seconds": round(self.seconds, 6),
+            "mib_per_s": round(self.mib_per_s, 3),
+            "already_present": self.already_present,
+            "attempts": len(self.attempts),
+        }
+
+
+Progress = Callable[[int, int], None]  # (bytes the server holds or was sent, file size)
+ChunkHook = Callable[[int, int], Awaitable[None] | None]  # (offset after chunk, chunk index)
+
+
+def file_sha256(path: Path, block: int = 8 << 20) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while data := f.read(block):
+            digest.update(data)
+    return digest.hexdigest()
+
+
+def project_uuid_of_path(path: Path) -> str:
+    """The project uuid of a recording's file name; UsageError for other names."""
+    uuid = layout.project_uuid_from_filename(path.name)
+    if uuid is None:
+        raise UsageError(f"{path}: a project file is named '<uuid>{layout.FILE_SUFFIX}'")
+    return uuid
+
+
+def _read_chunk(f: BinaryIO, size: int) -> tuple[bytes, int]:
+    data = f.read(size)
+    return data, zlib.crc32(data)
+
+
+class HandoffClient:
+    """Hands project files to the server at ``target`` (``HOST:PORT``)."""
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        token: str | None = None,
+        chunk_size: int = CHUNK_SIZE,
+        backoff: Backoff | None = None,
+        give_up_after: float | None = None,
+        tls_ca: Path | None = None,
+        rpc_timeout: float = 30.0,
+    ) -> None:
+        if chunk_size <= 0:
+            raise UsageError(f"chunk size must be positive, got {chunk_size}")
+        self.target = target
+        self.chunk_size = chunk_size
+        self.backoff = backoff or Backoff()
+        self.give_up_after = give_up_after
+        self.rpc_timeout = rpc_timeout
+        self._metadata = bearer_metadata(token)
+        self._credentials = (
+            grpc.ssl_channel_credentials(root_certificates=Path(tls_ca).read_bytes())
+            if tls_ca is not None
+            else None
+        )
+
+    def _channel(self) -> grpc.aio.Channel:
+        options = [
+            ("grpc.max_send_message_length", self.chunk_size + _MESSAGE_OVERHEAD),
+            ("grpc.max_receive_message_length", 16 << 20),
+            ("grpc.initial_reconnect_backoff_ms", 100),
+            ("grpc.max_reconnect_backoff_ms", 1000),
+        ]
+        if self._credentials is not None:
+            return grpc.aio.secure_channel(self.target, self._credentials, options=options)
+        return grpc.aio.insecure_channel(self.target, options=options)
+
+    async def handoff(
+        self,
+        path: Path,
+        *,
+        progress: Progress | None = None,
+        chunk_hook: ChunkHook | None = None,
+        max_attempts: int | None = None,
+    ) -> HandoffOutcome:
+        """Uploads ``path`` until the server answers with its project summary.
+
+        ``chunk_hook`` (tests) is awaited after each chunk is written to the stream;
+        ``max_attempts`` bounds the attempts (None: retry until ``give_up_after``).
+        """
+        path = Path(path)
+        project_uuid = project_uuid_of_path(path)
+        if not path.is_file():
+            raise UsageError(f"{path}: not a file")
+        started = time.perf_counter()
+        sha = await asyncio.to_thread(file_sha256, path)
+        size = path.stat().st_size
+        outcome = HandoffOutcome(path, project_uuid, size, sha)
+        outcome.hash_seconds = time.perf_counter() - started
+        delays = self.backoff.delays()
+        preconditions = 0
+        while True:
+            sent = [0]
+            offset = [0]
+            try:
+                resp = await self._attempt(outcome, sent, offset, progress, chunk_hook)
+            except grpc.aio.AioRpcError as err:
+                outcome.attempts.append(Attempt(offset[0], sent[0], err.code().name))
+                code = err.code()
+                if code not in RETRYABLE:
+                    raise HandoffFailed(f"{path.name}: {code.name}: {err.details()}", code) from err
+                preconditions = (
+                    preconditions + 1 if code is grpc.StatusCode.FAILED_PRECONDITION else 0
+                )
+                if preconditions > MAX_PRECONDITION_RETRIES:
+                    raise HandoffFailed(f"{path.name}: {err.details()}", code) from err
+                if max_attempts is not None and len(outcome.attempts) >= max_attempts:
+                    raise HandoffFailed(
+                        f"{path.name}: gave up after {len(outcome.attempts)} attempts: "
+                        f"{code.name}: {err.details()}",
+                        code,
+                    ) from err
+                if sent[0] > 0:
+                    delays = self.backoff.delays()  # progress was made: start small again
+                delay = next(delays)
+                elapsed = time.perf_counter() - started
+                if self.give_up_after is not None and elapsed + delay > self.give_up_after:
+                    raise HandoffFailed(
+                        f"{path.name}: server {self.target} unreachable for {elapsed:.1f} s: "
+                        f"{code.name}: {err.details()}",
+                        code,
+                    ) from err
+                await asyncio.sleep(delay)
+                continue
+            outcome.attempts.append(Attempt(offset[0], sent[0]))
+            outcome.seconds = time.perf_counter() - started
+            outcome.already_present = resp.already_present
+            outcome.summary = resp.project
+            if progress is not None:
+                progress(size, size)
+            return outcome
+
+    async def _attempt(
+        self,
+        outcome: HandoffOutcome,
+        sent: list[int],
+        offset_box: list[int],
+        progress: Progress | None,
+        chunk_hook: ChunkHook | None,
+    ) -> handoff_pb2.UploadResponse:
+        size, sha = outcome.size, outcome.sha256
+        async with self._channel() as channel:
+            stub = handoff_pb2_grpc.HandoffServiceStub(channel)
+            status = await stub.GetUploadStatus(
+                handoff_pb2.UploadStatusRequest(sha256=sha, size=size),
+                metadata=self._metadata,
+                timeout=self.rpc_timeout,
+            )
+            offset = size if status.complete else min(int(status.received_bytes), size)
+            offset_box[0] = offset
+            if progress is not None:
+                progress(offset, size)
+            call = stub.Upload(metadata=self._metadata)
+            header = handoff_pb2.UploadHeader(name=outcome.path.name, sha256=sha, size=size)
+            try:
+                with open(outcome.path, "rb") as f:
+                    f.seek(offset)
+                    index = 0
+                    first = True
+                    while first or offset < size:
+                        data, crc = _read_chunk(f, min(self.chunk_size, size - offset))
+                        if not data and offset < size:
+                            raise UsageError(f"{outcome.path}: file shrank during the handoff")
+                        msg = handoff_pb2.UploadChunk(offset=offset, data=data, crc32=crc)
+                        if first:
+                            msg.header.CopyFrom(header)
+                            first = False
+                        await call.write(msg)
+                        offset += len(data)
+                        sent[0] += len(data)
+                        index += 1
+                        if progress is not None:
+                            progress(offset, size)
+                        if chunk_hook is not None:
+                            maybe = chunk_hook(offset, index)
+                            if inspect.isawaitable(maybe):
+                                await maybe
+                await call.done_writing()
+            except asyncio.InvalidStateError:
+                pass  # the call already ended (the server answered early); its status follows
+            except BaseException:
+                call.cancel()
+                raise
+            return await call
