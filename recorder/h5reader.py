@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
+from h5py import h5d
 
 from recorder import layout as L
 from recorder.errors import LayoutError
@@ -226,6 +228,10 @@ class ProjectReader:
                 )
             )
 
+    def group_names(self, top: str) -> list[str]:
+        """Sorted member names of a top-level group (``layout.GROUP_*``); [] if absent."""
+        return self._uuids(top)
+
     def image_uuids(self) -> list[str]:
         return self._uuids(L.GROUP_IMAGES)
 
@@ -320,6 +326,7 @@ class ProjectReader:
                 max_viewing_distance=float(
                     self._opt(g, L.ATTR_MAX_VIEWING_DISTANCE, L.DEFAULT_MAX_VIEWING_DISTANCE)
                 ),
+                estimated=bool(self._opt(g, L.ATTR_INTRINSICS_ESTIMATED, False)),
             )
 
     def transforms(self) -> list[TransformSeries]:
@@ -356,6 +363,49 @@ class ProjectReader:
             translations=tr[:n][order],
             rotations=rot[:n][order],
         )
+
+    # ------------------------------------------------------------ validation (recover)
+    def verify(self, top: str, name: str, valid_size: int | None = None) -> str | None:
+        """None when ``/<top>/<name>`` reads completely, else why not.
+
+        ``valid_size``: bytes of the file known to hold real data (a truncated file padded
+        with zeros); raw data stored beyond it counts as lost.
+        """
+        with H5_LOCK:
+            try:
+                if top == L.GROUP_IMAGES:
+                    self.read_image(name, with_data=False)
+                    return _dataset_problem(self._f[top][name][L.DATASET_RAWDATA], valid_size)
+                if top == L.GROUP_POINTCLOUDS:
+                    self.read_pointcloud(name, with_data=False)
+                    return _dataset_problem(self._f[top][name][L.DATASET_POINTS], valid_size)
+                if top == L.GROUP_INTRINSICS:
+                    self.read_intrinsics(name)
+                    return None
+                if top in (L.GROUP_TF, L.GROUP_TF_STATIC):
+                    self._series(self._f[top][name], top == L.GROUP_TF_STATIC)
+                    return None
+            except LayoutError as err:
+                return str(err)
+            except (OSError, KeyError, ValueError, TypeError, RuntimeError) as err:
+                return f"{self._path}: /{top}/{name} does not read: {err}"
+            return f"/{top} is not a data group"
+
+    def tf_valid_rows(self, top: str, name: str, valid_size: int | None = None) -> int:
+        """Rows of a tf group that read: ``size``, the datasets' lengths, and (when
+        ``valid_size`` is given) no row in a chunk stored beyond ``valid_size``."""
+        with H5_LOCK:
+            g = self._f[top][name]
+            n = int(self._opt(g, L.ATTR_TF_SIZE, 0))
+            for ds_name in (L.DATASET_TF_TIME, L.DATASET_TF_TRANSLATION, L.DATASET_TF_ROTATION):
+                ds = g[ds_name]
+                n = min(n, int(ds.shape[0]))
+                if valid_size is not None and ds.chunks is not None:
+                    for i in range(ds.id.get_num_chunks()):
+                        ci = ds.id.get_chunk_info(i)
+                        if ci.byte_offset is None or ci.byte_offset + ci.size > valid_size:
+                            n = min(n, int(ci.chunk_offset[0]))
+            return n
 
     # ------------------------------------------------------------ index tables
     def index_tables(self) -> Summary:
@@ -397,14 +447,21 @@ class ProjectReader:
             out.append(table)
         return out[0], out[1], out[2], out[3]
 
-    def scan_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Build the four summary tables by reading every data group (no summary needed)."""
+    def scan_tables(
+        self, skip: Collection[str] = ()
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Build the four summary tables by reading every data group (no summary needed).
+
+        ``skip``: group paths (``/images/<uuid>``, ...) to leave out.
+        """
         with H5_LOCK:
             img_rows: list[tuple[Any, ...]] = []
             pc_rows: list[tuple[Any, ...]] = []
             ci_rows: list[tuple[Any, ...]] = []
             lab_rows: list[tuple[Any, ...]] = []
             for uid in self.image_uuids():
+                if f"/{L.GROUP_IMAGES}/{uid}" in skip:
+                    continue
                 g = self._group(L.GROUP_IMAGES, uid, "image")
                 h = self._header(g)
                 img_rows.append(
@@ -423,6 +480,8 @@ class ProjectReader:
                 )
                 lab_rows.extend(label_rows(uid, KIND_IMAGE, self._labels(g)))
             for uid in self.pointcloud_uuids():
+                if f"/{L.GROUP_POINTCLOUDS}/{uid}" in skip:
+                    continue
                 g = self._group(L.GROUP_POINTCLOUDS, uid, "point cloud")
                 h = self._header(g)
                 bbox = np.asarray(self._req(g, L.ATTR_BOUNDINGBOX), dtype=np.float32).reshape(-1)
@@ -440,6 +499,8 @@ class ProjectReader:
                 )
                 lab_rows.extend(label_rows(uid, KIND_POINTCLOUD, self._labels(g)))
             for uid in self.intrinsics_uuids():
+                if f"/{L.GROUP_INTRINSICS}/{uid}" in skip:
+                    continue
                 g = self._group(L.GROUP_INTRINSICS, uid, "camera intrinsics")
                 k = np.asarray(self._req(g, L.ATTR_INTRINSIC_MATRIX), np.float64).reshape(-1)
                 k9 = np.zeros(9, np.float64)
@@ -464,6 +525,33 @@ class ProjectReader:
                 _table(ci_rows, L.SUMMARY_INTRINSICS_DTYPE),
                 _table(lab_rows, L.SUMMARY_LABEL_DTYPE),
             )
+
+
+def _dataset_problem(ds: h5py.Dataset, valid_size: int | None) -> str | None:
+    """Why the raw bytes of ``ds`` cannot be trusted, or None."""
+    nbytes = int(ds.size) * ds.dtype.itemsize
+    if nbytes == 0:
+        return None
+    layout = ds.id.get_create_plist().get_layout()
+    if layout == h5d.CONTIGUOUS:
+        offset = ds.id.get_offset()
+        if offset is None:
+            return f"{ds.name}: raw data never written"
+        if valid_size is not None and offset + nbytes > valid_size:
+            return f"{ds.name}: raw data lost (beyond the end of the truncated file)"
+    elif layout == h5d.CHUNKED and valid_size is not None:
+        for i in range(ds.id.get_num_chunks()):
+            ci = ds.id.get_chunk_info(i)
+            if ci.byte_offset is None or ci.byte_offset + ci.size > valid_size:
+                return f"{ds.name}: raw data lost (beyond the end of the truncated file)"
+    try:
+        if layout == h5d.CONTIGUOUS:
+            ds[:1], ds[-1:]  # a read probe at both ends
+        else:
+            ds[()]
+    except OSError as err:
+        return f"{ds.name}: raw data do not read: {err}"
+    return None
 
 
 def _table(rows: list[tuple[Any, ...]], dtype: np.dtype) -> np.ndarray:

@@ -554,6 +554,8 @@ class ProjectWriter:
         _a_u32(gid, L.ATTR_ROI_WIDTH, ci.roi_width)
         _a_bool(gid, L.ATTR_ROI_DO_RECTIFY, ci.roi_do_rectify)
         _a_f64(gid, L.ATTR_MAX_VIEWING_DISTANCE, float(ci.max_viewing_distance))
+        if ci.estimated:
+            _a_bool(gid, L.ATTR_INTRINSICS_ESTIMATED, True)
         k9 = np.zeros(9, np.float64)
         k9[: min(9, k.size)] = k.reshape(-1)[:9]
         self._ci_rows.append(

@@ -1,0 +1,241 @@
+"""Make a project file readable and indexable again after its writer died.
+
+Steps of :func:`recover`:
+
+1. Superblock v2/v3 "open for write" status flags (left by a libhdf5 writer that was
+   killed) are cleared and the superblock checksum recomputed (``recorder.superblock``);
+   ``h5clear -s`` is the fallback when the file still refuses to open.
+2. A file shorter than its superblock's end-of-file address (truncated) is padded with zero
+   bytes to that address; raw data that was in the lost tail counts as lost.
+3. A read-only pass checks every data group (attributes, datasets, raw data location).
+   Groups that do not read are moved (never deleted) to ``/sensorvault/quarantine``;
+   transform groups get ``size`` lowered to the rows that read.
+4. The summary tables are rewritten from a scan, the root attribute ``sensorvault_recovered``
+   is set, and the file is closed cleanly.
+
+A file closed cleanly (or recovered before) with nothing to repair is left unchanged.
+A readable message is never removed.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from recorder import layout as L
+from recorder.errors import LayoutError, RecoverError
+from recorder.h5lock import H5_LOCK
+from recorder.h5reader import ProjectReader, describe_open_error
+from recorder.h5writer import open_crash_safe, write_summary_table
+from recorder.superblock import clear_status_flags, read_superblock
+
+_DATA_TOPS = (L.GROUP_IMAGES, L.GROUP_POINTCLOUDS, L.GROUP_INTRINSICS)
+_TF_TOPS = (L.GROUP_TF, L.GROUP_TF_STATIC)
+
+
+@dataclass(slots=True)
+class RecoverResult:
+    path: str
+    needed_repair: bool
+    message: str
+    images: int = 0
+    pointclouds: int = 0
+    intrinsics: int = 0
+    transforms: int = 0  # transform rows kept (tf + tf_static)
+    tf_series: int = 0
+    flags_cleared: bool = False
+    padded_bytes: int = 0  # zero bytes appended to a truncated file
+    quarantined: list[str] = field(default_factory=list)  # original paths set aside
+    tf_rows_dropped: int = 0
+
+    @property
+    def messages_kept(self) -> int:
+        """Images + point clouds + intrinsics + transform rows: comparable to
+        ``ProjectWriter.messages_written``."""
+        return self.images + self.pointclouds + self.intrinsics + self.transforms
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["messages_kept"] = self.messages_kept
+        return out
+
+
+def _is_ours(version: object) -> bool:
+    text = version.decode() if isinstance(version, bytes) else str(version or "")
+    return text.startswith("sensorvault")
+
+
+def _try_open_ro(path: Path) -> tuple[bool, str]:
+    """(opens, reason) for a read-only open attempt."""
+    with H5_LOCK:
+        try:
+            h5py.File(os.fspath(path), "r").close()
+        except (OSError, ValueError) as err:
+            return False, describe_open_error(path, err)
+    return True, ""
+
+
+def _h5clear(path: Path) -> bool:
+    exe = shutil.which("h5clear")
+    if exe is None:
+        return False
+    done = subprocess.run(
+        [exe, "-s", os.fspath(path)], capture_output=True, text=True, check=False, timeout=60
+    )
+    return done.returncode == 0
+
+
+def recover(path: str | os.PathLike[str]) -> RecoverResult:
+    """Repair ``path`` in place; see the module docstring."""
+    p = Path(path)
+    if not p.exists():
+        raise LayoutError(f"{p}: no such file")
+    if p.is_dir():
+        raise LayoutError(f"{p}: is a directory, not an HDF5 file")
+    try:
+        sb = read_superblock(p)
+    except OSError as err:
+        raise RecoverError(f"{p}: cannot read: {err}") from err
+    if sb is None:
+        raise LayoutError(f"{p}: not an HDF5 file (no superblock signature)")
+    result = RecoverResult(path=os.fspath(p), needed_repair=False, message="")
+    size = p.stat().st_size
+    flags_set = sb.version in (2, 3) and sb.status_flags != 0
+    truncated = size < sb.stored_eof
+
+    if not flags_set and not truncated:
+        opens, reason = _try_open_ro(p)
+        if opens:
+            with ProjectReader(p) as r:
+                closed = bool(r.root_attr(L.ATTR_CLOSED_CLEANLY, False))
+                recovered = bool(r.root_attr(L.ATTR_RECOVERED, False))
+                ours = _is_ours(r.root_attr(L.ATTR_VERSION, ""))
+                if closed or recovered or not ours:
+                    _count(r, result)
+                    state = "closed cleanly" if closed else "recovered before"
+                    if not ours:
+                        state = "readable (not written by sensorvault)"
+                    result.message = f"nothing to recover: {p} is {state}"
+                    return result
+
+    result.needed_repair = True
+    try:
+        if flags_set:
+            result.flags_cleared = clear_status_flags(p)
+        if truncated:
+            os.truncate(p, sb.stored_eof)
+            result.padded_bytes = sb.stored_eof - size
+    except OSError as err:
+        raise RecoverError(f"{p}: cannot repair the superblock / length: {err}") from err
+    opens, reason = _try_open_ro(p)
+    if not opens and "open for writing" in reason and _h5clear(p):
+        result.flags_cleared = True
+        opens, reason = _try_open_ro(p)
+    if not opens:
+        raise RecoverError(f"{p}: still not readable after repair: {reason}")
+
+    valid_size = size if truncated else None
+    bad: list[str] = []
+    tf_rows: dict[str, int] = {}
+    try:
+        with ProjectReader(p) as r:
+            _check_groups(r, valid_size, bad, tf_rows)
+            tables = r.scan_tables(skip=set(bad))
+    except LayoutError as err:
+        raise RecoverError(f"{p}: {err}") from err
+
+    with H5_LOCK:
+        try:
+            f = open_crash_safe(p)
+        except OSError as err:
+            raise RecoverError(f"{p}: cannot open for writing: {err}") from err
+        try:
+            _apply(f, bad, tf_rows, tables, result)
+        except (OSError, ValueError, KeyError) as err:
+            raise RecoverError(f"{p}: repair failed: {err}") from err
+        finally:
+            f.close()
+
+    result.quarantined = bad
+    with ProjectReader(p) as r:
+        _count(r, result)
+    parts = [
+        f"kept {result.messages_kept} messages ({result.images} images, "
+        f"{result.pointclouds} point clouds, {result.intrinsics} intrinsics, "
+        f"{result.transforms} transforms)"
+    ]
+    if bad:
+        parts.append(f"set aside {len(bad)} unreadable groups under /{L.GROUP_QUARANTINE}")
+    if result.flags_cleared:
+        parts.append("cleared the open-for-write flags")
+    if result.padded_bytes:
+        parts.append(f"padded {result.padded_bytes} missing bytes")
+    result.message = f"recovered {p}: " + ", ".join(parts)
+    return result
+
+
+def _check_groups(
+    r: ProjectReader, valid_size: int | None, bad: list[str], tf_rows: dict[str, int]
+) -> None:
+    for top, uuids in (
+        (L.GROUP_IMAGES, r.image_uuids()),
+        (L.GROUP_POINTCLOUDS, r.pointcloud_uuids()),
+        (L.GROUP_INTRINSICS, r.intrinsics_uuids()),
+    ):
+        for uid in uuids:
+            if r.verify(top, uid, valid_size) is not None:
+                bad.append(f"/{top}/{uid}")
+    for top in _TF_TOPS:
+        for name in r.group_names(top):
+            if r.verify(top, name, valid_size) is not None:
+                bad.append(f"/{top}/{name}")
+                continue
+            tf_rows[f"/{top}/{name}"] = r.tf_valid_rows(top, name, valid_size)
+
+
+def _apply(
+    f: h5py.File,
+    bad: list[str],
+    tf_rows: dict[str, int],
+    tables: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    result: RecoverResult,
+) -> None:
+    for path in bad:
+        top, name = path.strip("/").split("/", 1)
+        target_parent = f.require_group(f"{L.GROUP_QUARANTINE}/{top}")
+        target, n = name, 1
+        while target in target_parent:
+            target = f"{name}~{n}"
+            n += 1
+        f.move(path, f"/{L.GROUP_QUARANTINE}/{top}/{target}")
+    for path, rows in tf_rows.items():
+        g = f[path]
+        old = int(g.attrs.get(L.ATTR_TF_SIZE, 0))
+        if rows != old:
+            g.attrs.create(L.ATTR_TF_SIZE, np.uint64(rows), dtype=L.DTYPE_TF_SIZE)
+            result.tf_rows_dropped += max(0, old - rows)
+    summary = f.require_group(L.GROUP_SUMMARY)
+    for name, table in zip(
+        (L.SUMMARY_IMAGES, L.SUMMARY_POINTCLOUDS, L.SUMMARY_INTRINSICS, L.SUMMARY_LABELS),
+        tables,
+        strict=True,
+    ):
+        write_summary_table(summary, name, table)
+    f.attrs.create(L.ATTR_RECOVERED, True, dtype=L.BOOL_DTYPE)
+    f.flush()
+
+
+def _count(r: ProjectReader, result: RecoverResult) -> None:
+    result.images = len(r.image_uuids())
+    result.pointclouds = len(r.pointcloud_uuids())
+    result.intrinsics = len(r.intrinsics_uuids())
+    series = r.transforms()
+    result.tf_series = len(series)
+    result.transforms = int(sum(len(s.stamps_ns) for s in series))
