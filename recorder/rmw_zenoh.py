@@ -217,20 +217,38 @@ def _as_bytes(data: object) -> bytes:
 
 
 def _decode_current(raw: bytes) -> Attachment | None:
-    from zenoh import ZBytes
-    from zenoh.ext import Int64, z_deserialize
+    """The zenoh-ext tuple layout, parsed here rather than by ``z_deserialize``.
 
-    try:
-        fields = z_deserialize(
-            tuple[str, Int64, str, Int64, str, bytes],
-            ZBytes(raw),
-        )
-    except Exception:
+    zenoh's deserializer aborts the whole process on some malformed inputs (a huge length
+    prefix makes it allocate), so network bytes never reach it. Layout: varint-length UTF-8
+    key, int64 little endian, key, int64, key, varint-length gid bytes.
+    """
+    pos = 0
+    values: list[object] = []
+    for key, kind in (
+        (ATTR_SEQUENCE_NUMBER, "i"),
+        (ATTR_SOURCE_TIMESTAMP, "i"),
+        (ATTR_SOURCE_GID, "b"),
+    ):
+        size, pos = _read_leb128(raw, pos)
+        if raw[pos : pos + size] != key.encode():
+            return None
+        pos += size
+        if kind == "i":
+            if pos + 8 > len(raw):
+                return None
+            values.append(struct.unpack_from("<q", raw, pos)[0])
+            pos += 8
+        else:
+            size, pos = _read_leb128(raw, pos)
+            if pos + size > len(raw):
+                return None
+            values.append(raw[pos : pos + size])
+            pos += size
+    if pos != len(raw):
         return None
-    k1, seq, k2, stamp, k3, gid = fields
-    if (k1, k2, k3) != (ATTR_SEQUENCE_NUMBER, ATTR_SOURCE_TIMESTAMP, ATTR_SOURCE_GID):
-        return None
-    return Attachment(int(seq), int(stamp), bytes(gid))
+    seq, stamp, gid = values
+    return Attachment(int(seq), int(stamp), bytes(gid))  # type: ignore[call-overload]
 
 
 def _leb128(value: int) -> bytes:
