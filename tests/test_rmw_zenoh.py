@@ -231,7 +231,14 @@ def test_parse_real_publisher_token() -> None:
 def test_publisher_token_round_trip_nested_topic_and_namespace() -> None:
     h = rihs01("sensor_msgs/msg/PointCloud2")
     key = rz.publisher_token_key(
-        5, "ff00", 2, 9, "lidar_node", "/robot/lidar/points", "sensor_msgs/msg/PointCloud2", h,
+        5,
+        "ff00",
+        2,
+        9,
+        "lidar_node",
+        "/robot/lidar/points",
+        "sensor_msgs/msg/PointCloud2",
+        h,
         namespace="/robot",
     )
     assert "/%robot/lidar_node/%robot%lidar%points/" in key

@@ -39,7 +39,9 @@ def peer_config(
     )
 
 
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 10.0, step_s: float = 0.02) -> bool:
+def wait_until(
+    predicate: Callable[[], bool], timeout_s: float = 10.0, step_s: float = 0.02
+) -> bool:
     """Poll ``predicate`` until it holds; False when it still does not after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     while True:
