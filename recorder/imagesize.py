@@ -9,8 +9,11 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+import numpy as np
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _COMPRESSED_DEPTH_HEADER = 12
+HEAD_BYTES = 256 * 1024  # enough for the APPn segments (EXIF, ICC) before a JPEG SOF
 
 # PNG colour type -> channels.
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
@@ -45,11 +48,11 @@ class ImageInfo:
         return self.width * self.channels * max(1, self.bit_depth // 8)
 
 
-def _png(data: bytes | memoryview) -> ImageInfo | None:
+def _png(data: bytes) -> ImageInfo | None:
     # Signature, IHDR length (4), "IHDR", width, height, bit depth, colour type.
-    if len(data) < 26 or bytes(data[:8]) != PNG_SIGNATURE or bytes(data[12:16]) != b"IHDR":
+    if len(data) < 26 or data[:8] != PNG_SIGNATURE or data[12:16] != b"IHDR":
         return None
-    width, height, depth, colour = struct.unpack(">IIBB", bytes(data[16:26]))
+    width, height, depth, colour = struct.unpack(">IIBB", data[16:26])
     channels = _PNG_CHANNELS.get(colour)
     if channels is None or width == 0 or height == 0:
         return None
@@ -58,8 +61,7 @@ def _png(data: bytes | memoryview) -> ImageInfo | None:
     return ImageInfo("png", width, height, channels, depth)
 
 
-def _jpeg(data: bytes | memoryview) -> ImageInfo | None:
-    buf = bytes(data[:65536]) if len(data) > 65536 else bytes(data)
+def _jpeg(buf: bytes) -> ImageInfo | None:
     if len(buf) < 4 or buf[0] != 0xFF or buf[1] != 0xD8:
         return None
     pos = 2
@@ -88,19 +90,22 @@ def _jpeg(data: bytes | memoryview) -> ImageInfo | None:
     return None
 
 
-def image_info(data: bytes | memoryview) -> ImageInfo | None:
-    """Size and layout of a PNG / JPEG (or compressedDepth PNG); None when not recognised."""
-    try:
-        view = memoryview(data).cast("B") if not isinstance(data, bytes) else data
-    except TypeError:
-        return None
-    info = _png(view) or _jpeg(view)
-    if info is None and len(view) > _COMPRESSED_DEPTH_HEADER:
-        info = _png(view[_COMPRESSED_DEPTH_HEADER:])
+def image_info(data: bytes | memoryview | np.ndarray) -> ImageInfo | None:
+    """Size and layout of a PNG / JPEG (or compressedDepth PNG); None when not recognised.
+
+    Only the first :data:`HEAD_BYTES` bytes are looked at.
+    """
+    if isinstance(data, np.ndarray):
+        head = np.ascontiguousarray(data.reshape(-1)[:HEAD_BYTES]).view(np.uint8).tobytes()
+    else:
+        head = bytes(data[:HEAD_BYTES])
+    info = _png(head) or _jpeg(head)
+    if info is None and len(head) > _COMPRESSED_DEPTH_HEADER:
+        info = _png(head[_COMPRESSED_DEPTH_HEADER:])
     return info
 
 
-def image_size(data: bytes | memoryview) -> tuple[int, int] | None:
+def image_size(data: bytes | memoryview | np.ndarray) -> tuple[int, int] | None:
     """``(width, height)`` of a PNG / JPEG, None when the format is not recognised."""
     info = image_info(data)
     return None if info is None else (info.width, info.height)

@@ -29,8 +29,15 @@ DETECTION2D_ARRAY: Final = "vision_msgs/msg/Detection2DArray"
 DETECTION3D_ARRAY: Final = "vision_msgs/msg/Detection3DArray"
 
 SUPPORTED_TYPES: Final = frozenset(
-    {IMAGE, COMPRESSED_IMAGE, CAMERA_INFO, POINTCLOUD2, TF_MESSAGE, DETECTION2D_ARRAY,
-     DETECTION3D_ARRAY}
+    {
+        IMAGE,
+        COMPRESSED_IMAGE,
+        CAMERA_INFO,
+        POINTCLOUD2,
+        TF_MESSAGE,
+        DETECTION2D_ARRAY,
+        DETECTION3D_ARRAY,
+    }
 )
 DETECTION_TYPES: Final = frozenset({DETECTION2D_ARRAY, DETECTION3D_ARRAY})
 

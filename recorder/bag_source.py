@@ -1,0 +1,270 @@
+"""Messages from recorded bags: ROS 1 ``.bag`` files, rosbag2 folders, ``.db3`` or ``.mcap``.
+
+:class:`BagSource` reads with rosbags' ``AnyReader`` in a worker thread and hands one
+:class:`~recorder.envelope.Envelope` per message to ``await ingest.put(env)`` (a file source
+waits for room and never drops). Payloads stay raw: CDR for rosbag2, ROS 1 bytes for
+``.bag`` files, with the type name normalized to ROS 2 style and ``recv_ns`` = the bag's log
+time. A supported type whose definition in the bag differs from the recorder's (another
+vision_msgs revision, a custom CameraInfo fork) is decoded with the bag's own definition and
+handed over as an already-built message object (``Encoding.OBJECT``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from rosbags.highlevel import AnyReader
+
+from recorder import ros_types
+from recorder.envelope import Encoding, Envelope
+from recorder.errors import SourceError
+
+# Envelopes per hand-over from the reading thread to the event loop.
+_BATCH = 64
+# Batches waiting between the thread and the loop (the ingest queue bounds the rest).
+_BACKLOG = 4
+
+
+class IngestLike(Protocol):
+    def offer(self, env: Envelope) -> bool: ...
+
+    async def put(self, env: Envelope) -> bool | None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class TopicSummary:
+    topic: str
+    msgtype: str  # normalized, ROS 2 style
+    count: int
+    supported: bool
+    as_object: bool  # decoded with the bag's own definition (differs from the recorder's)
+
+
+def _connection_matches(conn: Any, is2: bool, msgtype: str) -> bool:
+    """True when the raw bytes can be decoded with the recorder's own typestore."""
+    digest = str(getattr(conn, "digest", "") or "")
+    if not ros_types.is_supported(msgtype):
+        return True  # counted as unsupported by the router; no need to decode
+    if is2:
+        if not digest:
+            return True  # old rosbag2 without type hashes: trust the name
+        try:
+            return digest == ros_types.rihs01(msgtype)
+        except Exception:
+            return False
+    return digest == ros_types.ros1_md5(msgtype)
+
+
+class BagSource:
+    """One recording (several ROS 1 bags, or one rosbag2 folder / .db3 / .mcap)."""
+
+    def __init__(
+        self, paths: Sequence[str | Path] | str | Path, topics: Sequence[str] | None = None
+    ):
+        if isinstance(paths, (str, Path)):
+            paths = [paths]
+        self.paths = [Path(p) for p in paths]
+        if not self.paths:
+            raise SourceError("no bag given")
+        for p in self.paths:
+            if not p.exists():
+                raise SourceError(f"bag {str(p)!r} does not exist")
+        kinds = {p.suffix == ".bag" for p in self.paths}
+        if len(kinds) > 1:
+            raise SourceError("cannot mix ROS 1 .bag files with rosbag2 recordings")
+        if not next(iter(kinds)) and len(self.paths) > 1:
+            raise SourceError("give one rosbag2 recording (folder, .db3 or .mcap) at a time")
+        self._summary: list[TopicSummary] = []
+        self._start_ns = 0
+        self._end_ns = 0
+        reader = self._open()
+        try:
+            self._is2 = reader.is2
+            by_topic: dict[str, list[Any]] = {}
+            for conn in reader.connections:
+                by_topic.setdefault(conn.topic, []).append(conn)
+            for topic in sorted(by_topic):
+                conns = by_topic[topic]
+                msgtype = ros_types.normalize_msgtype(conns[0].msgtype)
+                self._summary.append(
+                    TopicSummary(
+                        topic=topic,
+                        msgtype=msgtype,
+                        count=sum(int(c.msgcount) for c in conns),
+                        supported=ros_types.is_supported(msgtype),
+                        as_object=not all(
+                            _connection_matches(c, reader.is2, msgtype) for c in conns
+                        ),
+                    )
+                )
+            if reader.message_count:
+                self._start_ns, self._end_ns = reader.start_time, reader.end_time
+        finally:
+            reader.close()
+        known = {s.topic for s in self._summary}
+        if topics is not None:
+            wanted = [t if t.startswith("/") else "/" + t for t in topics]
+            unknown = [t for t in wanted if t not in known]
+            if unknown:
+                raise SourceError(
+                    f"topic {unknown[0]!r} is not in the bag (it has: "
+                    f"{', '.join(sorted(known)) or 'no topics'})"
+                )
+            self._selected: set[str] = set(wanted)
+        else:
+            self._selected = known
+
+    def _open(self) -> AnyReader:
+        try:
+            reader = AnyReader(self.paths, default_typestore=ros_types.TYPESTORE)
+            reader.open()
+        except Exception as err:  # AnyReaderError, FileNotFoundError, yaml / sqlite errors
+            names = ", ".join(str(p) for p in self.paths)
+            raise SourceError(f"cannot read bag {names}: {err}") from err
+        return reader
+
+    # ------------------------------------------------------------ summary
+    def topics(self) -> list[TopicSummary]:
+        """Every topic of the recording (selected or not), sorted by name."""
+        return list(self._summary)
+
+    @property
+    def selected_topics(self) -> list[str]:
+        return sorted(self._selected)
+
+    def total_messages(self) -> int:
+        """Messages of the selected topics."""
+        return sum(s.count for s in self._summary if s.topic in self._selected)
+
+    @property
+    def start_ns(self) -> int:
+        return self._start_ns
+
+    @property
+    def end_ns(self) -> int:
+        return self._end_ns
+
+    # ------------------------------------------------------------ reading
+    def envelopes(self, stop: threading.Event | None = None) -> Iterator[Envelope]:
+        """Every selected message as an Envelope, in log-time order (blocking; a thread)."""
+        reader = self._open()
+        try:
+            conns = [c for c in reader.connections if c.topic in self._selected]
+            if not conns:
+                return
+            meta: dict[int, tuple[str, bool]] = {}
+            for c in conns:
+                msgtype = ros_types.normalize_msgtype(c.msgtype)
+                meta[id(c)] = (msgtype, not _connection_matches(c, reader.is2, msgtype))
+            raw_encoding = Encoding.CDR if reader.is2 else Encoding.ROS1
+            try:
+                for conn, t_ns, raw in reader.messages(connections=conns):
+                    if stop is not None and stop.is_set():
+                        return
+                    msgtype, as_object = meta[id(conn)]
+                    payload: object = raw
+                    encoding = raw_encoding
+                    if as_object:
+                        try:
+                            payload = reader.deserialize(raw, conn.msgtype)
+                            encoding = Encoding.OBJECT
+                        except Exception:
+                            payload = raw  # the router counts it as bad
+                    yield Envelope(
+                        topic=conn.topic,
+                        msgtype=msgtype,
+                        payload=payload,
+                        encoding=encoding,
+                        recv_ns=int(t_ns),
+                        nbytes=len(raw),
+                    )
+            except SourceError:
+                raise
+            except Exception as err:  # a truncated / corrupt bag chunk
+                raise SourceError(f"error while reading bag: {err}") from err
+        finally:
+            reader.close()
+
+    async def run(self, ingest: IngestLike, stop: asyncio.Event) -> int:
+        """Read every selected message into ``ingest`` until done or ``stop`` is set.
+
+        Returns the number of envelopes handed over. Raises SourceError when the bag
+        cannot be read.
+        """
+        loop = asyncio.get_running_loop()
+        # Unbounded on purpose: ``room`` limits the batches in flight to _BACKLOG.
+        batches: asyncio.Queue[list[Envelope] | BaseException | None] = asyncio.Queue()
+        halt = threading.Event()
+        room = threading.Semaphore(_BACKLOG)
+
+        def hand(item: list[Envelope] | BaseException | None) -> None:
+            loop.call_soon_threadsafe(batches.put_nowait, item)
+
+        def worker() -> None:
+            def wait_room() -> bool:
+                while not room.acquire(timeout=0.1):
+                    if halt.is_set():
+                        return False
+                return True
+
+            batch: list[Envelope] = []
+            try:
+                for env in self.envelopes(halt):
+                    batch.append(env)
+                    if len(batch) >= _BATCH:
+                        if not wait_room():
+                            return
+                        hand(batch)
+                        batch = []
+                if batch:
+                    if not wait_room():
+                        return
+                    hand(batch)
+                hand(None)
+            except BaseException as err:  # handed to the loop, re-raised there
+                hand(err)
+
+        thread_done = asyncio.ensure_future(asyncio.to_thread(worker))
+        stop_wait = asyncio.ensure_future(stop.wait())
+        sent = 0
+        try:
+            while True:
+                get = asyncio.ensure_future(batches.get())
+                done, _ = await asyncio.wait({get, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+                if get not in done:
+                    get.cancel()
+                    break
+                item = get.result()
+                if item is None:
+                    break
+                if isinstance(item, BaseException):
+                    if isinstance(item, SourceError):
+                        raise item
+                    raise SourceError(f"error while reading bag: {item}") from item
+                room.release()
+                for env in item:
+                    if stop.is_set():
+                        break
+                    if await ingest.put(env) is False:
+                        halt.set()
+                        return sent
+                    sent += 1
+                if stop.is_set():
+                    break
+        finally:
+            halt.set()
+            stop_wait.cancel()
+            # Let the worker see the halt flag and finish before returning.
+            while not thread_done.done():
+                while not batches.empty():
+                    batches.get_nowait()
+                    room.release()
+                await asyncio.sleep(0.01)
+            if not thread_done.cancelled():
+                thread_done.exception()
+        return sent
