@@ -33,7 +33,7 @@ import os
 import re
 import resource
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, TypeVar
@@ -46,6 +46,7 @@ from recorder import layout as L
 from recorder.errors import DiskFullError, LayoutError, WriterError
 from recorder.h5lock import H5_LOCK
 from recorder.model import CameraIntrinsics, Image, Label, PointCloud, Transform
+from recorder.superblock import clear_status_flags, read_superblock
 
 _T = TypeVar("_T")
 
@@ -804,26 +805,20 @@ def find_data_kind(f: h5py.File, data_uuid: str) -> str:
     raise LayoutError(f"no image or point cloud {data_uuid} in {f.filename}")
 
 
-@contextlib.contextmanager
-def _locked_rw(path: str | os.PathLike[str]) -> Iterator[h5py.File]:
-    with H5_LOCK:
-        try:
-            f = open_crash_safe(path)
-        except FileNotFoundError as err:
-            raise LayoutError(f"{path}: no such file") from err
-        except OSError as err:
-            raise LayoutError(f"{path}: cannot open for writing: {err}") from err
-        try:
-            yield f
-        finally:
+def discard_changes(f: h5py.File) -> None:
+    """Close a file opened with :func:`open_crash_safe` WITHOUT writing its cached metadata.
+
+    libhdf5's descriptor is pointed at /dev/null (read-only) first, so the flush inside
+    close fails and the file on disk keeps the state of its last flush. Call under H5_LOCK.
+    """
+    fd = int(f.id.get_vfd_handle())
+    null = os.open(os.devnull, os.O_RDONLY)
+    try:
+        os.dup2(null, fd)
+        with contextlib.suppress(Exception):
             f.close()
-
-
-def _drop_temps(group: h5py.Group) -> None:
-    for name in list(group):
-        if name.startswith(_TMP_PREFIX):
-            with contextlib.suppress(Exception):
-                del group[name]
+    finally:
+        os.close(null)
 
 
 def add_labels_to_file(path: str | os.PathLike[str], data_uuid: str, labels: list[Label]) -> str:
@@ -835,43 +830,52 @@ def add_labels_to_file(path: str | os.PathLike[str], data_uuid: str, labels: lis
     Guarantee: the file is opened with metadata evictions disabled, and all new datasets
     (merged label datasets and the new summary table) are first written under temporary
     names into fresh space; only then are the old links replaced. Nothing reaches the disk
-    before the final flush, so an interruption before it leaves the old labels. An
-    interruption during the final metadata flush itself (milliseconds) is not covered; on a
-    sensorvault file, whose free space is never reused, the old objects stay intact on disk
-    even then. A failure (exception) before the commit removes the temporary datasets.
+    before the final flush, so an interruption (kill) before it leaves the old labels, and
+    an exception before it closes the file without writing anything (see
+    :func:`discard_changes`). An interruption during the final metadata flush itself
+    (milliseconds) is not covered; on a sensorvault file, whose free space is never reused,
+    the old objects stay intact on disk even then, but the links may be half updated.
     """
     uid = L.canonical_uuid(data_uuid)
-    try:
-        with _locked_rw(path) as f:
+    with H5_LOCK:
+        try:
+            sb = read_superblock(path)
+            f = open_crash_safe(path)
+        except FileNotFoundError as err:
+            raise LayoutError(f"{path}: no such file") from err
+        except OSError as err:
+            raise LayoutError(f"{path}: cannot open for writing: {err}") from err
+        try:
             kind = find_data_kind(f, uid)
             group = f[_KIND_GROUP[kind]][uid]
-            try:
-                moves = stage_labels(group, labels)
-            except BaseException:
-                _drop_temps(group)
-                raise
-            summary_moves: list[tuple[h5py.Group, np.ndarray]] = []
+            moves = stage_labels(group, labels)
+            summary: h5py.Group | None = None
             if L.GROUP_SUMMARY in f and L.SUMMARY_LABELS in f[L.GROUP_SUMMARY]:
-                sgrp = f[L.GROUP_SUMMARY]
-                old = np.asarray(sgrp[L.SUMMARY_LABELS][()])
+                summary = f[L.GROUP_SUMMARY]
+                old = np.asarray(summary[L.SUMMARY_LABELS][()])
                 new = rows_to_table(label_rows(uid, kind, labels), L.SUMMARY_LABEL_DTYPE)
                 table = np.concatenate([old.astype(L.SUMMARY_LABEL_DTYPE), new])
                 tmp = _TMP_PREFIX + L.SUMMARY_LABELS
-                if tmp in sgrp:
-                    del sgrp[tmp]
-                try:
-                    sgrp.create_dataset(tmp, data=table, maxshape=(None,), chunks=True)
-                except BaseException:
-                    _drop_temps(group)
-                    _drop_temps(sgrp)
-                    raise
-                summary_moves.append((sgrp, table))
+                if tmp in summary:
+                    del summary[tmp]
+                summary.create_dataset(tmp, data=table, maxshape=(None,), chunks=True)
             commit_staged(group, moves)
-            for sgrp, _ in summary_moves:
-                commit_staged(sgrp, [(_TMP_PREFIX + L.SUMMARY_LABELS, L.SUMMARY_LABELS)])
+            if summary is not None:
+                commit_staged(summary, [(_TMP_PREFIX + L.SUMMARY_LABELS, L.SUMMARY_LABELS)])
+        except BaseException as err:
+            discard_changes(f)
+            if sb is not None and sb.status_flags == 0:
+                clear_status_flags(path)  # the open-for-write mark our open left
+            if isinstance(err, OSError) and is_disk_full(err):
+                raise DiskFullError(f"{path}: disk full while adding labels") from err
+            if isinstance(err, (OSError, ValueError, KeyError)):
+                raise WriterError(f"{path}: cannot add labels to {uid}: {err}") from err
+            raise
+        try:
             f.flush()
-    except (OSError, ValueError, KeyError) as err:
-        if is_disk_full(err):
-            raise DiskFullError(f"{path}: disk full while adding labels") from err
-        raise WriterError(f"{path}: cannot add labels to {uid}: {err}") from err
+            f.close()
+        except OSError as err:
+            if is_disk_full(err):
+                raise DiskFullError(f"{path}: disk full while adding labels") from err
+            raise WriterError(f"{path}: cannot add labels to {uid}: {err}") from err
     return kind
