@@ -40,7 +40,8 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -267,3 +268,215 @@ def triangulate(vertices: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
     """
     key = tuple((float(x), float(y)) for x, y in np.asarray(vertices, dtype=np.float64))
     return _triangulate_cached(key)
+
+
+# ---------------------------------------------------------------- prisms
+class PolygonLike(Protocol):
+    @property
+    def vertices(self) -> tuple[tuple[float, float], ...]: ...
+    @property
+    def z(self) -> float: ...
+    @property
+    def height(self) -> float: ...
+
+
+@dataclass(frozen=True, slots=True)
+class Prism:
+    """A validated query prism prepared for the exact tests (counter-clockwise polygon)."""
+
+    polygon: np.ndarray  # (n, 2)
+    z0: float
+    z1: float
+    triangles: np.ndarray  # (T, 3, 2)
+    xy_min: np.ndarray  # (2,)
+    xy_max: np.ndarray  # (2,)
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float, float, float]:
+        """Axis-aligned box (min x, min y, min z, max x, max y, max z)."""
+        return (float(self.xy_min[0]), float(self.xy_min[1]), self.z0,
+                float(self.xy_max[0]), float(self.xy_max[1]), self.z1)
+
+
+@functools.lru_cache(maxsize=256)
+def _prism_cached(vertices: tuple[tuple[float, float], ...], z: float, height: float) -> Prism:
+    v = np.asarray(vertices, dtype=np.float64)
+    if signed_area(v) < 0:
+        v = v[::-1].copy()
+    return Prism(v, z, z + height, triangulate(vertices), v.min(axis=0), v.max(axis=0))
+
+
+def prism_of(polygon: PolygonLike | Prism) -> Prism:
+    """The prepared :class:`Prism` of a (validated) polygon with ``vertices``, ``z``, ``height``."""
+    if isinstance(polygon, Prism):
+        return polygon
+    key = tuple((float(x), float(y)) for x, y in polygon.vertices)
+    return _prism_cached(key, float(polygon.z), float(polygon.height))
+
+
+# ---------------------------------------------------------------- solids: axes
+def _solid_features(points: np.ndarray, kind: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """Edge directions (M, Ea, 3) and face normals (M, Fa, 3) of the solids' hulls.
+
+    ``kind`` "box" / "pyramid" use the known topology; None uses every point pair as an edge
+    and every triple's normal as a face normal (a superset, exact for any point set).
+    """
+    p = points
+    if kind == "box":
+        e = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 4] - p[:, 0]], axis=1)
+        f = np.cross(e[:, [1, 2, 0]], e[:, [2, 0, 1]])
+        return e, f
+    if kind == "pyramid":
+        ii = np.array([a for a, _ in PYRAMID_EDGES])
+        jj = np.array([b for _, b in PYRAMID_EDGES])
+        e = p[:, jj] - p[:, ii]
+        apex_edges = p[:, 1:5] - p[:, 0:1]
+        sides = np.cross(apex_edges, np.roll(apex_edges, -1, axis=1))
+        base = np.cross(p[:, 2] - p[:, 1], p[:, 4] - p[:, 1])[:, None]
+        return e, np.concatenate([sides, base], axis=1)
+    n = p.shape[1]
+    ii, jj = np.triu_indices(n, k=1)
+    e = p[:, jj] - p[:, ii]
+    trip = np.array([(a, b, c) for a in range(n) for b in range(a + 1, n)
+                     for c in range(b + 1, n)], dtype=np.int64).reshape(-1, 3)
+    if trip.size == 0:
+        return e, np.zeros((p.shape[0], 0, 3))
+    f = np.cross(p[:, trip[:, 1]] - p[:, trip[:, 0]], p[:, trip[:, 2]] - p[:, trip[:, 0]])
+    return e, f
+
+
+_ZHAT = np.array([0.0, 0.0, 1.0])
+
+
+def solids_intersect_prism(points: np.ndarray, prism: PolygonLike | Prism,
+                           kind: str | None = None) -> np.ndarray:
+    """(M,) bool: the convex hull of each ``points[m]`` (M, P, 3) meets the closed prism."""
+    pr = prism_of(prism)
+    p = np.asarray(points, dtype=np.float64)
+    m = p.shape[0]
+    result = np.zeros(m, dtype=bool)
+    if m == 0:
+        return result
+    lo, hi = p.min(axis=1), p.max(axis=1)
+    zok = (lo[:, 2] <= pr.z1) & (hi[:, 2] >= pr.z0)
+    edges, normals = _solid_features(p, kind)
+    for tri in pr.triangles:
+        tlo, thi = tri.min(axis=0), tri.max(axis=0)
+        pending = (~result & zok & np.all(lo[:, :2] <= thi, axis=1)
+                   & np.all(hi[:, :2] >= tlo, axis=1))
+        idx = np.flatnonzero(pending)
+        if idx.size == 0:
+            continue
+        te = np.zeros((3, 3))
+        te[:, :2] = np.roll(tri, -1, axis=0) - tri
+        side = np.zeros((3, 3))
+        side[:, 0], side[:, 1] = te[:, 1], -te[:, 0]
+        b_edges = np.vstack([te, _ZHAT])
+        b_normals = np.vstack([_ZHAT, side])
+        bverts = np.zeros((6, 3))
+        bverts[:3, :2], bverts[3:, :2] = tri, tri
+        bverts[:3, 2], bverts[3:, 2] = pr.z0, pr.z1
+        for chunk in np.array_split(idx, max(1, idx.size // 4096)):
+            e = edges[chunk]
+            cross = np.cross(e[:, :, None, :], b_edges[None, None, :, :]).reshape(
+                chunk.size, -1, 3)
+            axes = np.concatenate(
+                [normals[chunk], np.broadcast_to(b_normals, (chunk.size, 4, 3)), cross], axis=1
+            )
+            pa = np.einsum("mpk,mak->map", p[chunk], axes)
+            pb = np.einsum("vk,mak->mav", bverts, axes)
+            sep = (pa.max(axis=2) < pb.min(axis=2)) | (pb.max(axis=2) < pa.min(axis=2))
+            result[chunk[~np.any(sep, axis=1)]] = True
+    return result
+
+
+def _segment_inside(s0: np.ndarray, s1: np.ndarray, poly: np.ndarray) -> bool:
+    """Closed segment s0-s1 (end points known to be in P, no proper crossing) lies in P."""
+    d = s1 - s0
+    dd = float(d @ d)
+    if dd == 0.0:
+        return True
+    a = poly
+    b = np.roll(poly, -1, axis=0)
+    ts = [0.0, 1.0]
+    for q in (a, b):
+        o = _orient(s0[0], s0[1], s1[0], s1[1], q[:, 0], q[:, 1])
+        on = (o == 0) & _on_segment(s0[0], s0[1], s1[0], s1[1], q[:, 0], q[:, 1])
+        ts.extend((((q[on] - s0) @ d) / dd).tolist())
+    tt = np.unique(np.clip(np.asarray(ts), 0.0, 1.0))
+    mids = s0 + ((tt[:-1] + tt[1:]) / 2)[:, None] * d
+    return bool(np.all(points_in_polygon(mids, poly)))
+
+
+def solids_inside_prism(points: np.ndarray, prism: PolygonLike | Prism,
+                        kind: str | None = None) -> np.ndarray:
+    """(M,) bool: the convex hull of each ``points[m]`` (M, P, 3) lies in the closed prism."""
+    pr = prism_of(prism)
+    p = np.asarray(points, dtype=np.float64)
+    m, npts = p.shape[0], p.shape[1]
+    if m == 0:
+        return np.zeros(0, dtype=bool)
+    ok = np.all((p[:, :, 2] >= pr.z0) & (p[:, :, 2] <= pr.z1), axis=1)
+    ok &= np.all(p[:, :, 0] >= pr.xy_min[0], axis=1) & np.all(p[:, :, 0] <= pr.xy_max[0], axis=1)
+    ok &= np.all(p[:, :, 1] >= pr.xy_min[1], axis=1) & np.all(p[:, :, 1] <= pr.xy_max[1], axis=1)
+    idx = np.flatnonzero(ok)
+    if idx.size:
+        ok[idx] = np.all(points_in_polygon(p[idx, :, :2], pr.polygon), axis=1)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return ok
+    if kind == "box":
+        pairs = BOX_EDGES
+    elif kind == "pyramid":
+        pairs = PYRAMID_EDGES
+    else:
+        pairs = tuple((i, j) for i in range(npts) for j in range(i + 1, npts))
+    ii = np.array([i for i, _ in pairs])
+    jj = np.array([j for _, j in pairs])
+    poly = pr.polygon
+    qa, qb = poly, np.roll(poly, -1, axis=0)
+    n = poly.shape[0]
+    step = max(1, 2_000_000 // (len(pairs) * n))
+    for start in range(0, idx.size, step):
+        chunk = idx[start:start + step]
+        s0 = p[chunk][:, ii, None, :2]  # (c, E, 1, 2)
+        s1 = p[chunk][:, jj, None, :2]
+        o1 = _orient(s0[..., 0], s0[..., 1], s1[..., 0], s1[..., 1], qa[:, 0], qa[:, 1])
+        o2 = _orient(s0[..., 0], s0[..., 1], s1[..., 0], s1[..., 1], qb[:, 0], qb[:, 1])
+        o3 = _orient(qa[:, 0], qa[:, 1], qb[:, 0], qb[:, 1], s0[..., 0], s0[..., 1])
+        o4 = _orient(qa[:, 0], qa[:, 1], qb[:, 0], qb[:, 1], s1[..., 0], s1[..., 1])
+        proper = (o1 * o2 < 0) & (o3 * o4 < 0)
+        bad = np.any(proper, axis=(1, 2))
+        touch = segments_intersect(s0, s1, qa, qb) & ~proper
+        slow = np.any(touch, axis=2) & ~bad[:, None]  # (c, E)
+        for ci, ei in zip(*np.nonzero(slow), strict=True):
+            if bad[ci]:
+                continue
+            if not _segment_inside(s0[ci, ei, 0], s1[ci, ei, 0], poly):
+                bad[ci] = True
+        ok[chunk[bad]] = False
+    return ok
+
+
+def convex_intersects_prism(points: np.ndarray, polygon: PolygonLike | Prism) -> bool:
+    """Exact: the convex hull of ``points`` (P, 3) meets ``polygon`` x [z, z + height]."""
+    p = np.asarray(points, dtype=np.float64).reshape(1, -1, 3)
+    return bool(solids_intersect_prism(p, polygon)[0])
+
+
+def convex_inside_prism(points: np.ndarray, polygon: PolygonLike | Prism) -> bool:
+    """Exact: the convex hull of ``points`` (P, 3) lies within ``polygon`` x [z, z + height]."""
+    p = np.asarray(points, dtype=np.float64).reshape(1, -1, 3)
+    return bool(solids_inside_prism(p, polygon)[0])
+
+
+def points_in_prism(pts: np.ndarray, polygon: PolygonLike | Prism) -> np.ndarray:
+    """(N,) bool: points (N, 3) in the closed prism (boundary inclusive)."""
+    pr = prism_of(polygon)
+    p = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    ok = (p[:, 2] >= pr.z0) & (p[:, 2] <= pr.z1)
+    ok &= np.all(p[:, :2] >= pr.xy_min, axis=1) & np.all(p[:, :2] <= pr.xy_max, axis=1)
+    idx = np.flatnonzero(ok)
+    if idx.size:
+        ok[idx] = points_in_polygon(p[idx, :2], pr.polygon)
+    return ok
