@@ -662,9 +662,13 @@ class SyntheticRobot:
         streams += [self._stream_camera(i, duration_s) for i in self.camera_ids]
         if self.config.lidar:
             streams.append(self._stream_lidar(duration_s))
-        keyed = [
-            ((m.stamp_ns, rank, seq, m) for seq, m in enumerate(stream))
-            for rank, stream in enumerate(streams)
-        ]
+        keyed = [_ranked(rank, stream) for rank, stream in enumerate(streams)]
         for _, _, _, msg in heapq.merge(*keyed, key=lambda item: item[:3]):
             yield msg
+
+
+def _ranked(
+    rank: int, stream: Iterator[SyntheticMessage]
+) -> Iterator[tuple[int, int, int, SyntheticMessage]]:
+    for seq, m in enumerate(stream):
+        yield (m.stamp_ns, rank, seq, m)

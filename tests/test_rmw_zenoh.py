@@ -224,7 +224,7 @@ def test_parse_real_publisher_token() -> None:
     assert tok.namespace == "/" and tok.enclave == "/" and tok.node == "talker"
     assert tok.topic == "/chatter"
     assert tok.msgtype == "std_msgs/msg/String"
-    assert tok.type_hash.startswith("RIHS01_")
+    assert tok.type_hash is not None and tok.type_hash.startswith("RIHS01_")
     assert tok.qos == "::,7:,:,:,,"
 
 
