@@ -23,7 +23,6 @@ from recorder.synthetic import (
     WorldObject,
     camera_detections_topic,
     camera_frame,
-    camera_info_topic,
     image_topic,
     matrix_of,
     quaternion_of,
@@ -263,9 +262,9 @@ def test_camera_detections_iff_inside_pyramid() -> None:
             expected = set()
             for obj in robot.world_objects:
                 u, v, depth = _project(np.asarray(info.k), cam_from_map, obj.position)
-                if u is not None and 0 <= u <= info.width and 0 <= v <= info.height:
-                    if depth <= cfg.max_range:
-                        expected.add(obj.name)
+                inside = u is not None and 0 <= u <= info.width and 0 <= v <= info.height
+                if inside and depth <= cfg.max_range:
+                    expected.add(obj.name)
             got = {d.id for d in m.msg.detections}
             assert got == expected, (m.stamp_ns, frame)
             for d in m.msg.detections:
