@@ -109,7 +109,7 @@ def test_quaternion_round_trip() -> None:
     for _ in range(50):
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
-        m = matrix_of(tuple(q))  # type: ignore[arg-type]
+        m = matrix_of(tuple(q))
         back = np.array(quaternion_of(m))
         assert back[3] >= 0
         assert np.allclose(back, q) or np.allclose(back, -q)
