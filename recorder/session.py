@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import math
 import signal
 import threading
 import time
@@ -52,12 +53,11 @@ from recorder.stats import COUNTERS, RecorderStats, TopicCounts
 
 MIB = 1024 * 1024
 SOURCE_STOP_GRACE_S = 5.0  # how long sources get to return after stop is set
-UNBOUNDED_S = 10.0 * 365 * 24 * 3600  # a synthetic robot without --duration runs 'forever'
 
 
 # ---------------------------------------------------------------- collaborators (duck types)
 class Source(Protocol):
-    async def run(self, ingest: Any, stop: asyncio.Event) -> None: ...
+    async def run(self, ingest: Any, stop: asyncio.Event) -> object: ...
 
 
 class Writer(Protocol):
@@ -75,17 +75,23 @@ class Writer(Protocol):
 
 
 class Router(Protocol):
-    """What the session needs of :class:`recorder.router.MessageRouter`."""
+    """What the session needs of :class:`recorder.router.MessageRouter`.
+
+    The router reports each message's final outcome through the ``on_outcome(topic,
+    counter)`` callback it was built with (``written`` / ``skipped`` / ``bad``), also for
+    messages it held and wrote later. Optional: ``begin_new_file()`` and ``tick()``.
+    """
 
     def route(self, env: Envelope) -> Any: ...
 
-    def close(self) -> None: ...
+    def close(self) -> Any: ...
 
-    def replay_state(self) -> Sequence[Any]: ...
+    def replay_state(self) -> Any: ...
 
 
 WriterFactory = Callable[..., Any]
-RouterFactory = Callable[[Any, RecordConfig], Any]
+OutcomeCallback = Callable[[str, str], None]
+RouterFactory = Callable[[Any, RecordConfig, OutcomeCallback], Any]
 
 
 class Display(Protocol):
@@ -102,7 +108,7 @@ def default_writer_factory(path: Path, **kwargs: Any) -> Any:
     return ProjectWriter(path, **kwargs)
 
 
-def default_router_factory(sink: Any, config: RecordConfig) -> Any:
+def default_router_factory(sink: Any, config: RecordConfig, on_outcome: OutcomeCallback) -> Any:
     from recorder.router import MessageRouter
 
     return MessageRouter(
@@ -110,7 +116,21 @@ def default_router_factory(sink: Any, config: RecordConfig) -> Any:
         camera_max_viewing_distance=dict(config.cameras),
         default_max_viewing_distance=config.default_max_viewing_distance,
         detection_categories=dict(config.detections),
+        on_outcome=on_outcome,
     )
+
+
+def replay_records(state: Any) -> list[Any]:
+    """The records of a router replay state, in write order (intrinsics, then transforms)."""
+    if state is None:
+        return []
+    if hasattr(state, "intrinsics"):
+        return [
+            *state.intrinsics,
+            *getattr(state, "static_transforms", ()),
+            *getattr(state, "dynamic_transforms", ()),
+        ]
+    return list(state)
 
 
 def write_record(writer: Any, record: Any) -> None:
@@ -137,6 +157,7 @@ class FilePart:
     part: int
     opened_mono: float
     start_counts: dict[str, TopicCounts]
+    first_recv_ns: int | None = None
     messages: int = 0
     bytes: int = 0
     size: int = 0
@@ -167,22 +188,24 @@ def _delta(now: dict[str, TopicCounts], before: dict[str, TopicCounts]) -> dict[
     return out
 
 
-def _account(stats: RecorderStats, topic: str, result: Any) -> None:
-    """Count one routed message as written or skipped from the router's RouteResult."""
-    if result is None:
-        stats.count_written(topic)
-        return
-    for attr in ("written", "wrote", "stored"):
-        if hasattr(result, attr):
-            if getattr(result, attr):
-                stats.count_written(topic)
-            else:
-                stats.count_skipped(topic)
-            return
-    if isinstance(result, bool):
-        (stats.count_written if result else stats.count_skipped)(topic)
-        return
-    stats.count_written(topic)
+def _outcome_counter(stats: RecorderStats) -> OutcomeCallback:
+    """The router's ``on_outcome`` callback: count final outcomes in the recorder stats."""
+    counters = {
+        "written": stats.count_written,
+        "skipped": stats.count_skipped,
+        "bad": stats.count_bad,
+    }
+
+    def on_outcome(topic: str, counter: str) -> None:
+        count = counters.get(counter)
+        if count is not None:
+            count(topic)
+
+    return on_outcome
+
+
+# Label kinds: recorder.sink names them by layout group ("images"), the writer by datum.
+_LABEL_KINDS = {"images": "image", "pointclouds": "pointcloud"}
 
 
 # ---------------------------------------------------------------- the session
@@ -270,6 +293,10 @@ class RecordingSession:
         def __getattr__(self, name: str) -> Any:
             return getattr(self._session._current_writer(), name)
 
+        def add_labels(self, data_uuid: str, kind: str, labels: Any) -> None:
+            writer = self._session._current_writer()
+            writer.add_labels(data_uuid, _LABEL_KINDS.get(kind, kind), labels)
+
     def _open_part(self) -> Any:
         part = len(self.files)
         project_uuid = str(uuid_mod.uuid4())
@@ -287,7 +314,7 @@ class RecordingSession:
         self.files.append(fp)
         self._writer, self._current = writer, fp
         if part > 0 and self._router is not None:
-            for record in self._router.replay_state():
+            for record in replay_records(self._router.replay_state()):
                 write_record(writer, record)
         return writer
 
@@ -301,6 +328,9 @@ class RecordingSession:
         self._writer = None
         if writer is None or fp is None:
             return
+        begin = getattr(self._router, "begin_new_file", None)
+        if begin is not None:
+            begin()  # labels can no longer be added to data of the closed file
         fp.messages = int(getattr(writer, "messages_written", 0))
         fp.bytes = int(getattr(writer, "bytes_written", 0))
         try:
@@ -310,33 +340,40 @@ class RecordingSession:
             with contextlib.suppress(Exception):
                 fp.size = fp.path.stat().st_size
 
-    def _split_due(self, incoming: int) -> bool:
-        if self._writer is None or self._current is None or not self.policy.enabled:
+    def _split_due(self, env: Envelope) -> bool:
+        """Close the current file before ``env``? Duration counts in message receive time
+        (a bag's log time, a live message's arrival), from the file's first message."""
+        fp = self._current
+        if self._writer is None or fp is None or not self.policy.enabled:
+            return False
+        if fp.first_recv_ns is None:
             return False
         reason = self.policy.due(
             size=int(self._writer.bytes_written),
-            elapsed_s=self._clock() - self._current.opened_mono,
+            elapsed_s=(env.recv_ns - fp.first_recv_ns) / 1e9,
             messages=int(self._writer.messages_written),
-            incoming=incoming,
+            incoming=env.nbytes,
         )
         return reason is not None
 
     def _route(self, env: Envelope) -> None:
+        """Route one message; outcomes are counted by the router's on_outcome callback.
+
+        Writer failures propagate (they end the session); anything else the router raises
+        for one message counts that message as bad.
+        """
         try:
-            result = self._router.route(env)
-        except DecodeError:
-            self.stats.count_bad(env.topic)
-            return
+            self._router.route(env)
         except (WriterError, OSError, MemoryError):
             raise
-        except SensorvaultError:
+        except (DecodeError, SensorvaultError, ValueError, TypeError, KeyError, AttributeError):
             self.stats.count_bad(env.topic)
-            return
-        _account(self.stats, env.topic, result)
 
     def _writer_main(self, ready: concurrent.futures.Future[None]) -> None:
         try:
-            self._router = self._router_factory(self._Sink(self), self.config)
+            self._router = self._router_factory(
+                self._Sink(self), self.config, _outcome_counter(self.stats)
+            )
             self._open_part()
         except BaseException as err:
             ready.set_exception(err)
@@ -345,6 +382,7 @@ class RecordingSession:
             return
         ready.set_result(None)
         flush_every = self.config.flush_interval
+        tick = getattr(self._router, "tick", None)
         next_flush = self._clock() + flush_every
         try:
             while True:
@@ -352,15 +390,18 @@ class RecordingSession:
                 timeout = max(0.0, next_flush - now)
                 env = self.queue.get(timeout=timeout)
                 if env is not None:
-                    if self._split_due(env.nbytes):
+                    if self._split_due(env):
                         self._close_part()
                     self._route(env)
+                    fp = self._current
+                    if fp is not None and fp.first_recv_ns is None and self._writer is not None:
+                        fp.first_recv_ns = env.recv_ns
                 elif self.queue.drained():
                     break
-                elif self._split_due(0):  # idle past max_duration: close, open lazily
-                    self._close_part()
                 now = self._clock()
                 if now >= next_flush:
+                    if tick is not None:
+                        tick()  # write images held too long (a camera that went quiet)
                     if self._writer is not None:
                         self._writer.flush()
                     next_flush = now + flush_every
@@ -570,7 +611,7 @@ def build_sources(config: RecordConfig) -> list[Source]:
                 detections=s.detections,
             )
         )
-        duration = config.duration if config.duration is not None else UNBOUNDED_S
+        duration = config.duration if config.duration is not None else math.inf
         return [SyntheticSource(robot, duration_s=duration, realtime=s.realtime)]
     if config.source == "zenoh":
         from recorder.zenoh_session import ZenohConfig

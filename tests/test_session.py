@@ -7,6 +7,7 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +15,7 @@ import pytest
 
 from recorder.config import RecordConfig
 from recorder.envelope import Encoding, Envelope
-from recorder.errors import DecodeError, DiskFullError, SourceError
+from recorder.errors import DiskFullError, SourceError
 from recorder.model import Transform
 from recorder.session import RecordingSession
 from recorder.splitter import SplitPolicy, SplitReason
@@ -76,34 +77,47 @@ class FakeWriter:
 
 
 class FakeRouter:
-    """Writes every envelope as an 'image'; payload 'bad' raises DecodeError, 'skip' is
-    skipped, 'hold' is held until close; replay_state is one static transform."""
+    """Writes every envelope as an 'image'. Payload 'bad' is reported bad, 'skip' skipped,
+    'hold' is held until close, 'crash' raises; replay_state is one static transform."""
 
-    def __init__(self, sink: Any, config: RecordConfig, clock: list[float] | None = None):
+    def __init__(
+        self,
+        sink: Any,
+        config: RecordConfig,
+        on_outcome: Callable[[str, str], None],
+    ):
         self.sink = sink
+        self.on_outcome = on_outcome
         self.held: list[Envelope] = []
-        self.clock = clock
         self.closed = False
+        self.new_files = 0
 
-    def route(self, env: Envelope) -> Any:
-        if self.clock is not None:
-            self.clock[0] = env.recv_ns / 1e9
+    def route(self, env: Envelope) -> str:
+        if env.payload == "crash":
+            raise ValueError("router bug")
         if env.payload == "bad":
-            raise DecodeError("bad bytes")
+            self.on_outcome(env.topic, "bad")
+            return "bad"
         if env.payload == "skip":
-            return False
+            self.on_outcome(env.topic, "skipped")
+            return "skipped"
         if env.payload == "hold":
             self.held.append(env)
-            return True
+            return "held"
         self.sink.write_image(env)
-        return True
+        self.on_outcome(env.topic, "written")
+        return "written"
 
     def replay_state(self) -> list[Any]:
         return [Transform(0, "map", "odom", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), True)]
 
+    def begin_new_file(self) -> None:
+        self.new_files += 1
+
     def close(self) -> None:
         for env in self.held:
             self.sink.write_image(env)
+            self.on_outcome(env.topic, "written")
         self.held.clear()
         self.closed = True
 
@@ -174,7 +188,6 @@ def make_session(
     sources: list[Any],
     *,
     writer_kw: dict | None = None,
-    clock: list[float] | None = None,
     **cfg: Any,
 ) -> tuple[RecordingSession, list[FakeWriter], list[FakeRouter]]:
     writers: list[FakeWriter] = []
@@ -185,22 +198,18 @@ def make_session(
         writers.append(w)
         return w
 
-    def rf(sink: Any, config: RecordConfig) -> FakeRouter:
-        r = FakeRouter(sink, config, clock)
+    def rf(sink: Any, config: RecordConfig, on_outcome: Callable[[str, str], None]) -> FakeRouter:
+        r = FakeRouter(sink, config, on_outcome)
         routers.append(r)
         return r
 
     config = RecordConfig(out=tmp_path / "out", project_name="p", **cfg)
-    kwargs: dict[str, Any] = {}
-    if clock is not None:
-        kwargs["clock"] = lambda: clock[0]
     s = RecordingSession(
         config,
         sources,
         writer_factory=wf,
         router_factory=rf,
         install_signal_handlers=False,
-        **kwargs,
     )
     return s, writers, routers
 
@@ -227,6 +236,7 @@ def test_file_source_writes_everything_and_counts(tmp_path: Path) -> None:
     envs = [env("/cam0/image", i) for i in range(50)] + [env("/tf", i, 72) for i in range(20)]
     envs += [
         env("/cam0/image", 99, payload="bad"),
+        env("/cam0/image", 98, payload="crash"),
         env("/ci", 1, payload="skip"),
         env("/det", 2, payload="hold"),
     ]
@@ -238,11 +248,11 @@ def test_file_source_writes_everything_and_counts(tmp_path: Path) -> None:
     assert routers[0].closed
     assert w.closed_with is not None
     assert w.closed_with["/cam0/image"]["written"] == 50
-    assert w.closed_with["/cam0/image"]["bad"] == 1
+    assert w.closed_with["/cam0/image"]["bad"] == 2
     assert w.flushes >= 0
     topics = result["topics"]
     assert isinstance(topics, dict)
-    assert topics["/cam0/image"]["received"] == 51
+    assert topics["/cam0/image"]["received"] == 52
     assert topics["/ci"]["skipped"] == 1
     assert topics["/det"]["written"] == 1
     assert result["dropped"] == 0
@@ -278,8 +288,9 @@ def test_paused_writer_makes_live_source_drop_and_count(tmp_path: Path) -> None:
 
 def test_split_by_size_replays_state_into_each_new_file(tmp_path: Path) -> None:
     envs = [env("/cam", i, 1000) for i in range(25)]
-    s, writers, _ = make_session(tmp_path, [ListSource(envs)], max_size=5000)
+    s, writers, routers = make_session(tmp_path, [ListSource(envs)], max_size=5000)
     result = s.run_sync()
+    assert routers[0].new_files == len(writers)  # told at every close
     assert len(writers) >= 5
     images = [r for w in writers for r in w.records if isinstance(r, Envelope)]
     assert [e.payload for e in images] == list(range(25))
@@ -296,15 +307,12 @@ def test_split_by_size_replays_state_into_each_new_file(tmp_path: Path) -> None:
     assert sum(w.closed_with["/cam"]["written"] for w in writers) == 25  # type: ignore[index]
 
 
-def test_split_by_duration_with_a_controlled_clock(tmp_path: Path) -> None:
-    clock = [0.0]
-    envs = [env("/cam", i, 10) for i in range(35)]  # stamps 0.0 .. 3.4 s
-    s, writers, _ = make_session(tmp_path, [ListSource(envs)], clock=clock, max_duration=1.0)
+def test_split_by_duration_of_receive_time(tmp_path: Path) -> None:
+    envs = [env("/cam", i, 10) for i in range(35)]  # received at 0.0 .. 3.4 s
+    s, writers, _ = make_session(tmp_path, [ListSource(envs)], max_duration=1.0)
     s.run_sync()
     counts = [sum(isinstance(r, Envelope) for r in w.records) for w in writers]
-    assert sum(counts) == 35
-    assert len(writers) == 4
-    assert counts[0] == 11  # 0.0 .. 1.0: the split comes before the first message past 1 s
+    assert counts == [10, 10, 10, 5]  # [0, 1) s, [1, 2) s, [2, 3) s, [3, 3.4] s
 
 
 def test_writer_error_stops_with_the_file_closed(tmp_path: Path) -> None:
