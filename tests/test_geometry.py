@@ -192,7 +192,7 @@ def star_polygons(draw: st.DrawFn) -> Polygon:
     n = draw(st.integers(3, 9))
     cx = draw(st.floats(-20, 20))
     cy = draw(st.floats(-20, 20))
-    gaps = draw(st.lists(st.floats(0.2, 1.0), min_size=n, max_size=n))
+    gaps = draw(st.lists(st.floats(0.6, 1.0), min_size=n, max_size=n))  # each gap < pi
     radii = draw(st.lists(st.floats(0.3, 6.0), min_size=n, max_size=n))
     total = sum(gaps)
     ang, verts = draw(st.floats(0, 2 * math.pi)), []
