@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -114,6 +115,15 @@ def same_labels(got: list[Label], want: list[Label]) -> None:
             assert g.confidence == pytest.approx(w.confidence, rel=1e-6)
 
 
+def assert_h5tools_read(path: Path) -> None:
+    """Debian's libhdf5 1.10 tools must read the file (fails, never skips, when missing)."""
+    for tool, flag in (("h5ls", "-r"), ("h5dump", "-H")):
+        exe = shutil.which(tool)
+        assert exe is not None, f"{tool} (hdf5-tools) must be installed"
+        done = subprocess.run([exe, flag, str(path)], capture_output=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+
+
 def rows(table: np.ndarray) -> list[tuple[Any, ...]]:
     """Table rows as sortable tuples (arrays to tuples, NaN to a marker)."""
     out = []
@@ -155,6 +165,7 @@ def test_every_type_round_trips(tmp_path: Path) -> None:
     assert w.bytes_written == 18 + len(b"\xff\xd8\xff\xe0fakejpeg") + 24
     w.close({"/cam/image": {"received": 2, "written": 2, "dropped": 0}})
     assert w.file_size() > 0
+    assert_h5tools_read(w.path)
     with ProjectReader(w.path) as r:
         info = r.info()
         assert (info.uuid, info.name, info.frame_id) == (w.project_uuid, "proj", "map")
@@ -230,6 +241,7 @@ def test_transforms_sorted_batched_and_colliding_names_kept_apart(tmp_path: Path
     w.write_transform(Transform(T0, "a", "b_c", (2.0, 0, 0), (0, 0, 0, 1), static=True))
     w.write_transform(Transform(T0, "a_b", "c", (3.0, 0, 0), (0, 0, 0, 1), static=False))
     w.close()
+    assert_h5tools_read(w.path)
     with ProjectReader(w.path) as r:
         series = {(s.parent, s.child, s.static): s for s in r.transforms()}
     assert set(series) == {
@@ -271,6 +283,7 @@ def test_labels_added_during_and_after_writing(tmp_path: Path) -> None:
     with pytest.raises(LayoutError, match="no image or point cloud"):
         add_labels_to_file(w.path, str(uuid.uuid4()), [Label("det", "x")])
 
+    assert_h5tools_read(w.path)
     with ProjectReader(w.path) as r:
         got = r.read_image(img.uuid).labels
         assert [(lb.category, lb.name) for lb in got] == [
