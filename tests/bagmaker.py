@@ -24,6 +24,8 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys.store import Typestore
 
 from recorder import ros_types as rt
+from recorder.model import CameraIntrinsics, Image, Label, PointCloud, Transform
+from recorder.sink import KIND_IMAGE
 
 
 @dataclass(frozen=True)
@@ -426,8 +428,15 @@ def serialize(rec: Rec, ros1: bool = False) -> bytes:
     return bytes(ts.serialize_cdr(rec.msg, rec.msgtype))
 
 
-def write_ros2_bag(path: Path, recs: Sequence[Rec], storage: str = "mcap") -> Path:
-    """A rosbag2 folder at ``path`` (storage "mcap" or "sqlite3"); returns the folder."""
+def write_ros2_bag(
+    path: Path, recs: Sequence[Rec], storage: str = "mcap", typestore: Typestore | None = None
+) -> Path:
+    """A rosbag2 folder at ``path`` (storage "mcap" or "sqlite3"); returns the folder.
+
+    ``typestore`` (default :data:`recorder.ros_types.TYPESTORE`) defines and serializes the
+    messages: a test can write a bag whose types differ from the recorder's own.
+    """
+    ts = typestore or rt.TYPESTORE
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with Writer2(path, version=9, storage_plugin=plugin) as writer:
         conns: dict[str, Any] = {}
@@ -435,9 +444,9 @@ def write_ros2_bag(path: Path, recs: Sequence[Rec], storage: str = "mcap") -> Pa
             conn = conns.get(rec.topic)
             if conn is None:
                 conn = conns[rec.topic] = writer.add_connection(
-                    rec.topic, rec.msgtype, typestore=rt.TYPESTORE
+                    rec.topic, rec.msgtype, typestore=ts
                 )
-            writer.write(conn, rec.t_ns, serialize(rec))
+            writer.write(conn, rec.t_ns, bytes(ts.serialize_cdr(rec.msg, rec.msgtype)))
     return path
 
 
@@ -452,3 +461,44 @@ def write_ros1_bag(path: Path, recs: Sequence[Rec]) -> Path:
                 )
             writer.write(conn, rec.t_ns, serialize(rec, ros1=True))
     return path
+
+
+# ---------------------------------------------------------------- a recording sink
+class FakeSink:
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, Any]] = []
+        self.intrinsics: dict[str, CameraIntrinsics] = {}
+        self.images: dict[str, Image] = {}
+        self.clouds: dict[str, PointCloud] = {}
+        self.transforms: list[Transform] = []
+        self.added: list[tuple[str, str, list[Label]]] = []
+
+    def write_intrinsics(self, ci: CameraIntrinsics) -> None:
+        assert ci.uuid not in self.intrinsics, "intrinsics written twice"
+        self.intrinsics[ci.uuid] = ci
+        self.calls.append(("intrinsics", ci.uuid))
+
+    def write_image(self, img: Image) -> None:
+        assert img.camera_intrinsics_uuid in self.intrinsics, "image before its intrinsics"
+        self.images[img.uuid] = img
+        self.calls.append(("image", img.uuid))
+
+    def write_pointcloud(self, pc: PointCloud) -> None:
+        self.clouds[pc.uuid] = pc
+        self.calls.append(("cloud", pc.uuid))
+
+    def write_transform(self, tf: Transform) -> None:
+        self.transforms.append(tf)
+        self.calls.append(("tf", (tf.parent, tf.child)))
+
+    def add_labels(self, data_uuid: str, kind: str, labels: Sequence[Label]) -> None:
+        store = self.images if kind == KIND_IMAGE else self.clouds
+        assert data_uuid in store, "labels for a datum that was not written"
+        self.added.append((data_uuid, kind, list(labels)))
+        self.calls.append(("labels", data_uuid))
+
+    def labels_of(self, data_uuid: str) -> list[str]:
+        datum = self.images.get(data_uuid) or self.clouds[data_uuid]
+        names = [lb.name for lb in datum.labels]
+        names += [lb.name for u, _, ls in self.added if u == data_uuid for lb in ls]
+        return names

@@ -9,11 +9,12 @@ from typing import Any
 
 import bagmaker as bm
 import pytest
+from bagmaker import FakeSink
 
 from recorder import ros_types as rt
 from recorder.envelope import Encoding, Envelope
 from recorder.errors import WriterError
-from recorder.model import CameraIntrinsics, Image, Label, PointCloud, Transform
+from recorder.model import PointCloud
 from recorder.router import (
     HOLD_MAX_IMAGES,
     HOLD_MAX_WALL_NS,
@@ -25,46 +26,6 @@ from recorder.router import (
 from recorder.sink import KIND_IMAGE, KIND_POINTCLOUD
 
 MS = 1_000_000
-
-
-class FakeSink:
-    def __init__(self) -> None:
-        self.calls: list[tuple[str, Any]] = []
-        self.intrinsics: dict[str, CameraIntrinsics] = {}
-        self.images: dict[str, Image] = {}
-        self.clouds: dict[str, PointCloud] = {}
-        self.transforms: list[Transform] = []
-        self.added: list[tuple[str, str, list[Label]]] = []
-
-    def write_intrinsics(self, ci: CameraIntrinsics) -> None:
-        assert ci.uuid not in self.intrinsics, "intrinsics written twice"
-        self.intrinsics[ci.uuid] = ci
-        self.calls.append(("intrinsics", ci.uuid))
-
-    def write_image(self, img: Image) -> None:
-        assert img.camera_intrinsics_uuid in self.intrinsics, "image before its intrinsics"
-        self.images[img.uuid] = img
-        self.calls.append(("image", img.uuid))
-
-    def write_pointcloud(self, pc: PointCloud) -> None:
-        self.clouds[pc.uuid] = pc
-        self.calls.append(("cloud", pc.uuid))
-
-    def write_transform(self, tf: Transform) -> None:
-        self.transforms.append(tf)
-        self.calls.append(("tf", (tf.parent, tf.child)))
-
-    def add_labels(self, data_uuid: str, kind: str, labels: Sequence[Label]) -> None:
-        store = self.images if kind == KIND_IMAGE else self.clouds
-        assert data_uuid in store, "labels for a datum that was not written"
-        self.added.append((data_uuid, kind, list(labels)))
-        self.calls.append(("labels", data_uuid))
-
-    def labels_of(self, data_uuid: str) -> list[str]:
-        datum = self.images.get(data_uuid) or self.clouds[data_uuid]
-        names = [lb.name for lb in datum.labels]
-        names += [lb.name for u, _, ls in self.added if u == data_uuid for lb in ls]
-        return names
 
 
 def env(topic: str, msgtype: str, msg: object, encoding: Encoding = Encoding.CDR) -> Envelope:

@@ -1,0 +1,263 @@
+"""BagSource over the real ROS 1 bags and over rosbag2 .mcap / .db3 made with rosbags."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import bagmaker as bm
+import numpy as np
+import pytest
+from bagmaker import FakeSink
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from recorder import convert
+from recorder import ros_types as rt
+from recorder.bag_source import BagSource
+from recorder.envelope import Encoding, Envelope
+from recorder.errors import SourceError
+from recorder.router import MessageRouter
+
+TESTDATA = Path("/work/shared/testdata")
+LUMINAR = TESTDATA / "embag_luminar_pointcloud.bag"
+TILT = TESTDATA / "plotjuggler_tilt_laser.bag"
+
+
+class FakeIngest:
+    """Collects envelopes; optionally sets ``stop`` after some or refuses (closed) after some."""
+
+    def __init__(self, stop_after: int | None = None, close_after: int | None = None) -> None:
+        self.items: list[Envelope] = []
+        self.stop = asyncio.Event()
+        self.stop_after = stop_after
+        self.close_after = close_after
+        self.offered = 0
+
+    def offer(self, env: Envelope) -> bool:
+        self.offered += 1
+        return False
+
+    async def put(self, env: Envelope) -> bool:
+        if self.close_after is not None and len(self.items) >= self.close_after:
+            return False
+        await asyncio.sleep(0)  # a real ingest yields to the loop while waiting for room
+        self.items.append(env)
+        if self.stop_after is not None and len(self.items) >= self.stop_after:
+            self.stop.set()
+        return True
+
+
+def run(src: BagSource, ingest: FakeIngest) -> int:
+    async def main() -> int:
+        return await src.run(ingest, ingest.stop)
+
+    return asyncio.run(main())
+
+
+# ---------------------------------------------------------------- real ROS 1 bags
+def test_tilt_laser_bag_all_messages_in_log_order() -> None:
+    src = BagSource(TILT)
+    summary = {s.topic: s for s in src.topics()}
+    assert summary["/tf"].msgtype == rt.TF_MESSAGE and summary["/tf"].supported
+    assert summary["/tf"].count == 711 and not summary["/tf"].as_object
+    assert summary["/imu_data"].msgtype == "sensor_msgs/msg/Imu"
+    assert not summary["/imu_data"].supported
+    assert src.total_messages() == 4093
+    ingest = FakeIngest()
+    assert run(src, ingest) == 4093
+    assert len(ingest.items) == 4093 and ingest.offered == 0
+    stamps = [e.recv_ns for e in ingest.items]
+    assert stamps == sorted(stamps)
+    assert src.start_ns <= stamps[0] and stamps[-1] < src.end_ns
+    tf = [e for e in ingest.items if e.topic == "/tf"]
+    assert len(tf) == 711
+    assert all(e.encoding is Encoding.ROS1 and e.msgtype == rt.TF_MESSAGE for e in tf)
+    assert all(isinstance(e.payload, bytes) and e.nbytes == len(e.payload) for e in tf)
+
+
+def test_luminar_topic_selection_and_routing() -> None:
+    src = BagSource([LUMINAR], topics=["luminar_pointcloud"])
+    assert src.selected_topics == ["/luminar_pointcloud"]
+    assert src.total_messages() == 5
+    ingest = FakeIngest()
+    run(src, ingest)
+    assert [e.topic for e in ingest.items] == ["/luminar_pointcloud"] * 5
+    sink = FakeSink()
+    router = MessageRouter(sink)
+    for e in ingest.items:
+        router.route(e)
+    counts = router.close()
+    assert counts.written == 5 and counts.bad == 0
+    for pc in sink.clouds.values():
+        assert pc.header.frame_id == "luminar_lidar"
+        assert np.isfinite(pc.boundingbox).all() and (pc.boundingbox[3:] > pc.boundingbox[:3]).all()
+
+
+def test_two_ros1_bags_merged() -> None:
+    src = BagSource([LUMINAR, TILT], topics=["/tf", "/luminar_pointcloud"])
+    assert src.total_messages() == 716
+    ingest = FakeIngest()
+    assert run(src, ingest) == 716
+
+
+def test_errors_are_source_errors(tmp_path: Path) -> None:
+    with pytest.raises(SourceError, match="does not exist"):
+        BagSource(tmp_path / "missing.bag")
+    junk = tmp_path / "junk.bag"
+    junk.write_bytes(b"this is not a bag at all" * 10)
+    with pytest.raises(SourceError, match="cannot read bag"):
+        BagSource(junk)
+    with pytest.raises(SourceError, match="/nope"):
+        BagSource(TILT, topics=["/tf", "/nope"])
+    folder = bm.write_ros2_bag(tmp_path / "b", bm.camera_scene(1))
+    with pytest.raises(SourceError, match="mix"):
+        BagSource([TILT, folder])
+    with pytest.raises(SourceError):
+        BagSource([])
+
+
+# ---------------------------------------------------------------- rosbag2 made here
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_rosbag2_scene_through_router(tmp_path: Path, storage: str) -> None:
+    recs = bm.camera_scene(4)
+    folder = bm.write_ros2_bag(tmp_path / "rec", recs, storage=storage)
+    src = BagSource(folder)
+    assert src.total_messages() == len(recs)
+    assert {s.topic for s in src.topics() if s.supported} == {
+        r.topic for r in recs if rt.is_supported(r.msgtype)
+    }
+    assert not any(s.as_object for s in src.topics())
+    ingest = FakeIngest()
+    run(src, ingest)
+    assert [(e.topic, e.recv_ns) for e in ingest.items] == [(r.topic, r.t_ns) for r in recs]
+    assert all(e.encoding is Encoding.CDR for e in ingest.items)
+    sink = FakeSink()
+    router = MessageRouter(sink)
+    for e in ingest.items:
+        router.route(e)
+    counts = router.close()
+    assert counts.bad == 0 and counts.unsupported == 4
+    assert len(sink.images) == 8 and len(sink.clouds) == 4 and len(sink.intrinsics) == 1
+    assert all([lb.name for lb in i.labels] or sink.labels_of(i.uuid) for i in sink.images.values())
+
+
+def test_single_mcap_and_db3_files(tmp_path: Path) -> None:
+    recs = bm.camera_scene(2)
+    for storage, suffix in (("mcap", ".mcap"), ("sqlite3", ".db3")):
+        folder = bm.write_ros2_bag(tmp_path / storage, recs, storage=storage)
+        [file] = folder.glob("*" + suffix)
+        src = BagSource(file)
+        assert src.total_messages() == len(recs)
+        ingest = FakeIngest()
+        assert run(src, ingest) == len(recs)
+
+
+def test_ros1_bag_made_here(tmp_path: Path) -> None:
+    recs = bm.camera_scene(3, ros1=True)
+    path = bm.write_ros1_bag(tmp_path / "scene.bag", recs)
+    src = BagSource(path)
+    assert not any(s.as_object for s in src.topics())
+    ingest = FakeIngest()
+    run(src, ingest)
+    sink = FakeSink()
+    router = MessageRouter(sink)
+    for e in ingest.items:
+        assert e.encoding is Encoding.ROS1
+        router.route(e)
+    counts = router.close()
+    assert counts.bad == 0
+    assert len(sink.images) == 6 and len(sink.intrinsics) == 1
+    assert {(t.parent, t.child) for t in sink.transforms if t.static} == {
+        ("base_link", bm.CAMERA_FRAME),
+        ("base_link", bm.LIDAR_FRAME),
+    }
+
+
+def test_other_vision_msgs_revision_is_decoded_as_object(tmp_path: Path) -> None:
+    """A bag with Foxy-era vision_msgs (string id in the hypothesis) still gives labels."""
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    defs = {
+        "vision_msgs/msg/ObjectHypothesisWithPose": (
+            "string id\nfloat64 score\ngeometry_msgs/PoseWithCovariance pose\n"
+        ),
+        "vision_msgs/msg/BoundingBox2D": (
+            "geometry_msgs/Pose2D center\nfloat64 size_x\nfloat64 size_y\n"
+        ),
+        "vision_msgs/msg/Detection2D": (
+            "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\n"
+            "vision_msgs/BoundingBox2D bbox\nsensor_msgs/Image source_img\n"
+            "bool is_tracking\nstring tracking_id\n"
+        ),
+        "vision_msgs/msg/Detection2DArray": (
+            "std_msgs/Header header\nvision_msgs/Detection2D[] detections\n"
+        ),
+    }
+    types = {}
+    for name, text in defs.items():
+        types.update(get_types_from_msg(text, name))
+    ts.register(types)
+    t = ts.types
+    g = "geometry_msgs/msg/"
+    pose = t[g + "PoseWithCovariance"](
+        pose=t[g + "Pose"](
+            position=t[g + "Point"](x=0.0, y=0.0, z=0.0),
+            orientation=t[g + "Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+        ),
+        covariance=np.zeros(36),
+    )
+    img = bm.image_msg(bm.T0, "cam")
+    det = t["vision_msgs/msg/Detection2D"](
+        header=img.header,
+        results=[t["vision_msgs/msg/ObjectHypothesisWithPose"](id="tree", score=0.6, pose=pose)],
+        bbox=t["vision_msgs/msg/BoundingBox2D"](
+            center=t[g + "Pose2D"](x=1.0, y=1.0, theta=0.0), size_x=2.0, size_y=2.0
+        ),
+        source_img=bm.image_msg(0, "", width=0, height=0),
+        is_tracking=True,
+        tracking_id="tree-7",
+    )
+    arr = t["vision_msgs/msg/Detection2DArray"](header=img.header, detections=[det])
+    recs = [
+        bm.Rec("/cam/camera_info", rt.CAMERA_INFO, bm.T0, bm.camera_info_msg(bm.T0, "cam")),
+        bm.Rec("/cam/image_raw", rt.IMAGE, bm.T0 + 1, img),
+        bm.Rec("/cam/detections", rt.DETECTION2D_ARRAY, bm.T0 + 2, arr),
+    ]
+    folder = bm.write_ros2_bag(tmp_path / "foxy", recs, typestore=ts)
+    src = BagSource(folder)
+    flags = {s.topic: s.as_object for s in src.topics()}
+    assert flags == {"/cam/camera_info": False, "/cam/image_raw": False, "/cam/detections": True}
+    ingest = FakeIngest()
+    run(src, ingest)
+    assert [e.encoding for e in ingest.items] == [Encoding.CDR, Encoding.CDR, Encoding.OBJECT]
+    sink = FakeSink()
+    router = MessageRouter(sink)
+    for e in ingest.items:
+        router.route(e)
+    [image] = sink.images.values()
+    [label] = [lb for _, _, ls in sink.added for lb in ls]
+    assert (label.name, label.confidence) == ("tree", 0.6)
+    assert label.instance_uuid == convert.instance_uuid("tree-7")
+    assert sink.added[0][0] == image.uuid
+
+
+# ---------------------------------------------------------------- stopping
+def test_stop_event_ends_run_early(tmp_path: Path) -> None:
+    src = BagSource(TILT)
+    ingest = FakeIngest(stop_after=10)
+    sent = run(src, ingest)
+    assert sent == 10 == len(ingest.items)
+
+
+def test_closed_ingest_ends_run(tmp_path: Path) -> None:
+    src = BagSource(TILT)
+    ingest = FakeIngest(close_after=100)
+    assert run(src, ingest) == 100
+
+
+def test_corrupt_rosbag2_is_source_error(tmp_path: Path) -> None:
+    folder = bm.write_ros2_bag(tmp_path / "r", bm.camera_scene(2), storage="sqlite3")
+    [db] = folder.glob("*.db3")
+    db.write_bytes(b"\x00" * 4096)
+    with pytest.raises(SourceError):
+        src = BagSource(folder)
+        run(src, FakeIngest())
