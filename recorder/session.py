@@ -496,11 +496,20 @@ class RecordingSession:
                 display.stop()
             self._remove_signal_handlers(signals)
         if self._failure is not None:
+            self._remove_empty_parts()
             failure = self._failure.error
             if isinstance(failure, SensorvaultError):
                 raise failure
             raise RecorderError(f"{self._failure.where} failed: {failure}") from failure
         return self.result()
+
+    def _remove_empty_parts(self) -> None:
+        """After a failure: delete files this session created that hold no message."""
+        for fp in list(self.files):
+            if fp.closed and fp.messages == 0:
+                with contextlib.suppress(OSError):
+                    fp.path.unlink()
+                self.files.remove(fp)
 
     async def _timer(self, seconds: float) -> None:
         await asyncio.sleep(seconds)

@@ -265,8 +265,13 @@ def config_from_args(args: argparse.Namespace) -> RecordConfig:
         raise UsageError("record takes --source zenoh or synthetic; use `sensorvault import`")
     if config.out is None:
         raise UsageError("no output directory: give --out DIR (or out = ... in the config)")
-    if config.source == "zenoh" and not config.zenoh.connect and not config.zenoh.listen:
-        config.zenoh.connect = [DEFAULT_ZENOH_CONNECT]
+    if config.source == "zenoh":
+        if not config.zenoh.connect and not config.zenoh.listen:
+            config.zenoh.connect = [DEFAULT_ZENOH_CONNECT]
+        from recorder.zenoh_session import check_endpoint
+
+        for endpoint in (*config.zenoh.connect, *config.zenoh.listen):
+            check_endpoint(endpoint)
     return config
 
 

@@ -1,0 +1,232 @@
+"""`sensorvault import` end to end: real ROS 1 bags, ROS 2 .mcap / .db3, bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import bagmaker as bm
+import h5py
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+
+from recorder import layout
+from recorder import ros_types as rt
+from recorder.h5reader import ProjectReader
+
+TESTDATA = Path("/work/shared/testdata")
+LUMINAR = TESTDATA / "embag_luminar_pointcloud.bag"
+TILT = TESTDATA / "plotjuggler_tilt_laser.bag"
+
+
+def sensorvault(*args: str | Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "recorder.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def import_json(*args: str | Path) -> dict[str, Any]:
+    proc = sensorvault("import", *args, "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    result = json.loads(proc.stdout)  # exactly one JSON object on stdout
+    assert isinstance(result, dict)
+    return result
+
+
+def only_file(result: dict[str, Any]) -> Path:
+    files = result["files"]
+    assert len(files) == 1
+    path = Path(files[0]["path"])
+    assert path.exists()
+    assert layout.project_uuid_from_filename(path.name) == files[0]["project_uuid"]
+    return path
+
+
+def bag_messages(path: Path, topic: str) -> list[Any]:
+    with AnyReader([path], default_typestore=rt.ROS1_TYPESTORE) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        return [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(conns)]
+
+
+def numpy_bbox(msg: Any) -> np.ndarray:
+    """min x,y,z / max x,y,z of the finite points, computed straight from the raw blob."""
+    fields = {f.name: f for f in msg.fields}
+    assert all(fields[a].datatype == 7 for a in "xyz")  # float32
+    dtype = np.dtype(
+        {
+            "names": ["x", "y", "z"],
+            "formats": [">f4" if msg.is_bigendian else "<f4"] * 3,
+            "offsets": [fields[a].offset for a in "xyz"],
+            "itemsize": msg.point_step,
+        }
+    )
+    raw = np.asarray(msg.data, dtype=np.uint8)
+    rows = raw.reshape(msg.height, msg.row_step)[:, : msg.width * msg.point_step]
+    pts = np.frombuffer(rows.tobytes(), dtype=dtype)
+    xyz = np.stack([pts["x"], pts["y"], pts["z"]], axis=1).astype(np.float32)
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    return np.concatenate([xyz.min(axis=0), xyz.max(axis=0)]).astype(np.float32)
+
+
+def test_import_luminar_pointclouds(tmp_path: Path) -> None:
+    result = import_json(LUMINAR, "--out", tmp_path / "out", "--project-frame", "/map")
+    path = only_file(result)
+    topics = result["topics"]
+    assert topics["/luminar_pointcloud"]["written"] == 5
+    assert topics["/base_scan"]["skipped"] == 5  # LaserScan is not recorded
+    assert result["dropped"] == 0
+    expected = {  # stamp -> bbox from the raw points
+        m.header.stamp.sec * 10**9 + m.header.stamp.nanosec: numpy_bbox(m)
+        for m in bag_messages(LUMINAR, "/luminar_pointcloud")
+    }
+    with ProjectReader(path) as reader:
+        info = reader.info()
+        assert info.name == "embag_luminar_pointcloud"
+        assert info.frame_id == "map"
+        assert info.closed_cleanly
+        uuids = reader.pointcloud_uuids()
+        assert len(uuids) == 5
+        for uuid in uuids:
+            pc = reader.read_pointcloud(uuid)
+            assert pc.header.frame_id == "luminar_lidar"
+            np.testing.assert_array_equal(pc.boundingbox, expected[pc.header.stamp_ns])
+    with h5py.File(path, "r") as f:
+        for uuid in uuids:
+            frame = f[layout.GROUP_POINTCLOUDS][uuid].attrs[layout.ATTR_FRAME_ID]
+            assert not str(frame).startswith("/")
+
+
+def test_import_tilt_laser_transforms(tmp_path: Path) -> None:
+    result = import_json(TILT, "--out", tmp_path / "out", "--project-name", "tilt")
+    path = only_file(result)
+    assert result["topics"]["/tf"]["received"] == 711
+    assert result["topics"]["/tf"]["written"] == 711
+    expected: Counter[tuple[str, str]] = Counter()
+    for m in bag_messages(TILT, "/tf"):
+        for tr in m.transforms:
+            expected[(tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"))] += 1
+    with h5py.File(path, "r") as f:
+        assert f.attrs[layout.ATTR_PROJECT_NAME] == "tilt"
+        got: Counter[tuple[str, str]] = Counter()
+        for name, g in f[layout.GROUP_TF].items():
+            parent = str(g.attrs[layout.ATTR_PARENT_FRAME])
+            child = str(g.attrs[layout.ATTR_CHILD_FRAME])
+            assert not parent.startswith("/") and not child.startswith("/")
+            assert "/" not in name
+            got[(parent, child)] = int(g.attrs[layout.ATTR_TF_SIZE])
+    assert got == expected
+    assert sum(expected.values()) == 711  # (tilt_base, tilt_axis) 355 + 2 x 178
+
+
+def test_import_two_ros1_bags_into_one_project(tmp_path: Path) -> None:
+    result = import_json(
+        LUMINAR, TILT, "--out", tmp_path / "out", "--topic", "/tf", "--topic", "/luminar_pointcloud"
+    )
+    path = only_file(result)
+    assert set(result["topics"]) == {"/tf", "/luminar_pointcloud"}
+    with ProjectReader(path) as reader:
+        assert len(reader.pointcloud_uuids()) == 5
+        assert sum(len(s.stamps_ns) for s in reader.transforms()) == 711
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_import_ros2_bag(tmp_path: Path, storage: str) -> None:
+    folder = bm.write_ros2_bag(tmp_path / "bag", bm.camera_scene(5), storage)
+    suffix = ".mcap" if storage == "mcap" else ".db3"
+    (bag_file,) = folder.glob(f"*{suffix}")
+    result = import_json(bag_file, "--out", tmp_path / "out")
+    path = only_file(result)
+    topics = result["topics"]
+    assert topics["/camera/color/image_raw"]["written"] == 5
+    assert topics["/camera/color/image_raw/compressed"]["written"] == 5
+    assert topics["/lidar/points"]["written"] == 5
+    assert topics["/camera/color/camera_info"] == {
+        "received": 5,
+        "written": 1,
+        "skipped": 4,
+        "dropped": 0,
+        "bad": 0,
+        "bytes": topics["/camera/color/camera_info"]["bytes"],
+    }
+    assert topics["/chatter"]["skipped"] == 5
+    with ProjectReader(path) as reader:
+        assert len(reader.image_uuids()) == 10
+        assert len(reader.pointcloud_uuids()) == 5
+        (ci_uuid,) = reader.intrinsics_uuids()
+        for uuid in reader.image_uuids():
+            img = reader.read_image(uuid, with_data=False)
+            assert img.camera_intrinsics_uuid == ci_uuid
+            assert [lb.name for lb in img.labels] == ["person"]
+        for uuid in reader.pointcloud_uuids():
+            assert [lb.name for lb in reader.read_pointcloud(uuid, with_data=False).labels] == [
+                "car"
+            ]
+        static = [s for s in reader.transforms() if s.static]
+        assert {(s.parent, s.child) for s in static} == {
+            ("base_link", bm.CAMERA_FRAME),
+            ("base_link", bm.LIDAR_FRAME),
+        }
+
+
+def test_import_without_json_prints_a_summary(tmp_path: Path) -> None:
+    proc = sensorvault("import", LUMINAR, "--out", tmp_path / "out")
+    assert proc.returncode == 0, proc.stderr
+    (h5,) = (tmp_path / "out").glob("*.h5")
+    assert str(h5) in proc.stdout
+
+
+# ---------------------------------------------------------------- bad input
+def _bad(proc: subprocess.CompletedProcess[str], needle: str) -> None:
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert needle in lines[0]
+    assert proc.stdout == ""
+
+
+def test_missing_bag(tmp_path: Path) -> None:
+    _bad(sensorvault("import", tmp_path / "nope.bag", "--out", tmp_path / "o"), "nope.bag")
+    assert not (tmp_path / "o").exists()
+
+
+def test_unreadable_bag(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.bag"
+    junk.write_bytes(b"this is not a rosbag\n" * 100)
+    _bad(sensorvault("import", junk, "--out", tmp_path / "o", "--json"), "junk.bag")
+    assert not (tmp_path / "o").exists()  # nothing created for a bag that cannot be read
+
+
+def test_unknown_topic(tmp_path: Path) -> None:
+    _bad(sensorvault("import", LUMINAR, "--out", tmp_path / "o", "--topic", "/nope"), "/nope")
+
+
+def test_bad_flag_value(tmp_path: Path) -> None:
+    _bad(sensorvault("import", LUMINAR, "--out", tmp_path / "o", "--max-size", "lots"), "lots")
+
+
+def test_out_dir_not_writable(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    _bad(sensorvault("import", LUMINAR, "--out", blocker / "sub"), str(blocker))
+    _bad(sensorvault("import", LUMINAR, "--out", blocker), "not a directory")
+    assert blocker.read_text() == "x"
+
+
+def test_missing_out(tmp_path: Path) -> None:
+    _bad(sensorvault("import", LUMINAR), "--out")
+
+
+def test_bad_config_file(tmp_path: Path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("flush_interval = -1\n")
+    _bad(sensorvault("import", LUMINAR, "--out", tmp_path / "o", "--config", cfg), "flush_interval")

@@ -1,0 +1,277 @@
+"""`sensorvault record --source synthetic` end to end: counts, splitting, SIGTERM, bad input."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+
+from recorder import layout
+from recorder.h5reader import ProjectReader
+from recorder.synthetic import RobotConfig, SyntheticRobot, camera_frame
+
+
+def cli(*args: str | Path) -> list[str]:
+    return [sys.executable, "-m", "recorder.cli", *map(str, args)]
+
+
+def sensorvault(*args: str | Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(cli(*args), capture_output=True, text=True, timeout=timeout)
+
+
+def record_json(*args: str | Path) -> dict[str, Any]:
+    proc = sensorvault("record", "--source", "synthetic", *args, "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    result = json.loads(proc.stdout)
+    assert isinstance(result, dict)
+    return result
+
+
+def images_per_frame(path: Path) -> Counter[str]:
+    with ProjectReader(path) as reader:
+        return Counter(
+            reader.read_image(u, with_data=False).header.frame_id for u in reader.image_uuids()
+        )
+
+
+def test_three_cameras_15hz_for_10s_records_450_images(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    result = record_json(
+        "--cameras",
+        "3",
+        "--rate",
+        "15",
+        "--duration",
+        "10",
+        "--out",
+        out,
+        "--project-name",
+        "lero",
+        "--max-viewing-distance",
+        "camera_1=4.5",
+    )
+    assert result["dropped"] == 0
+    assert result["bad"] == 0
+    (entry,) = result["files"]
+    path = Path(entry["path"])
+    assert path.parent == out and path.name == f"{entry['project_uuid']}.h5"
+    robot = SyntheticRobot(RobotConfig(cameras=3, rate_hz=15, lidar=False, detections=False))
+    expected = robot.expected_counts(10.0)
+    assert expected["/camera_0/image_raw"] == 150
+    for topic, n in expected.items():
+        assert result["topics"][topic]["received"] == n
+        assert result["topics"][topic]["dropped"] == 0
+    assert images_per_frame(path) == {camera_frame(i): 150 for i in range(3)}
+    with ProjectReader(path) as reader:
+        info = reader.info()
+        assert info.closed_cleanly and info.name == "lero" and info.frame_id == "map"
+        assert len(reader.image_uuids()) == 450
+        img = reader.read_image(reader.image_uuids()[0])
+        assert (img.height, img.width, img.encoding) == (480, 640, "rgb8")
+        assert np.asarray(img.data).size == 480 * 640 * 3
+        distances = {
+            reader.read_intrinsics(u).header.frame_id: reader.read_intrinsics(
+                u
+            ).max_viewing_distance
+            for u in reader.intrinsics_uuids()
+        }
+        assert distances == {
+            "camera_0": layout.DEFAULT_MAX_VIEWING_DISTANCE,
+            "camera_1": 4.5,
+            "camera_2": layout.DEFAULT_MAX_VIEWING_DISTANCE,
+        }
+        assert info.stats["/camera_0/image_raw"]["written"] == 150
+    with h5py.File(path, "r") as f:
+        assert len(f[layout.GROUP_IMAGES]) == 450
+
+
+def _check_mission(files: list[dict[str, Any]]) -> tuple[int, set[str]]:
+    """Every part loads on its own, shares the mission, has its own uuid; returns the
+    total image count and the mission names."""
+    missions, uuids, total = set(), set(), 0
+    for k, entry in enumerate(files):
+        path = Path(entry["path"])
+        with ProjectReader(path) as reader:
+            info = reader.info()
+            assert info.closed_cleanly
+            assert info.part == k == entry["part"]
+            missions.add(info.mission)
+            uuids.add(info.uuid)
+            summary = reader.index_tables()
+            assert summary.from_summary_tables
+            assert len(summary.images) == len(reader.image_uuids())
+            total += len(summary.images)
+            intr = set(reader.intrinsics_uuids())
+            assert intr  # replayed into every part
+            for u in reader.image_uuids():
+                assert reader.read_image(u, with_data=False).camera_intrinsics_uuid in intr
+            assert any(s.static for s in reader.transforms())  # tf_static replayed too
+    assert len(uuids) == len(files)
+    return total, missions
+
+
+def test_split_by_max_size(tmp_path: Path) -> None:
+    result = record_json(
+        "--cameras",
+        "2",
+        "--width",
+        "160",
+        "--height",
+        "120",
+        "--duration",
+        "4",
+        "--no-realtime",
+        "--max-size",
+        "1M",
+        "--out",
+        tmp_path / "out",
+    )
+    files = result["files"]
+    image_bytes = 160 * 120 * 3
+    n_images = 2 * 15 * 4
+    assert len(files) >= (n_images * image_bytes) // (1024 * 1024)
+    for entry in files:
+        assert entry["bytes"] <= 1024 * 1024
+    total, missions = _check_mission(files)
+    assert total == n_images
+    assert len(missions) == 1 and result["mission"] in missions
+
+
+def test_split_by_max_duration(tmp_path: Path) -> None:
+    result = record_json(
+        "--cameras",
+        "1",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--duration",
+        "3.2",
+        "--max-duration",
+        "1",
+        "--out",
+        tmp_path / "out",
+    )
+    files = result["files"]
+    assert 3 <= len(files) <= 5
+    total, missions = _check_mission(files)
+    assert total == result["topics"]["/camera_0/image_raw"]["written"] == 48
+    assert len(missions) == 1
+
+
+def test_sigterm_mid_recording_closes_cleanly(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        cli(
+            "record",
+            "--source",
+            "synthetic",
+            "--cameras",
+            "2",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--duration",
+            "120",
+            "--out",
+            out,
+            "--json",
+        ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while not list(out.glob("*.h5")) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.5)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr
+    result = json.loads(stdout)
+    assert result["stopped_by"] == "signal SIGTERM"
+    (entry,) = result["files"]
+    with ProjectReader(entry["path"]) as reader:
+        info = reader.info()
+        assert info.closed_cleanly
+        n = len(reader.image_uuids())
+    assert n == result["topics"]["/camera_0/image_raw"]["written"] * 2 > 0
+
+
+# ---------------------------------------------------------------- bad input
+def _bad(proc: subprocess.CompletedProcess[str], needle: str) -> None:
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert needle in lines[0]
+    assert proc.stdout == ""
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--max-size", "huge"], "--max-size"),
+        (["--duration", "-3"], "--duration"),
+        (["--cameras", "two"], "--cameras"),
+        (["--max-viewing-distance", "camera_0"], "CAMERA=METRES"),
+        (["--source", "ftp"], "--source"),
+        (["--all", "--topic", "/a"], "--all"),
+        (["--flush-interval", "0"], "--flush-interval"),
+    ],
+)
+def test_bad_flags(tmp_path: Path, args: list[str], needle: str) -> None:
+    _bad(sensorvault("record", "--source", "synthetic", "--out", tmp_path / "o", *args), needle)
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_config_and_out(tmp_path: Path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[synthetic]\ncameras = 3\nfps = 30\n")
+    _bad(sensorvault("record", "--config", cfg, "--out", tmp_path / "o"), "synthetic.fps")
+    _bad(
+        sensorvault("record", "--config", tmp_path / "none.toml", "--out", tmp_path / "o"),
+        "none.toml",
+    )
+    _bad(sensorvault("record", "--source", "synthetic"), "--out")
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    _bad(
+        sensorvault("record", "--source", "synthetic", "--duration", "1", "--out", blocker),
+        "not a directory",
+    )
+    assert blocker.read_text() == "x"
+
+
+def test_config_file_drives_a_recording(tmp_path: Path) -> None:
+    cfg = tmp_path / "rec.toml"
+    cfg.write_text(
+        f'source = "synthetic"\nout = "{tmp_path / "from_cfg"}"\nproject_name = "cfg"\n'
+        "duration = 1.0\n[synthetic]\ncameras = 1\nwidth = 32\nheight = 24\n"
+        "realtime = false\n[cameras.camera_0]\nmax_viewing_distance = 3.0\n"
+    )
+    result = record_json("--config", cfg, "--project-name", "flag")
+    (entry,) = result["files"]
+    assert Path(entry["path"]).parent == tmp_path / "from_cfg"
+    with ProjectReader(entry["path"]) as reader:
+        assert reader.info().name == "flag"  # the flag wins over the file
+        (ci,) = reader.intrinsics_uuids()
+        assert reader.read_intrinsics(ci).max_viewing_distance == 3.0
+        assert len(reader.image_uuids()) == 15
