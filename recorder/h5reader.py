@@ -156,9 +156,12 @@ class ProjectReader:
 
     def _uuids(self, top: str) -> list[str]:
         with H5_LOCK:
-            if top not in self._f:
-                return []
-            return sorted(self._f[top].keys())
+            try:
+                if top not in self._f:
+                    return []
+                return sorted(self._f[top].keys())
+            except (OSError, RuntimeError, KeyError, ValueError) as err:
+                raise LayoutError(f"{self._path}: cannot list /{top}: {err}") from err
 
     def _labels(self, g: h5py.Group) -> list[Label]:
         out: list[Label] = []

@@ -505,6 +505,8 @@ class ProjectWriter:
             self._devnull_fd = os.open(os.devnull, os.O_RDONLY)
             os.dup2(self._devnull_fd, self._fd)
         self._abandon()
+        with contextlib.suppress(OSError):
+            clear_status_flags(self._path)  # the open-for-write mark of our own open
 
     def _abandon(self) -> None:
         self._closed = True

@@ -19,6 +19,7 @@ A readable message is never removed.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import shutil
 import subprocess
@@ -53,6 +54,7 @@ class RecoverResult:
     flags_cleared: bool = False
     padded_bytes: int = 0  # zero bytes appended to a truncated file
     quarantined: list[str] = field(default_factory=list)  # original paths set aside
+    dropped: list[str] = field(default_factory=list)  # damaged metadata: left unreachable
     tf_rows_dropped: int = 0
 
     @property
@@ -149,7 +151,9 @@ def recover(path: str | os.PathLike[str]) -> RecoverResult:
             _check_groups(r, valid_size, bad, tf_rows)
             tables = r.scan_tables(skip=set(bad))
     except LayoutError as err:
-        raise RecoverError(f"{p}: {err}") from err
+        raise RecoverError(f"cannot recover: {err}") from err
+    except (OSError, RuntimeError, KeyError, ValueError) as err:
+        raise RecoverError(f"cannot recover {p}: {err}") from err
 
     with H5_LOCK:
         try:
@@ -158,12 +162,12 @@ def recover(path: str | os.PathLike[str]) -> RecoverResult:
             raise RecoverError(f"{p}: cannot open for writing: {err}") from err
         try:
             _apply(f, bad, tf_rows, tables, result)
-        except (OSError, ValueError, KeyError) as err:
+        except (OSError, ValueError, KeyError, RuntimeError) as err:
             raise RecoverError(f"{p}: repair failed: {err}") from err
         finally:
             f.close()
 
-    result.quarantined = bad
+    result.quarantined = [b for b in bad if b not in result.dropped]
     with ProjectReader(p) as r:
         _count(r, result)
     parts = [
@@ -171,8 +175,12 @@ def recover(path: str | os.PathLike[str]) -> RecoverResult:
         f"{result.pointclouds} point clouds, {result.intrinsics} intrinsics, "
         f"{result.transforms} transforms)"
     ]
-    if bad:
-        parts.append(f"set aside {len(bad)} unreadable groups under /{L.GROUP_QUARANTINE}")
+    if result.quarantined:
+        parts.append(
+            f"set aside {len(result.quarantined)} unreadable groups under /{L.GROUP_QUARANTINE}"
+        )
+    if result.dropped:
+        parts.append(f"dropped {len(result.dropped)} groups with damaged metadata")
     if result.flags_cleared:
         parts.append("cleared the open-for-write flags")
     if result.padded_bytes:
@@ -207,14 +215,25 @@ def _apply(
     tables: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     result: RecoverResult,
 ) -> None:
+    by_top: dict[str, set[str]] = {}
     for path in bad:
         top, name = path.strip("/").split("/", 1)
-        target_parent = f.require_group(f"{L.GROUP_QUARANTINE}/{top}")
-        target, n = name, 1
-        while target in target_parent:
-            target = f"{name}~{n}"
-            n += 1
-        f.move(path, f"/{L.GROUP_QUARANTINE}/{top}/{target}")
+        by_top.setdefault(top, set()).add(name)
+    for top, names in by_top.items():
+        try:
+            for name in sorted(names):
+                target_parent = f.require_group(f"{L.GROUP_QUARANTINE}/{top}")
+                target, n = name, 1
+                while target in target_parent:
+                    target = f"{name}~{n}"
+                    n += 1
+                f.move(f"/{top}/{name}", f"/{L.GROUP_QUARANTINE}/{top}/{target}")
+        except (OSError, ValueError, KeyError, RuntimeError):
+            # libhdf5 cannot move a link to an object whose header is damaged: rebuild the
+            # parent group from the readable members instead.
+            left = set(f[top]) & names
+            if _rebuild_without(f, top, names):
+                result.dropped.extend(f"/{top}/{n}" for n in sorted(left))
     for path, rows in tf_rows.items():
         g = f[path]
         old = int(g.attrs.get(L.ATTR_TF_SIZE, 0))
@@ -230,6 +249,59 @@ def _apply(
         write_summary_table(summary, name, table)
     f.attrs.create(L.ATTR_RECOVERED, True, dtype=L.BOOL_DTYPE)
     f.flush()
+
+
+def _pin(obj: h5py.HLObject) -> bool:
+    """Raise an object's reference count by one (H5Oincr_refcount, which h5py does not
+    wrap), so unlinking it later does not delete it -- deleting a group would touch the
+    damaged headers of its members. True on success."""
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = sorted(
+                {
+                    line.split()[-1]
+                    for line in fh
+                    if "libhdf5" in line and "libhdf5_hl" not in line and "/" in line
+                }
+            )
+        for lib_path in libs:
+            lib = ctypes.CDLL(lib_path)
+            fn = lib.H5Oincr_refcount
+            fn.argtypes = [ctypes.c_int64]
+            fn.restype = ctypes.c_int
+            return bool(fn(obj.id.id) >= 0)
+    except (OSError, AttributeError):
+        return False
+    return False
+
+
+def _rebuild_without(f: h5py.File, top: str, bad: set[str]) -> bool:
+    """Replace group ``top`` by a new group holding its readable members.
+
+    The old group is left unreachable (pinned, so its damaged members are never touched)
+    when possible, else set aside whole under the quarantine group. Returns True when the
+    old group was left unreachable.
+    """
+    old = f[top]
+    fresh_name = f"/{top}~rebuilt"
+    if fresh_name in f:
+        del f[fresh_name]
+    fresh = f.create_group(fresh_name)
+    for name in list(old):
+        if name not in bad:
+            fresh[name] = old[name]  # a second hard link to the same, readable object
+    if _pin(old):
+        del f[top]
+        f.move(fresh_name, f"/{top}")
+        return True
+    parent = f.require_group(L.GROUP_QUARANTINE)
+    target, n = f"{top}~all", 1
+    while target in parent:
+        target = f"{top}~all~{n}"
+        n += 1
+    f.move(f"/{top}", f"/{L.GROUP_QUARANTINE}/{target}")
+    f.move(fresh_name, f"/{top}")
+    return False
 
 
 def _count(r: ProjectReader, result: RecoverResult) -> None:
