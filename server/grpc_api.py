@@ -146,6 +146,8 @@ def polygon_from_wire(msg: common_pb2.Polygon, what: str) -> Polygon:
     try:
         poly.validate()
     except errors.InvalidArgument as err:
+        if what == "polygon":
+            raise
         raise errors.InvalidArgument(f"{what}: {err}") from err
     return poly
 

@@ -107,9 +107,11 @@ def project_files(data_dir: Path) -> tuple[list[tuple[str, Path]], list[SkippedF
     root = Path(data_dir).resolve()
     if not root.is_dir():
         raise LoadFailed(f"data folder {data_dir} does not exist or is not a folder")
-    found: list[tuple[str, Path]] = []
+    found: dict[str, tuple[Path, Path]] = {}  # uuid -> (entry, resolved)
     skipped: list[SkippedFile] = []
-    for entry in sorted(root.iterdir()):
+    # Canonical names first, so ``<uuid>.h5`` wins over an upper-case twin of the same uuid.
+    entries = sorted(root.iterdir(), key=lambda e: (e.name != e.name.lower(), e.name))
+    for entry in entries:
         uuid = layout.project_uuid_from_filename(entry.name)
         if uuid is None:
             continue
@@ -118,9 +120,13 @@ def project_files(data_dir: Path) -> tuple[list[tuple[str, Path]], list[SkippedF
             skipped.append(SkippedFile(entry, "symlink points outside the data folder"))
         elif not resolved.is_file():
             skipped.append(SkippedFile(entry, "not a regular file"))
+        elif uuid in found:
+            skipped.append(
+                SkippedFile(entry, f"duplicate of project {uuid} ({found[uuid][0].name})")
+            )
         else:
-            found.append((uuid, resolved))
-    return found, skipped
+            found[uuid] = (entry, resolved)
+    return sorted((u, r) for u, (_, r) in found.items()), skipped
 
 
 def read_summary(path: Path) -> Summary:

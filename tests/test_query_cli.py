@@ -1,0 +1,204 @@
+"""The query/projects/label commands against a real ``sensorvault serve`` subprocess."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+
+import pytest
+
+from server.timeparse import format_time_ns
+from tests.server_data import INSTANCE, SEC, T0, Scene, write_scene
+
+CLI = [sys.executable, "-m", "recorder.cli"]
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Scene, dict]]:
+    folder = tmp_path_factory.mktemp("served")
+    scene = write_scene(folder, "cli")
+    (folder / "0d0e0f10-1112-4314-8516-171819202122.h5").write_bytes(b"corrupt")
+    proc = subprocess.Popen(
+        [*CLI, "serve", "--data", str(folder), "--listen", "127.0.0.1:0", "--json-ready"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read() if proc.stderr else "server printed nothing"
+        ready = json.loads(line)
+        yield f"127.0.0.1:{ready['port']}", scene, ready
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            code = proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            raise
+        stderr = proc.stderr.read() if proc.stderr else ""
+        assert code == 0, stderr
+        assert "stopped" in stderr
+
+
+def cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=60)
+
+
+def json_lines(text: str) -> list[dict]:
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def test_ready_line_reports_the_load(served: tuple[str, Scene, dict]) -> None:
+    _, _, ready = served
+    assert ready["event"] == "ready" and ready["port"] > 0
+    assert ready["projects"] == 1 and ready["data"] == 9
+    assert ready["summary_tables"] == "all"
+    assert [s["file"] for s in ready["skipped"]] == ["0d0e0f10-1112-4314-8516-171819202122.h5"]
+    assert "sensorvault.v1.QueryService" in ready["services"]
+
+
+def test_query_json_filters(served: tuple[str, Scene, dict]) -> None:
+    address, scene, _ = served
+    proc = cli(
+        "query",
+        "--server",
+        address,
+        "--json",
+        "--sort-time",
+        "--type",
+        "image",
+        "--from",
+        str(T0 + 2 * SEC),
+        "--to",
+        format_time_ns(T0 + 6 * SEC),
+        "--label",
+        "detections=car",
+    )
+    assert proc.returncode == 0, proc.stderr
+    rows = json_lines(proc.stdout)
+    assert [r["uuid"] for r in rows] == [scene.images[1], scene.images[3]]
+    first = rows[0]
+    assert set(first) >= {"uuid", "project", "type", "stamp_ns", "frame_id", "labels"}
+    assert (first["project"], first["type"], first["stamp_ns"], first["frame_id"]) == (
+        scene.project,
+        "image",
+        T0 + 2 * SEC,
+        "camera",
+    )
+    assert first["labels"][0]["category"] == "detections"
+    assert first["labels"][0]["name"] == "car"
+
+
+def test_query_polygon_limit_and_text_lines(served: tuple[str, Scene, dict]) -> None:
+    address, scene, _ = served
+    proc = cli(
+        "query",
+        "--server",
+        address,
+        "--project",
+        scene.project,
+        "--polygon",
+        "-20,-20 30,-20 30,20 -20,20",
+        "--z",
+        "-5",
+        "--height",
+        "20",
+        "--fully-inside",
+        "--sort-time",
+        "--limit",
+        "3",
+    )
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert len(lines) == 3
+    assert lines[0].startswith(scene.images[0]) and "labels=detections=person" in lines[0]
+    assert lines[1].startswith(scene.clouds[0]) and "pointcloud" in lines[1]
+    proc = cli("query", "--server", address, "--instance", INSTANCE, "--json")
+    assert [r["uuid"] for r in json_lines(proc.stdout)] == [scene.images[0]]
+
+
+def test_projects_command(served: tuple[str, Scene, dict]) -> None:
+    address, scene, _ = served
+    proc = cli("projects", "--server", address, "--json")
+    assert proc.returncode == 0, proc.stderr
+    [p] = json_lines(proc.stdout)
+    assert (p["uuid"], p["name"], p["images"], p["pointclouds"]) == (
+        scene.project,
+        "scene cli",
+        6,
+        3,
+    )
+    assert p["categories"] == {"detections": ["car", "person"], "objects": ["tree"]}
+    assert p["time_range_ns"] == [T0, T0 + 20 * SEC]
+    text = cli("projects", "--server", address)
+    assert scene.project in text.stdout and "images=6" in text.stdout
+
+
+def test_label_then_query(served: tuple[str, Scene, dict]) -> None:
+    address, scene, _ = served
+    proc = cli(
+        "label",
+        "--server",
+        address,
+        "--uuid",
+        scene.images[3],
+        "--category",
+        "review",
+        "blurry",
+        "dark",
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "review=blurry" in proc.stdout and "review=dark" in proc.stdout
+    proc = cli("query", "--server", address, "--label", "review=dark", "--json")
+    assert [r["uuid"] for r in json_lines(proc.stdout)] == [scene.images[3]]
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--polygon", "0,0 1,1 1,0 0,1", "--z", "0", "--height", "1"], "INVALID_ARGUMENT"),
+        (["--polygon", "0,0 1,0", "--z", "0", "--height", "1"], "INVALID_ARGUMENT"),
+        (["--polygon", "0,0 1,0 1,1", "--z", "0", "--height", "-1"], "INVALID_ARGUMENT"),
+        (["--project", "00000000-0000-4000-8000-000000000000"], "NOT_FOUND"),
+        (["--project", "nope"], "INVALID_ARGUMENT"),
+        (["--from", "10", "--to", "5"], "before"),
+        (["--from", "yesterday", "--to", "5"], "ISO-8601"),
+        (["--polygon", "0,0 1,0 x", "--z", "0", "--height", "1"], "not x,y"),
+        (["--label", "justaname"], "CATEGORY=NAME"),
+    ],
+)
+def test_query_errors_are_one_line(
+    served: tuple[str, Scene, dict], args: list[str], needle: str
+) -> None:
+    address, _, _ = served
+    proc = cli("query", "--server", address, *args)
+    assert proc.returncode != 0
+    assert proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert needle in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_label_unknown_uuid_and_unreachable_server(served: tuple[str, Scene, dict]) -> None:
+    address, _, _ = served
+    proc = cli(
+        "label",
+        "--server",
+        address,
+        "--uuid",
+        "00000000-0000-4000-8000-000000000001",
+        "--category",
+        "c",
+        "x",
+    )
+    assert proc.returncode != 0 and "NOT_FOUND" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    proc = cli("projects", "--server", "127.0.0.1:1")
+    assert proc.returncode != 0 and "UNAVAILABLE" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
