@@ -5,12 +5,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Final, Protocol
 
-from recorder import layout
 from recorder.model import CameraIntrinsics, Image, Label, PointCloud, Transform
 
-# ``kind`` of :meth:`Sink.add_labels`: the layout group the datum lives in.
-KIND_IMAGE: Final = layout.GROUP_IMAGES
-KIND_POINTCLOUD: Final = layout.GROUP_POINTCLOUDS
+# ``kind`` of :meth:`Sink.add_labels` (the same strings as recorder.h5writer's KIND_*).
+KIND_IMAGE: Final = "image"
+KIND_POINTCLOUD: Final = "pointcloud"
 
 
 class Sink(Protocol):

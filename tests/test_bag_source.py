@@ -261,3 +261,43 @@ def test_corrupt_rosbag2_is_source_error(tmp_path: Path) -> None:
     with pytest.raises(SourceError):
         src = BagSource(folder)
         run(src, FakeIngest())
+
+
+# ---------------------------------------------------------------- into a real project file
+def test_bag_to_project_file(tmp_path: Path) -> None:
+    """Bag -> BagSource -> MessageRouter -> ProjectWriter -> ProjectReader round trip."""
+    import uuid
+
+    from recorder.h5reader import ProjectReader
+    from recorder.h5writer import ProjectWriter
+
+    folder = bm.write_ros2_bag(tmp_path / "rec", bm.camera_scene(3))
+    ingest = FakeIngest()
+    run(BagSource(folder), ingest)
+    project = str(uuid.uuid4())
+    path = tmp_path / f"{project}.h5"
+    writer = ProjectWriter(path, project_uuid=project, name="t", frame_id="odom")
+    router = MessageRouter(writer)
+    for e in ingest.items:
+        router.route(e)
+    counts = router.close()
+    writer.close(counts.per_topic)
+    with ProjectReader(path) as reader:
+        images = [reader.read_image(u) for u in reader.image_uuids()]
+        clouds = [reader.read_pointcloud(u) for u in reader.pointcloud_uuids()]
+        [ci_uuid] = reader.intrinsics_uuids()
+        ci = reader.read_intrinsics(ci_uuid)
+    assert len(images) == 6 and len(clouds) == 3
+    assert {i.camera_intrinsics_uuid for i in images} == {ci_uuid}
+    assert not ci.estimated and ci.k[0] == 30.0
+    compressed = [i for i in images if i.compressed_format]
+    assert len(compressed) == 3 and all((i.width, i.height) == (32, 24) for i in compressed)
+    assert all([lb.name for lb in i.labels] == ["person"] for i in images)
+    assert all([lb.name for lb in c.labels] == ["car"] for c in clouds)
+    for c in clouds:  # the stored blob is the raw cloud: x, y, z, intensity float32
+        blob = np.frombuffer(bytes(c.data), dtype="<f4").reshape(-1, 4)[:, :3]
+        good = blob[np.isfinite(blob).all(axis=1)]
+        assert len(good) == len(blob) - 3  # lidar_points marks three returns invalid
+        np.testing.assert_array_equal(
+            c.boundingbox, np.concatenate([good.min(axis=0), good.max(axis=0)])
+        )

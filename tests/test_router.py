@@ -459,3 +459,9 @@ def test_begin_new_file_forgets_written_data() -> None:
     assert router.route(env("/lidar/detections", rt.DETECTION3D_ARRAY, msg)) is RouteResult.HELD
     assert sink.added == []
     assert router.close().unmatched_label_groups == 1
+
+
+def test_label_kinds_are_the_writers() -> None:
+    from recorder import h5writer
+
+    assert (KIND_IMAGE, KIND_POINTCLOUD) == (h5writer.KIND_IMAGE, h5writer.KIND_POINTCLOUD)
