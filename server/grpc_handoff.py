@@ -13,8 +13,8 @@ from collections.abc import AsyncIterator, Callable
 import grpc
 
 from server.api.v1 import handoff_pb2, handoff_pb2_grpc
-from server.errors import InvalidArgument
-from server.grpc_api import _unary, project_to_wire
+from server.errors import InvalidArgument, ServerError
+from server.grpc_api import _unary, project_to_wire, status_for
 from server.handoff import (
     DEFAULT_MAX_UPLOAD_BYTES,
     HandoffResult,
@@ -43,10 +43,17 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
     async def GetUploadStatus(
         self, request: handoff_pb2.UploadStatusRequest, context: grpc.aio.ServicerContext
     ) -> handoff_pb2.UploadStatusResponse:
-        st = await asyncio.to_thread(self._service.status, request.sha256, int(request.size))
-        return handoff_pb2.UploadStatusResponse(
+        st = await asyncio.to_thread(
+            self._service.status, request.sha256, int(request.size), request.name
+        )
+        msg = handoff_pb2.UploadStatusResponse(
             received_bytes=st.received_bytes, complete=st.complete, project_uuid=st.project_uuid
         )
+        if st.rejection is not None:
+            code = status_for(st.rejection)
+            msg.rejected_code = (code or grpc.StatusCode.INTERNAL).name
+            msg.rejected = str(st.rejection)
+        return msg
 
     @_unary
     async def Upload(
@@ -55,6 +62,7 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
         context: grpc.aio.ServicerContext,
     ) -> handoff_pb2.UploadResponse:
         session: UploadSession | None = None
+        header: UploadHeader | None = None
         try:
             async for chunk in request_iterator:
                 if session is None:
@@ -74,6 +82,10 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
             if session is None:
                 raise InvalidArgument("empty upload: no UploadChunk was sent")
             return _response(await asyncio.to_thread(session.commit))
+        except ServerError as err:
+            if header is not None:
+                self._service.record_rejection(header.sha256, header.size, err)
+            raise
         finally:
             if session is not None:
                 session.close()

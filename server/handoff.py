@@ -83,6 +83,7 @@ class UploadStatus:
     received_bytes: int
     complete: bool = False
     project_uuid: str = ""
+    rejection: Exception | None = None  # why the last session of this upload was rejected
 
 
 def validate_digest(sha256: str, size: int) -> None:
@@ -97,14 +98,13 @@ def project_uuid_of_name(name: str) -> str:
 
     Only a bare ``<canonical uuid>.h5`` is accepted: no directory part, no other suffix.
     """
-    bare = name.rsplit("/", 1)[-1].rsplit("\\", 1)[-1]
-    uuid = layout.project_uuid_from_filename(name) if bare == name else None
-    if uuid is None:
+    uuid = layout.project_uuid_from_filename(name)
+    if uuid is None or name != layout.file_name(uuid):
         raise InvalidArgument(
             f"upload name must be '<uuid>{layout.FILE_SUFFIX}' (canonical lowercase uuid, no "
             f"directory), got {name[:120]!r}"
         )
-    return layout.canonical_uuid(uuid)
+    return uuid
 
 
 def validate_header(header: UploadHeader, max_upload_bytes: int) -> str:
@@ -311,22 +311,41 @@ class HandoffService:
         self._slots: dict[tuple[str, int], _Slot] = {}
         self._slots_lock = threading.Lock()
         self._place_lock = threading.Lock()
+        self._rejections: dict[tuple[str, int], Exception] = {}
 
     def _slot(self, sha256: str, size: int) -> _Slot:
         with self._slots_lock:
             return self._slots.setdefault((sha256, size), _Slot())
 
-    def status(self, sha256: str, size: int) -> UploadStatus:
+    def status(self, sha256: str, size: int, name: str = "") -> UploadStatus:
+        """How much of an upload the server holds; with ``name``, the header is checked too."""
         validate_digest(sha256, size)
         done = self.storage.done_uuid(sha256)
+        if name:
+            header = UploadHeader(name, sha256, size)
+            project_uuid = validate_header(header, self.max_upload_bytes)
+            if done != project_uuid:
+                self._check_target(header, project_uuid)
         if done is not None:
             return UploadStatus(received_bytes=size, complete=True, project_uuid=done)
-        return UploadStatus(received_bytes=min(self.storage.held(sha256, size), size))
+        with self._slots_lock:
+            rejection = self._rejections.get((sha256, size))
+        held = min(self.storage.held(sha256, size), size)
+        return UploadStatus(received_bytes=held, rejection=rejection)
+
+    def record_rejection(self, sha256: str, size: int, err: Exception) -> None:
+        """Remembers why a session of this upload was rejected (reported by :meth:`status`)."""
+        with self._slots_lock:
+            self._rejections[(sha256, size)] = err
+            while len(self._rejections) > 1024:  # bounded: oldest first
+                del self._rejections[next(iter(self._rejections))]
 
     def begin(self, header: UploadHeader, offset: int) -> UploadSession:
         """Starts (or resumes at ``offset``) an upload; a previous session of it is superseded."""
         project_uuid = validate_header(header, self.max_upload_bytes)
         slot = self._slot(header.sha256, header.size)
+        with self._slots_lock:
+            self._rejections.pop((header.sha256, header.size), None)
         with slot.lock:
             slot.generation += 1
             held = min(self.storage.held(header.sha256, header.size), header.size)

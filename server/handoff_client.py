@@ -37,10 +37,15 @@ RETRYABLE: frozenset[grpc.StatusCode] = frozenset(
         grpc.StatusCode.ABORTED,
         grpc.StatusCode.CANCELLED,  # the server went away mid-stream
         grpc.StatusCode.FAILED_PRECONDITION,  # resume point moved (a newer session); re-ask
+        grpc.StatusCode.INTERNAL,  # "Internal error from Core": a write to a dead stream
     }
 )
-# FAILED_PRECONDITION is retried at most this many times in a row (it is not a network state).
-MAX_PRECONDITION_RETRIES = 5
+# Codes that are not a network state are retried at most this many times in a row without
+# progress, so a persistent server-side problem ends the handoff instead of looping forever.
+BOUNDED: frozenset[grpc.StatusCode] = frozenset(
+    {grpc.StatusCode.FAILED_PRECONDITION, grpc.StatusCode.INTERNAL}
+)
+MAX_BOUNDED_RETRIES = 5
 _MESSAGE_OVERHEAD = 64 * 1024
 
 
@@ -123,8 +128,10 @@ def file_sha256(path: Path, block: int = 8 << 20) -> str:
 def project_uuid_of_path(path: Path) -> str:
     """The project uuid of a recording's file name; UsageError for other names."""
     uuid = layout.project_uuid_from_filename(path.name)
-    if uuid is None:
-        raise UsageError(f"{path}: a project file is named '<uuid>{layout.FILE_SUFFIX}'")
+    if uuid is None or path.name != layout.file_name(uuid):
+        raise UsageError(
+            f"{path}: a project file is named '<uuid>{layout.FILE_SUFFIX}' (lowercase)"
+        )
     return uuid
 
 
@@ -195,21 +202,21 @@ class HandoffClient:
         outcome = HandoffOutcome(path, project_uuid, size, sha)
         outcome.hash_seconds = time.perf_counter() - started
         delays = self.backoff.delays()
-        preconditions = 0
+        bounded = 0
+        follow_up = False
         while True:
             sent = [0]
             offset = [0]
             try:
-                resp = await self._attempt(outcome, sent, offset, progress, chunk_hook)
+                resp = await self._attempt(outcome, sent, offset, progress, chunk_hook, follow_up)
             except grpc.aio.AioRpcError as err:
                 outcome.attempts.append(Attempt(offset[0], sent[0], err.code().name))
                 code = err.code()
+                follow_up = code is grpc.StatusCode.INTERNAL
                 if code not in RETRYABLE:
                     raise HandoffFailed(f"{path.name}: {code.name}: {err.details()}", code) from err
-                preconditions = (
-                    preconditions + 1 if code is grpc.StatusCode.FAILED_PRECONDITION else 0
-                )
-                if preconditions > MAX_PRECONDITION_RETRIES:
+                bounded = bounded + 1 if code in BOUNDED and sent[0] == 0 else 0
+                if bounded > MAX_BOUNDED_RETRIES:
                     raise HandoffFailed(f"{path.name}: {err.details()}", code) from err
                 if max_attempts is not None and len(outcome.attempts) >= max_attempts:
                     raise HandoffFailed(
@@ -244,15 +251,25 @@ class HandoffClient:
         offset_box: list[int],
         progress: Progress | None,
         chunk_hook: ChunkHook | None,
+        follow_up: bool,
     ) -> handoff_pb2.UploadResponse:
         size, sha = outcome.size, outcome.sha256
         async with self._channel() as channel:
             stub = handoff_pb2_grpc.HandoffServiceStub(channel)
             status = await stub.GetUploadStatus(
-                handoff_pb2.UploadStatusRequest(sha256=sha, size=size),
+                handoff_pb2.UploadStatusRequest(sha256=sha, size=size, name=outcome.path.name),
                 metadata=self._metadata,
                 timeout=self.rpc_timeout,
             )
+            if follow_up and status.rejected_code:
+                # The previous stream broke while the server was rejecting it: say why.
+                code = grpc.StatusCode.__members__.get(
+                    status.rejected_code, grpc.StatusCode.INTERNAL
+                )
+                if code not in RETRYABLE:
+                    raise HandoffFailed(
+                        f"{outcome.path.name}: {code.name}: {status.rejected}", code
+                    )
             offset = size if status.complete else min(int(status.received_bytes), size)
             offset_box[0] = offset
             if progress is not None:

@@ -7,22 +7,28 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class UploadStatusRequest(_message.Message):
-    __slots__ = ("sha256", "size")
+    __slots__ = ("sha256", "size", "name")
     SHA256_FIELD_NUMBER: _ClassVar[int]
     SIZE_FIELD_NUMBER: _ClassVar[int]
+    NAME_FIELD_NUMBER: _ClassVar[int]
     sha256: str
     size: int
-    def __init__(self, sha256: _Optional[str] = ..., size: _Optional[int] = ...) -> None: ...
+    name: str
+    def __init__(self, sha256: _Optional[str] = ..., size: _Optional[int] = ..., name: _Optional[str] = ...) -> None: ...
 
 class UploadStatusResponse(_message.Message):
-    __slots__ = ("received_bytes", "complete", "project_uuid")
+    __slots__ = ("received_bytes", "complete", "project_uuid", "rejected_code", "rejected")
     RECEIVED_BYTES_FIELD_NUMBER: _ClassVar[int]
     COMPLETE_FIELD_NUMBER: _ClassVar[int]
     PROJECT_UUID_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_CODE_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_FIELD_NUMBER: _ClassVar[int]
     received_bytes: int
     complete: bool
     project_uuid: str
-    def __init__(self, received_bytes: _Optional[int] = ..., complete: _Optional[bool] = ..., project_uuid: _Optional[str] = ...) -> None: ...
+    rejected_code: str
+    rejected: str
+    def __init__(self, received_bytes: _Optional[int] = ..., complete: _Optional[bool] = ..., project_uuid: _Optional[str] = ..., rejected_code: _Optional[str] = ..., rejected: _Optional[str] = ...) -> None: ...
 
 class UploadHeader(_message.Message):
     __slots__ = ("name", "sha256", "size")

@@ -1,0 +1,558 @@
+"""Handoff from robot to server: real grpc.aio servers on 127.0.0.1 port 0, real files.
+
+Covers: a full upload is served; a cut mid-upload resumes without re-sending what arrived
+(client stopped; server stopped and started again); corrupted chunk / wrong digest / not a
+project are rejected and nothing is served; the same file twice is one project; the bearer
+token guards the writing RPCs only; path-like names or digests cannot write outside the data
+folder; the size limit; the pure --watch decisions and the auth helpers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import os
+import uuid as uuid_mod
+import zlib
+from collections.abc import AsyncIterator, Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+import pytest
+
+from recorder import layout
+from recorder.errors import UsageError
+from recorder.h5writer import ProjectWriter
+from recorder.model import CameraIntrinsics, Header, Image, Transform
+from server import app
+from server.api.v1 import (
+    handoff_pb2,
+    handoff_pb2_grpc,
+    labels_pb2,
+    labels_pb2_grpc,
+    meta_pb2,
+    meta_pb2_grpc,
+)
+from server.auth import TOKEN_ENV, TokenInterceptor, is_writing_method, token_from, token_matches
+from server.grpc_handoff import handoff_services
+from server.handoff import INCOMING_DIR, PART_SUFFIX, IncomingStorage, project_uuid_of_name
+from server.handoff_client import Backoff, HandoffClient, HandoffFailed, file_sha256
+from server.vault import Vault
+from server.watch import FileFacts, HandedOff, state_from_json, state_to_json, to_hand_off
+
+CHUNK = 64 * 1024
+FAST = Backoff(initial=0.05, factor=2.0, cap=0.5)
+
+
+def write_project(folder: Path, *, images: int = 6, seed: int = 0, name: str = "mission") -> Path:
+    """A closed recorder project of ``images`` random 160x120 rgb8 images (~58 KiB each)."""
+    rng = np.random.default_rng(seed)
+    project_uuid = str(uuid_mod.UUID(int=int(rng.integers(1, 2**62)) << 40))
+    path = folder / layout.file_name(project_uuid)
+    intr_uuid = str(uuid_mod.uuid4())
+    with ProjectWriter(path, project_uuid=project_uuid, name=name, frame_id="map") as w:
+        w.write_intrinsics(
+            CameraIntrinsics(
+                uuid=intr_uuid,
+                header=Header(1_000_000_000, "cam"),
+                height=120,
+                width=160,
+                distortion_model="plumb_bob",
+                distortion=np.zeros(5),
+                k=np.array([100.0, 0, 80, 0, 100.0, 60, 0, 0, 1]),
+                r=np.eye(3).reshape(9),
+                p=np.zeros(12),
+            )
+        )
+        w.write_transform(
+            Transform(0, "map", "cam", (0.0, 0.0, 1.0), (0.0, 0.0, 0.0, 1.0), static=True)
+        )
+        for i in range(images):
+            w.write_image(
+                Image(
+                    uuid=str(uuid_mod.UUID(int=int(rng.integers(1, 2**62)))),
+                    header=Header(1_000_000_000 + i * 100_000_000, "cam"),
+                    height=120,
+                    width=160,
+                    encoding="rgb8",
+                    is_bigendian=False,
+                    step=480,
+                    data=rng.integers(0, 256, 120 * 480, dtype=np.uint8),
+                    camera_intrinsics_uuid=intr_uuid,
+                )
+            )
+    return path
+
+
+class Server:
+    """A real sensorvault server (query/meta/labels + handoff) that can be stopped/restarted."""
+
+    def __init__(self, data: Path, token: str | None = None, max_upload: int = 1 << 30):
+        self.data = data
+        self.token = token
+        self.max_upload = max_upload
+        self.running: app.RunningServer | None = None
+        self.port = 0
+
+    async def start(self) -> Server:
+        vault, _ = await asyncio.to_thread(Vault.open, self.data)
+        self.running = await app.start(
+            vault,
+            f"127.0.0.1:{self.port}",
+            interceptors=[TokenInterceptor(self.token)],
+            extra_services=[handoff_services(self.max_upload)],
+        )
+        self.port = self.running.port
+        return self
+
+    async def stop(self) -> None:
+        if self.running is not None:
+            await self.running.stop(0)
+            self.running = None
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    async def projects(self) -> list[meta_pb2.ProjectSummary]:
+        async with grpc.aio.insecure_channel(self.address) as ch:
+            resp = await meta_pb2_grpc.MetaServiceStub(ch).ListProjects(
+                meta_pb2.ListProjectsRequest()
+            )
+        return list(resp.projects)
+
+    async def held(self, sha: str, size: int) -> int:
+        async with grpc.aio.insecure_channel(self.address) as ch:
+            st = await handoff_pb2_grpc.HandoffServiceStub(ch).GetUploadStatus(
+                handoff_pb2.UploadStatusRequest(sha256=sha, size=size),
+                metadata=_md(self.token),
+            )
+        return int(st.received_bytes)
+
+
+def _md(token: str | None) -> tuple[tuple[str, str], ...]:
+    return (("authorization", f"Bearer {token}"),) if token else ()
+
+
+def run(fn: Callable[..., Awaitable[Any]], *args: Any) -> Any:
+    return asyncio.run(fn(*args))
+
+
+@contextlib.asynccontextmanager
+async def serving(data: Path, **kw: Any) -> AsyncIterator[Server]:
+    server = await Server(data, **kw).start()
+    try:
+        yield server
+    finally:
+        await server.stop()
+
+
+def parts(data: Path) -> list[Path]:
+    return sorted((data / INCOMING_DIR).glob(f"*{PART_SUFFIX}"))
+
+
+async def raw_upload(
+    address: str, chunks: list[handoff_pb2.UploadChunk], token: str | None = None
+) -> handoff_pb2.UploadResponse:
+    async with grpc.aio.insecure_channel(address) as ch:
+        stub = handoff_pb2_grpc.HandoffServiceStub(ch)
+
+        async def gen() -> AsyncIterator[handoff_pb2.UploadChunk]:
+            for c in chunks:
+                yield c
+
+        return await stub.Upload(gen(), metadata=_md(token))
+
+
+async def rejected(
+    address: str, chunks: list[handoff_pb2.UploadChunk]
+) -> tuple[grpc.StatusCode, str]:
+    """The status an upload of ``chunks`` is rejected with (fails if it is accepted).
+
+    gRPC may report a write into a stream the server already closed as INTERNAL ("Internal
+    error from Core"); the server's reason is then in GetUploadStatus, as the client reads it.
+    """
+    with pytest.raises(grpc.aio.AioRpcError) as info:
+        await raw_upload(address, chunks)
+    code, details = info.value.code(), info.value.details() or ""
+    if code is not grpc.StatusCode.INTERNAL:
+        return code, details
+    h = chunks[0].header
+    async with grpc.aio.insecure_channel(address) as ch:
+        stub = handoff_pb2_grpc.HandoffServiceStub(ch)
+        try:
+            st = await stub.GetUploadStatus(
+                handoff_pb2.UploadStatusRequest(sha256=h.sha256, size=h.size)
+            )
+        except grpc.aio.AioRpcError as err:
+            return err.code(), err.details() or ""
+    return grpc.StatusCode.__members__[st.rejected_code], st.rejected
+
+
+def chunks_of(path: Path, name: str | None = None, sha: str | None = None):
+    blob = path.read_bytes()
+    header = handoff_pb2.UploadHeader(
+        name=path.name if name is None else name,
+        sha256=hashlib.sha256(blob).hexdigest() if sha is None else sha,
+        size=len(blob),
+    )
+    out = []
+    for off in range(0, len(blob), CHUNK):
+        data = blob[off : off + CHUNK]
+        out.append(handoff_pb2.UploadChunk(offset=off, data=data, crc32=zlib.crc32(data)))
+    out[0].header.CopyFrom(header)
+    return out
+
+
+@pytest.fixture()
+def recording(tmp_path: Path) -> Path:
+    robot = tmp_path / "robot"
+    robot.mkdir()
+    return write_project(robot)
+
+
+@pytest.fixture()
+def data(tmp_path: Path) -> Path:
+    d = tmp_path / "data"
+    d.mkdir()
+    return d
+
+
+# ---------------------------------------------------------------- full upload, resume
+
+
+def test_full_upload_is_loaded_indexed_and_served(recording: Path, data: Path) -> None:
+    async def main() -> None:
+        async with serving(data) as srv:
+            assert await srv.projects() == []
+            seen: list[int] = []
+            client = HandoffClient(srv.address, chunk_size=CHUNK, backoff=FAST)
+            out = await client.handoff(recording, progress=lambda done, _t: seen.append(done))
+            size = recording.stat().st_size
+            assert out.bytes_sent == size
+            assert out.summary is not None and out.summary.uuid == out.project_uuid
+            assert out.summary.image_count == 6
+            assert not out.already_present
+            assert seen[-1] == size and seen == sorted(seen)
+            projects = await srv.projects()
+            assert [(p.uuid, p.image_count, p.name) for p in projects] == [
+                (out.project_uuid, 6, "mission")
+            ]
+            placed = data / recording.name
+            assert placed.read_bytes() == recording.read_bytes()
+            assert parts(data) == []
+
+    run(main)
+
+
+def test_client_cut_mid_upload_resumes_with_only_the_rest(recording: Path, data: Path) -> None:
+    size = recording.stat().st_size
+    sha = file_sha256(recording)
+
+    class Cut(Exception):
+        pass
+
+    async def main() -> None:
+        async with serving(data) as srv:
+
+            async def cut_after_three(offset: int, index: int) -> None:
+                if index == 3:
+                    while await srv.held(sha, size) < offset:
+                        await asyncio.sleep(0.01)
+                    raise Cut  # the client dies: its stream is cancelled
+
+            client = HandoffClient(srv.address, chunk_size=CHUNK, backoff=FAST)
+            with pytest.raises(Cut):
+                await client.handoff(recording, chunk_hook=cut_after_three)
+            assert await srv.held(sha, size) == 3 * CHUNK
+            assert await srv.projects() == []  # nothing half-received is served
+            assert not (data / recording.name).exists()
+
+            out = await HandoffClient(srv.address, chunk_size=CHUNK).handoff(recording)
+            assert [(a.offset, a.sent) for a in out.attempts] == [(3 * CHUNK, size - 3 * CHUNK)]
+            assert out.bytes_sent == size - 3 * CHUNK
+            assert [p.uuid for p in await srv.projects()] == [out.project_uuid]
+            assert (data / recording.name).read_bytes() == recording.read_bytes()
+
+    run(main)
+
+
+def test_server_stopped_and_restarted_mid_upload_resumes(recording: Path, data: Path) -> None:
+    size = recording.stat().st_size
+    sha = file_sha256(recording)
+    storage = IncomingStorage(data)
+    held_at_restart: list[int] = []
+
+    async def main() -> None:
+        srv = await Server(data).start()
+        tasks: list[asyncio.Task[None]] = []
+
+        async def restart_later() -> None:
+            await srv.stop()
+            await asyncio.sleep(0.6)  # unreachable for a while: the client backs off
+            held_at_restart.append(storage.held(sha, size))
+            await srv.start()  # same port, fresh vault over the same folder
+
+        async def stop_after_three(offset: int, index: int) -> None:
+            if index == 3 and not tasks:  # once: the resumed attempt also has a third chunk
+                while await srv.held(sha, size) < offset:
+                    await asyncio.sleep(0.01)
+                tasks.append(asyncio.create_task(restart_later()))
+                await asyncio.sleep(0)
+
+        try:
+            client = HandoffClient(srv.address, chunk_size=CHUNK, backoff=FAST)
+            out = await client.handoff(recording, chunk_hook=stop_after_three)
+            await asyncio.gather(*tasks)
+            assert held_at_restart and held_at_restart[0] >= 3 * CHUNK
+            assert len(out.attempts) >= 2
+            assert all(a.error for a in out.attempts[:-1])
+            last = out.attempts[-1]
+            assert last.error == ""
+            assert last.offset == held_at_restart[0]
+            assert last.sent == size - held_at_restart[0]
+            assert [p.uuid for p in await srv.projects()] == [out.project_uuid]
+            assert (data / recording.name).read_bytes() == recording.read_bytes()
+            assert parts(data) == []
+        finally:
+            await srv.stop()
+
+    run(main)
+
+
+# ---------------------------------------------------------------- rejections
+
+
+def test_corrupted_chunk_is_rejected_and_nothing_served(recording: Path, data: Path) -> None:
+    async def main() -> None:
+        async with serving(data) as srv:
+            chunks = chunks_of(recording)
+            bad = bytearray(chunks[2].data)
+            bad[100] ^= 0xFF
+            chunks[2].data = bytes(bad)  # crc32 no longer matches
+            code, details = await rejected(srv.address, chunks)
+            assert code == grpc.StatusCode.DATA_LOSS
+            assert "corrupted" in details
+            assert parts(data) == []
+            assert await srv.projects() == []
+            assert not (data / recording.name).exists()
+
+    run(main)
+
+
+def test_wrong_digest_is_rejected_and_partial_discarded(recording: Path, data: Path) -> None:
+    async def main() -> None:
+        async with serving(data) as srv:
+            chunks = chunks_of(recording, sha=hashlib.sha256(b"something else").hexdigest())
+            code, details = await rejected(srv.address, chunks)
+            assert code == grpc.StatusCode.DATA_LOSS
+            assert "sha256" in details
+            # bytes altered in flight with a matching crc32: the whole-file digest catches it
+            chunks = chunks_of(recording)
+            altered = bytearray(chunks[1].data)
+            altered[7] ^= 0x01
+            chunks[1].data = bytes(altered)
+            chunks[1].crc32 = zlib.crc32(chunks[1].data)
+            code, _ = await rejected(srv.address, chunks)
+            assert code == grpc.StatusCode.DATA_LOSS
+            assert parts(data) == []
+            assert await srv.projects() == []
+            assert sorted(p.name for p in data.iterdir()) == [INCOMING_DIR]
+
+    run(main)
+
+
+def test_file_that_is_not_a_project_is_rejected(tmp_path: Path, data: Path) -> None:
+    junk = tmp_path / layout.file_name(str(uuid_mod.uuid4()))
+    junk.write_bytes(os.urandom(3 * CHUNK + 17))
+
+    async def main() -> None:
+        async with serving(data) as srv:
+            with pytest.raises(HandoffFailed) as info:
+                await HandoffClient(srv.address, chunk_size=CHUNK).handoff(junk)
+            assert info.value.code == grpc.StatusCode.INVALID_ARGUMENT
+            assert "not a readable project" in str(info.value)
+            assert parts(data) == [] and not (data / junk.name).exists()
+            assert await srv.projects() == []
+
+    run(main)
+
+
+def test_upload_size_limit(recording: Path, data: Path) -> None:
+    async def main() -> None:
+        async with serving(data, max_upload=CHUNK) as srv:
+            with pytest.raises(HandoffFailed) as info:
+                await HandoffClient(srv.address, chunk_size=CHUNK).handoff(recording)
+            assert info.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert parts(data) == []
+
+    run(main)
+
+
+# ---------------------------------------------------------------- idempotence
+
+
+def test_same_file_twice_is_one_project_and_other_content_is_refused(
+    recording: Path, data: Path, tmp_path: Path
+) -> None:
+    async def main() -> None:
+        async with serving(data) as srv:
+            client = HandoffClient(srv.address, chunk_size=CHUNK)
+            first = await client.handoff(recording)
+            again = await client.handoff(recording)
+            assert not first.already_present and again.already_present
+            assert again.bytes_sent == 0
+            assert again.summary is not None and again.summary.uuid == first.project_uuid
+            assert [p.uuid for p in await srv.projects()] == [first.project_uuid]
+        async with serving(data) as srv:  # a restarted server remembers it too
+            third = await HandoffClient(srv.address, chunk_size=CHUNK).handoff(recording)
+            assert third.already_present and third.bytes_sent == 0
+            # another file claiming the same project uuid never replaces the project
+            other_dir = tmp_path / "other"
+            other_dir.mkdir()
+            other = write_project(other_dir, images=2, seed=0, name="impostor")
+            assert other.name == recording.name
+            assert other.read_bytes() != recording.read_bytes()
+            with pytest.raises(HandoffFailed) as info:
+                await HandoffClient(srv.address, chunk_size=CHUNK).handoff(other)
+            assert info.value.code == grpc.StatusCode.ALREADY_EXISTS
+            assert (data / recording.name).read_bytes() == recording.read_bytes()
+            assert [(p.uuid, p.name) for p in await srv.projects()] == [
+                (first.project_uuid, "mission")
+            ]
+            assert parts(data) == []
+
+    run(main)
+
+
+# ---------------------------------------------------------------- access
+
+
+def test_token_required_for_writing_rpcs_only(recording: Path, data: Path) -> None:
+    async def main() -> None:
+        async with serving(data, token="s3cret") as srv:
+            for token in (None, "wrong", "s3cret "):
+                with pytest.raises(HandoffFailed) as info:
+                    await HandoffClient(srv.address, token=token, chunk_size=CHUNK).handoff(
+                        recording
+                    )
+                assert info.value.code == grpc.StatusCode.UNAUTHENTICATED
+            assert not (data / INCOMING_DIR).exists() or parts(data) == []
+            async with grpc.aio.insecure_channel(srv.address) as ch:
+                labels = labels_pb2_grpc.LabelServiceStub(ch)
+                req = labels_pb2.AddLabelsRequest(
+                    data_uuid=str(uuid_mod.uuid4()),
+                    category="c",
+                    labels=[labels_pb2.NewLabel(name="x")],
+                )
+                with pytest.raises(grpc.aio.AioRpcError) as rpc:
+                    await labels.AddLabels(req)
+                assert rpc.value.code() == grpc.StatusCode.UNAUTHENTICATED
+                with pytest.raises(grpc.aio.AioRpcError) as rpc:
+                    await labels.AddLabels(req, metadata=_md("s3cret"))
+                assert rpc.value.code() == grpc.StatusCode.NOT_FOUND  # past auth
+            assert await srv.projects() == []  # reading stays open
+            out = await HandoffClient(srv.address, token="s3cret", chunk_size=CHUNK).handoff(
+                recording
+            )
+            assert [p.uuid for p in await srv.projects()] == [out.project_uuid]
+
+    run(main)
+
+
+def test_auth_helpers(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert is_writing_method("/sensorvault.v1.HandoffService/Upload")
+    assert is_writing_method("/sensorvault.v1.LabelService/AddLabels")
+    assert not is_writing_method("/sensorvault.v1.MetaService/ListProjects")
+    assert not is_writing_method("/grpc.health.v1.Health/Check")
+    assert token_matches([("authorization", "Bearer t")], "t")
+    assert not token_matches([("authorization", "Bearer t2")], "t")
+    assert not token_matches([("authorization", "t")], "t")
+    assert not token_matches([], "t")
+    monkeypatch.delenv(TOKEN_ENV, raising=False)
+    assert token_from(None) is None
+    monkeypatch.setenv(TOKEN_ENV, "env-token")
+    assert token_from(None) == "env-token"
+    assert token_from("flag") == "flag"
+
+
+# ---------------------------------------------------------------- path safety
+
+
+def test_path_like_names_and_digests_cannot_escape_the_data_folder(
+    recording: Path, data: Path, tmp_path: Path
+) -> None:
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    uuid = recording.name[: -len(layout.FILE_SUFFIX)]
+    names = [
+        "../x.h5",
+        f"../{uuid}.h5",
+        f"/tmp/{uuid}.h5",
+        "/etc/passwd",
+        f"sub/{uuid}.h5",
+        f"{uuid.upper()}.h5",
+        f"{uuid}.h5/../../x",
+        "",
+    ]
+
+    async def main() -> None:
+        async with serving(data) as srv:
+            for name in names:
+                code, _ = await rejected(srv.address, chunks_of(recording, name=name))
+                assert code == grpc.StatusCode.INVALID_ARGUMENT, name
+                if not name:
+                    continue  # an empty name in GetUploadStatus means "not given"
+                async with grpc.aio.insecure_channel(srv.address) as ch:
+                    stub = handoff_pb2_grpc.HandoffServiceStub(ch)
+                    with pytest.raises(grpc.aio.AioRpcError) as info:
+                        await stub.GetUploadStatus(
+                            handoff_pb2.UploadStatusRequest(sha256="a" * 64, size=5, name=name)
+                        )
+                    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT, name
+            for sha in ("../../etc/passwd", "a" * 63, "A" * 64, "/" + "a" * 63):
+                async with grpc.aio.insecure_channel(srv.address) as ch:
+                    stub = handoff_pb2_grpc.HandoffServiceStub(ch)
+                    with pytest.raises(grpc.aio.AioRpcError) as info:
+                        await stub.GetUploadStatus(
+                            handoff_pb2.UploadStatusRequest(sha256=sha, size=5)
+                        )
+                    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+                code, _ = await rejected(srv.address, chunks_of(recording, sha=sha))
+                assert code == grpc.StatusCode.INVALID_ARGUMENT
+            assert await srv.projects() == []
+
+    run(main)
+    after = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    assert [p for p in after if p not in before] in ([], [Path("data") / INCOMING_DIR])
+    assert project_uuid_of_name(recording.name) == uuid
+    with pytest.raises(UsageError):
+        run(HandoffClient("127.0.0.1:1").handoff, tmp_path / "not-a-uuid.h5")
+
+
+# ---------------------------------------------------------------- --watch decisions
+
+
+def test_watch_picks_closed_settled_files_not_handed_off() -> None:
+    a, b, c, d = (f"{uuid_mod.UUID(int=i)}.h5" for i in (1, 2, 3, 4))
+    now = 100_000_000_000
+    seen = [
+        FileFacts(a, 10, now - 5_000_000_000, closed=True),  # old and closed
+        FileFacts(b, 10, now - 100, closed=True),  # just closed, first sighting: wait
+        FileFacts(c, 10, now - 5_000_000_000, closed=False),  # being written
+        FileFacts(d, 20, now - 100, closed=True),  # unchanged since the previous poll
+        FileFacts("notes.h5", 10, 0, closed=True),  # not a recording
+    ]
+    previous = {d: FileFacts(d, 20, now - 100, closed=True)}
+    assert to_hand_off(seen, {}, previous, now) == [a, d]
+    done = {a: HandedOff("0" * 64, 10, now - 5_000_000_000, "x")}
+    assert to_hand_off(seen, done, previous, now) == [d]
+    changed = {a: HandedOff("0" * 64, 9, now - 5_000_000_000, "x")}  # size differs now
+    assert to_hand_off(seen, changed, previous, now) == [a, d]
+    assert state_from_json(state_to_json(done)) == done
+    with pytest.raises(ValueError):
+        state_from_json('{"version": 99, "handed_off": {}}')
+    with pytest.raises(ValueError):
+        state_from_json("not json")
