@@ -230,3 +230,28 @@ def test_bad_config_file(tmp_path: Path) -> None:
     cfg = tmp_path / "c.toml"
     cfg.write_text("flush_interval = -1\n")
     _bad(sensorvault("import", LUMINAR, "--out", tmp_path / "o", "--config", cfg), "flush_interval")
+
+
+def test_import_split_by_max_duration_of_log_time(tmp_path: Path) -> None:
+    """17.7 s of bag in parts of at most 5 s of log time: 4 complete parts."""
+    result = import_json(TILT, "--out", tmp_path / "out", "--max-duration", "5", "--topic", "/tf")
+    files = result["files"]
+    assert len(files) == 4
+    missions, rows = set(), 0
+    for k, entry in enumerate(files):
+        with ProjectReader(entry["path"]) as reader:
+            info = reader.info()
+            assert info.closed_cleanly and info.part == k
+            missions.add(info.mission)
+            series = reader.transforms()
+            assert {(s.parent, s.child) for s in series} == {
+                ("tilt_base", "tilt_axis"),
+                ("tilt_axis", "camera"),
+                ("tilt_axis", "laser"),
+            }
+            stamps = np.concatenate([s.stamps_ns for s in series])
+            assert (stamps.max() - stamps.min()) / 1e9 < 5.0 + 0.5
+            rows += sum(len(s.stamps_ns) for s in series)
+    assert len(missions) == 1
+    # every new part starts with the newest transform of each of the 3 pairs
+    assert rows == 711 + 3 * (len(files) - 1)
