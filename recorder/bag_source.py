@@ -45,14 +45,17 @@ class TopicSummary:
     as_object: bool  # decoded with the bag's own definition (differs from the recorder's)
 
 
-def _connection_matches(conn: Any, is2: bool, msgtype: str) -> bool:
+def _connection_matches(conn: Any, reader: AnyReader, msgtype: str) -> bool:
     """True when the raw bytes can be decoded with the recorder's own typestore."""
-    digest = str(getattr(conn, "digest", "") or "")
     if not ros_types.is_supported(msgtype):
         return True  # counted as unsupported by the router; no need to decode
-    if is2:
-        if not digest:
-            return True  # old rosbag2 without type hashes: trust the name
+    digest = str(getattr(conn, "digest", "") or "")
+    if reader.is2:
+        if not digest:  # Humble-era bags carry no type hash: hash the bag's definition
+            try:
+                digest = reader.typestore.hash_rihs01(conn.msgtype)
+            except Exception:
+                return True  # no definition in the bag either: trust the name
         try:
             return digest == ros_types.rihs01(msgtype)
         except Exception:
@@ -98,7 +101,7 @@ class BagSource:
                         count=sum(int(c.msgcount) for c in conns),
                         supported=ros_types.is_supported(msgtype),
                         as_object=not all(
-                            _connection_matches(c, reader.is2, msgtype) for c in conns
+                            _connection_matches(c, reader, msgtype) for c in conns
                         ),
                     )
                 )
@@ -160,7 +163,7 @@ class BagSource:
             meta: dict[int, tuple[str, bool]] = {}
             for c in conns:
                 msgtype = ros_types.normalize_msgtype(c.msgtype)
-                meta[id(c)] = (msgtype, not _connection_matches(c, reader.is2, msgtype))
+                meta[id(c)] = (msgtype, not _connection_matches(c, reader, msgtype))
             raw_encoding = Encoding.CDR if reader.is2 else Encoding.ROS1
             try:
                 for conn, t_ns, raw in reader.messages(connections=conns):

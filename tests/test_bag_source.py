@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import re
 from pathlib import Path
 
 import bagmaker as bm
@@ -223,9 +224,17 @@ def test_other_vision_msgs_revision_is_decoded_as_object(tmp_path: Path) -> None
         bm.Rec("/cam/detections", rt.DETECTION2D_ARRAY, bm.T0 + 2, arr),
     ]
     folder = bm.write_ros2_bag(tmp_path / "foxy", recs, typestore=ts)
+    expect = {"/cam/camera_info": False, "/cam/image_raw": False, "/cam/detections": True}
+    # Humble-era metadata has no type hashes: the bag's own definitions are hashed instead
+    hashless = bm.write_ros2_bag(tmp_path / "humble", recs, typestore=ts)
+    meta = hashless / "metadata.yaml"
+    text = meta.read_text()
+    hashes = re.compile(r"type_description_hash:\s*RIHS01_[0-9a-f]{64}")
+    assert len(hashes.findall(text)) == 3
+    meta.write_text(hashes.sub("type_description_hash: ''", text))
+    assert {s.topic: s.as_object for s in BagSource(hashless).topics()} == expect
     src = BagSource(folder)
-    flags = {s.topic: s.as_object for s in src.topics()}
-    assert flags == {"/cam/camera_info": False, "/cam/image_raw": False, "/cam/detections": True}
+    assert {s.topic: s.as_object for s in src.topics()} == expect
     ingest = FakeIngest()
     run(src, ingest)
     assert [e.encoding for e in ingest.items] == [Encoding.CDR, Encoding.CDR, Encoding.OBJECT]
