@@ -204,10 +204,6 @@ def _outcome_counter(stats: RecorderStats) -> OutcomeCallback:
     return on_outcome
 
 
-# Label kinds: recorder.sink names them by layout group ("images"), the writer by datum.
-_LABEL_KINDS = {"images": "image", "pointclouds": "pointcloud"}
-
-
 # ---------------------------------------------------------------- the session
 class RecordingSession:
     """One recording: run it with ``await session.run()`` (or :meth:`run_sync`)."""
@@ -292,10 +288,6 @@ class RecordingSession:
 
         def __getattr__(self, name: str) -> Any:
             return getattr(self._session._current_writer(), name)
-
-        def add_labels(self, data_uuid: str, kind: str, labels: Any) -> None:
-            writer = self._session._current_writer()
-            writer.add_labels(data_uuid, _LABEL_KINDS.get(kind, kind), labels)
 
     def _open_part(self) -> Any:
         part = len(self.files)

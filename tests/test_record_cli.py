@@ -31,7 +31,7 @@ def sensorvault(*args: str | Path, timeout: float = 120) -> subprocess.Completed
 def record_json(*args: str | Path) -> dict[str, Any]:
     proc = sensorvault("record", "--source", "synthetic", *args, "--json")
     assert proc.returncode == 0, proc.stderr
-    assert "Traceback" not in proc.stderr
+    assert proc.stderr == ""  # no TTY, no --progress: quiet
     result = json.loads(proc.stdout)
     assert isinstance(result, dict)
     return result
@@ -275,3 +275,30 @@ def test_config_file_drives_a_recording(tmp_path: Path) -> None:
         (ci,) = reader.intrinsics_uuids()
         assert reader.read_intrinsics(ci).max_viewing_distance == 3.0
         assert len(reader.image_uuids()) == 15
+
+
+def test_progress_lines_go_to_stderr_json_to_stdout(tmp_path: Path) -> None:
+    proc = sensorvault(
+        "record",
+        "--source",
+        "synthetic",
+        "--cameras",
+        "1",
+        "--width",
+        "32",
+        "--height",
+        "24",
+        "--duration",
+        "1",
+        "--no-realtime",
+        "--progress",
+        "--out",
+        tmp_path / "o",
+        "--json",
+    )
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["topics"]["/camera_0/image_raw"]["written"] == 15
+    lines = proc.stderr.strip().splitlines()
+    assert lines and all("msgs" in line for line in lines)
+    assert "15 written" not in proc.stdout

@@ -72,3 +72,71 @@ def test_thread_safe_counting() -> None:
         t.join()
     x = s.topic("/x")
     assert (x.received, x.written, x.bytes) == (8000, 8000, 8000)
+
+
+# ---------------------------------------------------------------- display (pure parts)
+def test_status_rows_and_line() -> None:
+    from recorder.display import status_line, status_rows
+
+    s = RecorderStats()
+    for _ in range(3):
+        s.count_received("/cam", 1024 * 1024)
+        s.count_written("/cam")
+    s.count_received("/cam", 1024 * 1024, accepted=False)
+    s.count_received("/tf", 0)
+    s.count_skipped("/tf")
+    rows = status_rows(s.snapshot())
+    assert rows == [
+        ("/cam", 4, 3, 1, 3.0),
+        ("/tf", 1, 0, 0, 0.0),
+        ("total", 5, 3, 1, 3.0),
+    ]
+    line = status_line(s.snapshot(), 2.0, queue_bytes=512 * 1024, total_messages=10)
+    assert "5/10 msgs" in line  # written + skipped + bad + dropped
+    assert "3 written" in line and "1 dropped" in line
+    assert "1.5 MiB/s" in line and "queue 0.5 MiB" in line
+    assert "\n" not in line
+
+
+def test_display_modes() -> None:
+    import io
+
+    from recorder.display import StatusDisplay, choose_mode
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    assert choose_mode(progress=False, stream=io.StringIO()) == "off"
+    assert choose_mode(progress=True, stream=io.StringIO()) == "lines"
+    assert choose_mode(progress=False, stream=Tty()) == "live"
+
+    s = RecorderStats()
+    s.count_received("/cam", 10)
+    buf = io.StringIO()
+    d = StatusDisplay(s, mode="lines", stream=buf)
+    d.start()
+    d.update()
+    d.stop()
+    lines = buf.getvalue().splitlines()
+    assert len(lines) == 2 and all("msgs" in ln for ln in lines)
+
+    quiet = io.StringIO()
+    off = StatusDisplay(s, mode="off", stream=quiet)
+    off.start()
+    off.update()
+    off.stop()
+    assert quiet.getvalue() == ""
+
+    tty = Tty()
+    live = StatusDisplay(s, mode="live", stream=tty, title="rec")
+    live.start()
+    live.update()
+    live.stop()
+    assert "/cam" in tty.getvalue()
+    bar = Tty()
+    progress = StatusDisplay(s, mode="live", stream=bar, total_messages=4, title="import")
+    progress.start()
+    progress.update()
+    progress.stop()
+    assert "import" in bar.getvalue()
