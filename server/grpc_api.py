@@ -266,14 +266,15 @@ def result_to_wire(res: QueryResult) -> query_pb2.Result:
         stamp_ns=int(rec.stamp_ns),
         frame_id=rec.frame_id,
         labels=[label_to_wire(lb) for lb in rec.labels],
-        missing_tf=rec.extent is None,
+        missing_tf=not rec.has_tf,
         intrinsics_uuid=rec.intrinsics_uuid or "",
     )
     if rec.extent is not None:
         msg.extent.points.extend(_point3(p) for p in np.asarray(rec.extent))
+    if rec.aabb is not None:
         msg.extent.aabb.CopyFrom(_aabb(rec.aabb))
-        if rec.sensor_position is not None:
-            msg.extent.sensor_position.CopyFrom(_point3(rec.sensor_position))
+    if rec.sensor_position is not None:
+        msg.extent.sensor_position.CopyFrom(_point3(rec.sensor_position))
     if isinstance(res.payload, Image):
         msg.image.CopyFrom(_image_payload(res.payload))
     elif isinstance(res.payload, PointCloud):

@@ -141,6 +141,7 @@ def load_project(uuid: str, path: Path) -> LoadedProject:
     t0 = time.perf_counter()
     try:
         summary = read_summary(path)
+        summary.info.uuid = uuid  # SEEREP's rule: the file name names the project
         index = ProjectIndex.build(summary, summary.info.frame_id)
     except Exception as err:  # any failure of one file must not stop the others
         raise LoadFailed(f"{path.name}: {type(err).__name__}: {err}") from err

@@ -273,12 +273,13 @@ class Vault:
         path = inside(self.data_dir, owner.path)
         from recorder.h5writer import add_labels_to_file
 
+        with H5_LOCK:  # the file first: the index never shows labels the file lacks
+            add_labels_to_file(path, uuid, new)
         with self._lock:
-            record = owner.index.get(uuid)
-            with H5_LOCK:
-                add_labels_to_file(path, uuid, new)
             owner.index.add_labels(uuid, new)
             record = owner.index.get(uuid)
+            if record is None:  # _owner checked it; the index never drops data
+                raise NotFound(f"project {owner.uuid} holds no datum {uuid}")
             return LabelOutcome(owner.uuid, uuid, record.kind, list(record.labels))
 
     def _owner(self, project: str, data_uuid: str) -> LoadedProject:

@@ -2,37 +2,40 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
+from server.auth import TOKEN_ENV
 from server.timeparse import format_time_ns
 from tests.server_data import INSTANCE, SEC, T0, Scene, write_scene
 
 CLI = [sys.executable, "-m", "recorder.cli"]
 
 
-@pytest.fixture(scope="module")
-def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Scene, dict]]:
-    folder = tmp_path_factory.mktemp("served")
-    scene = write_scene(folder, "cli")
-    (folder / "0d0e0f10-1112-4314-8516-171819202122.h5").write_bytes(b"corrupt")
+@contextlib.contextmanager
+def serving(folder: Path, *extra: str) -> Iterator[dict]:
+    """``sensorvault serve`` on a free port; yields its ready line; SIGTERM, exit 0 at the end."""
+    env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
     proc = subprocess.Popen(
-        [*CLI, "serve", "--data", str(folder), "--listen", "127.0.0.1:0", "--json-ready"],
+        [*CLI, "serve", "--data", str(folder), "--listen", "127.0.0.1:0", "--json-ready", *extra],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        env=env,
     )
     try:
         assert proc.stdout is not None
         line = proc.stdout.readline()
         assert line, proc.stderr.read() if proc.stderr else "server printed nothing"
-        ready = json.loads(line)
-        yield f"127.0.0.1:{ready['port']}", scene, ready
+        yield json.loads(line)
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -46,8 +49,18 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Scen
         assert "stopped" in stderr
 
 
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Scene, dict]]:
+    folder = tmp_path_factory.mktemp("served")
+    scene = write_scene(folder, "cli")
+    (folder / "0d0e0f10-1112-4314-8516-171819202122.h5").write_bytes(b"corrupt")
+    with serving(folder) as ready:
+        yield f"127.0.0.1:{ready['port']}", scene, ready
+
+
 def cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=60)
+    env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=60, env=env)
 
 
 def json_lines(text: str) -> list[dict]:
@@ -202,3 +215,20 @@ def test_label_unknown_uuid_and_unreachable_server(served: tuple[str, Scene, dic
     proc = cli("projects", "--server", "127.0.0.1:1")
     assert proc.returncode != 0 and "UNAVAILABLE" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_token_guards_labels(tmp_path: Path) -> None:
+    scene = write_scene(tmp_path, "token")
+    with serving(tmp_path, "--token", "s3cret") as ready:
+        address = f"127.0.0.1:{ready['port']}"
+        assert "sensorvault.v1.HandoffService" in ready["services"]
+        args = ["label", "--server", address, "--uuid", scene.images[0], "--category", "c"]
+        denied = cli(*args, "x")
+        assert denied.returncode != 0 and "UNAUTHENTICATED" in denied.stderr
+        wrong = cli(*args, "--token", "guess", "x")
+        assert wrong.returncode != 0 and "UNAUTHENTICATED" in wrong.stderr
+        ok = cli(*args, "--token", "s3cret", "x")
+        assert ok.returncode == 0, ok.stderr
+        assert "c=x" in ok.stdout
+        # Reading stays open.
+        assert cli("projects", "--server", address).returncode == 0

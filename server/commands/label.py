@@ -7,6 +7,7 @@ import json
 import math
 
 from recorder.errors import UsageError
+from server.auth import bearer_metadata, token_from
 from server.client import Client, new_label
 
 
@@ -17,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--category", required=True, metavar="C")
     parser.add_argument("--instance", default="", metavar="UUID", help="instance uuid")
     parser.add_argument("--confidence", type=float, default=float("nan"), help="0..1")
+    parser.add_argument(
+        "--token", default=None, help="bearer token of the server (default: $SENSORVAULT_TOKEN)"
+    )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument("names", nargs="+", metavar="NAME", help="label names to add")
 
@@ -25,7 +29,8 @@ def run(args: argparse.Namespace) -> int:
     if not math.isnan(args.confidence) and not 0.0 <= args.confidence <= 1.0:
         raise UsageError("--confidence must be within 0..1")
     labels = [new_label(n, args.instance, args.confidence) for n in args.names]
-    with Client(args.server) as client:
+    metadata = bearer_metadata(token_from(args.token))
+    with Client(args.server, metadata=metadata) as client:
         resp = client.add_labels(args.uuid, args.category, labels, project=args.project)
     if args.json:
         print(

@@ -34,6 +34,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="print the ready line as one JSON object (with the bound port and the load report)",
     )
+    parser.add_argument(
+        "--token",
+        default=None,
+        help="bearer token the writing services (handoff, labels) require "
+        "(default: $SENSORVAULT_TOKEN; open when neither is set)",
+    )
+    parser.add_argument(
+        "--no-handoff", action="store_true", help="do not accept project files over gRPC"
+    )
     parser.add_argument("--verbose", "-v", action="store_true", help="log every loaded file")
 
 
@@ -66,6 +75,15 @@ def run(args: argparse.Namespace) -> int:
     def on_ready(running: RunningServer, report: LoadReport) -> None:
         print(ready_line(running, report, args.json_ready), flush=True)
 
+    from server.auth import TokenInterceptor, token_from
+
+    extra = []
+    if not args.no_handoff:
+        from server.grpc_handoff import handoff_services
+
+        extra.append(handoff_services())
+    interceptors = [TokenInterceptor(token_from(args.token))]
+
     async def main() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
@@ -77,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
             max_message_bytes=args.max_message_mib * MIB,
             stop=stop,
             on_ready=on_ready,
+            interceptors=interceptors,
+            extra_services=extra,
         )
 
     asyncio.run(main())
