@@ -117,13 +117,15 @@ def bounding_box(
         return np.zeros(6, dtype=layout.DTYPE_BOUNDINGBOX)
     if view.size == 0:
         return np.zeros(6, dtype=layout.DTYPE_BOUNDINGBOX)
-    xyz = np.empty((view.size, 3), dtype=np.float64)
-    for i, axis in enumerate(_AXES):
-        xyz[:, i] = view[axis].reshape(-1)
-    finite = np.isfinite(xyz).all(axis=1)
-    if not finite.any():
-        return np.zeros(6, dtype=layout.DTYPE_BOUNDINGBOX)
-    good = xyz[finite] if not finite.all() else xyz
-    lo = _down(good.min(axis=0))
-    hi = _up(good.max(axis=0))
+    # One contiguous column per axis (1-D reductions are much faster than axis=0 ones);
+    # float32 clouds stay float32, anything else is widened to float64.
+    work = np.float32 if all(view.dtype[a] == np.float32 for a in _AXES) else np.float64
+    cols = [np.ascontiguousarray(view[a].reshape(-1), dtype=work) for a in _AXES]
+    finite = np.isfinite(cols[0]) & np.isfinite(cols[1]) & np.isfinite(cols[2])
+    if not finite.all():
+        if not finite.any():
+            return np.zeros(6, dtype=layout.DTYPE_BOUNDINGBOX)
+        cols = [c[finite] for c in cols]
+    lo = _down(np.array([c.min() for c in cols], dtype=np.float64))
+    hi = _up(np.array([c.max() for c in cols], dtype=np.float64))
     return np.concatenate([lo, hi]).astype(layout.DTYPE_BOUNDINGBOX)

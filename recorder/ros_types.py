@@ -168,8 +168,13 @@ def ros1_md5(msgtype: str) -> str:
 
 
 # ---------------------------------------------------------------- decoding
-def deserialize(env: Envelope) -> object:
-    """The message object of an envelope; :class:`DecodeError` for anything undecodable."""
+def deserialize(env: Envelope, msgtype: str | None = None) -> object:
+    """The message object of an envelope; :class:`DecodeError` for anything undecodable.
+
+    ``msgtype`` overrides ``env.msgtype`` (callers pass the normalized name they already
+    computed; by default the envelope's name is normalized here).
+    """
+    typename = msgtype if msgtype is not None else normalize_msgtype(env.msgtype)
     if env.encoding is Encoding.OBJECT:
         if env.payload is None:
             raise DecodeError(f"{env.topic}: empty message object")
@@ -184,9 +189,9 @@ def deserialize(env: Envelope) -> object:
         payload = bytes(payload)
     try:
         if env.encoding is Encoding.CDR:
-            return TYPESTORE.deserialize_cdr(payload, env.msgtype)
+            return TYPESTORE.deserialize_cdr(payload, typename)
         if env.encoding is Encoding.ROS1:
-            return ROS1_TYPESTORE.deserialize_ros1(payload, env.msgtype)
+            return ROS1_TYPESTORE.deserialize_ros1(payload, typename)
     except Exception as err:  # SerdeError, KeyError (unknown type), IndexError, ...
-        raise DecodeError(f"{env.topic}: cannot decode {env.msgtype}: {err}") from err
+        raise DecodeError(f"{env.topic}: cannot decode {typename}: {err}") from err
     raise DecodeError(f"{env.topic}: unknown encoding {env.encoding!r}")

@@ -246,7 +246,7 @@ class MessageRouter:
             self._final(env.topic, "skipped")
             return RouteResult.SKIPPED_UNSUPPORTED
         try:
-            msg = ros_types.deserialize(env)
+            msg = ros_types.deserialize(env, msgtype)
         except DecodeError:
             self._final(env.topic, "bad")
             return RouteResult.BAD

@@ -465,3 +465,11 @@ def test_label_kinds_are_the_writers() -> None:
     from recorder import h5writer
 
     assert (KIND_IMAGE, KIND_POINTCLOUD) == (h5writer.KIND_IMAGE, h5writer.KIND_POINTCLOUD)
+
+
+def test_ros1_style_type_names_are_normalized() -> None:
+    router, sink = make()
+    e = env("/tf", rt.TF_MESSAGE, bm.tf_msg([bm.transform_stamped(bm.T0, "a", "b", (1, 2, 3))]))
+    legacy = Envelope(e.topic, "tf2_msgs/TFMessage", e.payload, e.encoding, 0, e.nbytes)
+    assert router.route(legacy) is RouteResult.WRITTEN
+    assert [(t.parent, t.child) for t in sink.transforms] == [("a", "b")]
