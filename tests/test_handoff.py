@@ -12,10 +12,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hashlib
+import json
 import os
+import signal
+import subprocess
 import uuid as uuid_mod
 import zlib
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -556,3 +559,77 @@ def test_watch_picks_closed_settled_files_not_handed_off() -> None:
         state_from_json('{"version": 99, "handed_off": {}}')
     with pytest.raises(ValueError):
         state_from_json("not json")
+
+
+# ---------------------------------------------------------------- the CLI, real processes
+
+
+@contextlib.contextmanager
+def serve_process(data: Path, token: str | None = None) -> Iterator[str]:
+    cmd = ["sensorvault", "serve", "--data", str(data), "--listen", "127.0.0.1:0", "--json-ready"]
+    if token:
+        cmd += ["--token", token]
+    env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout is not None
+        ready = json.loads(proc.stdout.readline())
+        yield ready["address"]
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def handoff_cli(*args: str, token: str | None = None) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
+    if token:
+        env[TOKEN_ENV] = token
+    return subprocess.run(
+        ["sensorvault", "handoff", *args], capture_output=True, text=True, env=env, timeout=120
+    )
+
+
+def test_cli_handoff_and_watch_only_closed_recordings(tmp_path: Path, data: Path) -> None:
+    robot = tmp_path / "robot"
+    robot.mkdir()
+    first = write_project(robot, seed=1)
+    open_uuid = str(uuid_mod.uuid4())
+    writer = ProjectWriter(
+        robot / layout.file_name(open_uuid), project_uuid=open_uuid, name="live", frame_id="map"
+    )
+    try:
+        with serve_process(data, token="tok") as address:
+            refused = handoff_cli(str(first), "--server", address)
+            assert refused.returncode != 0
+            assert "UNAUTHENTICATED" in refused.stderr
+            assert len(refused.stderr.strip().splitlines()) == 1  # one line, no traceback
+
+            res = handoff_cli(
+                "--watch", str(robot), "--once", "--json", "--server", address, token="tok"
+            )
+            assert res.returncode == 0, res.stderr
+            summary = json.loads(res.stdout)
+            assert summary["projects"] == [first.name[:-3]]  # the open recording is not picked
+            assert summary["bytes"] == first.stat().st_size
+            state = state_from_json((robot / ".sensorvault-handoff.json").read_text())
+            assert list(state) == [first.name]
+
+            writer.close()  # the recording is closed now: the next pass takes it, only it
+            res = handoff_cli(
+                "--watch", str(robot), "--once", "--json", "--server", address, token="tok"
+            )
+            assert res.returncode == 0, res.stderr
+            assert json.loads(res.stdout)["projects"] == [open_uuid]
+
+            again = handoff_cli(str(first), "--json", "--server", address, "--token", "tok")
+            assert again.returncode == 0, again.stderr
+            assert json.loads(again.stdout)["handoffs"][0]["already_present"] is True
+            assert sorted(p.name for p in data.glob("*.h5")) == sorted(
+                [first.name, layout.file_name(open_uuid)]
+            )
+    finally:
+        writer.close()
