@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from recorder import layout
@@ -15,7 +16,8 @@ from recorder.h5reader import ProjectReader
 from server.errors import InvalidArgument, LoadFailed, PermissionDenied
 from server.loader import load_directory, project_files
 from server.query import DataKind, Query
-from server.vault import Vault
+from server.tf import quat_to_matrix
+from server.vault import Vault, matrix_to_quaternion
 from tests.seerep_fixture import write_seerep_file
 from tests.server_data import write_scene
 
@@ -187,3 +189,31 @@ def test_recorded_synthetic_file(tmp_path: Path) -> None:
     records = vault.select(Query(kind=DataKind.IMAGE))
     assert len(records) == sum(s.image_count for s in vault.projects())
     assert os.path.getsize(report.projects[0].path) > 0
+
+
+def test_payload_reads_stay_inside_the_folder(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    data.mkdir()
+    scene = write_scene(data, "swap")
+    vault, _ = Vault.open(data)
+    [record] = vault.select(Query(uuids=(scene.clouds[0],)))
+    assert vault.load(record).payload is not None
+    # The file is swapped for a symlink to a copy outside the folder after loading.
+    outside = tmp_path / "outside.h5"
+    scene.path.rename(outside)
+    scene.path.symlink_to(outside)
+    with pytest.raises(PermissionDenied, match="outside the data folder"):
+        vault.load(record)
+
+
+def test_matrix_to_quaternion_round_trip() -> None:
+    rng = np.random.default_rng(3)
+    quats = rng.normal(size=(200, 4))
+    quats = np.vstack([quats, [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1],
+                               [0.7071068, 0, 0, 0.7071068]]])
+    for q in quats:
+        q = q / np.linalg.norm(q)
+        if q[3] < 0:
+            q = -q
+        got = np.array(matrix_to_quaternion(quat_to_matrix(q)))
+        assert np.allclose(got, q, atol=1e-9) or np.allclose(got, -q, atol=1e-9)
