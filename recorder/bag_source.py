@@ -235,6 +235,7 @@ class BagSource:
         thread_done = asyncio.ensure_future(asyncio.to_thread(worker))
         stop_wait = asyncio.ensure_future(stop.wait())
         sent = 0
+        get: asyncio.Future[list[Envelope] | BaseException | None] | None = None
         try:
             while True:
                 get = asyncio.ensure_future(batches.get())
@@ -262,6 +263,8 @@ class BagSource:
         finally:
             halt.set()
             stop_wait.cancel()
+            if get is not None and not get.done():
+                get.cancel()
             # Let the worker see the halt flag and finish before returning.
             while not thread_done.done():
                 while not batches.empty():

@@ -310,3 +310,24 @@ def test_bag_to_project_file(tmp_path: Path) -> None:
         np.testing.assert_array_equal(
             c.boundingbox, np.concatenate([good.min(axis=0), good.max(axis=0)])
         )
+
+
+def test_cancelled_run_finishes_cleanly() -> None:
+    class Stuck(FakeIngest):
+        async def put(self, env: Envelope) -> bool:
+            self.items.append(env)
+            if len(self.items) >= 3:
+                await asyncio.Event().wait()  # never returns: a queue that never drains
+            return True
+
+    async def main() -> tuple[bool, int]:
+        ingest = Stuck()
+        task = asyncio.ensure_future(BagSource(TILT).run(ingest, ingest.stop))
+        while len(ingest.items) < 3:
+            await asyncio.sleep(0)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        return task.cancelled(), len(ingest.items)
+
+    assert asyncio.run(main()) == (True, 3)
