@@ -63,6 +63,8 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
     ) -> handoff_pb2.UploadResponse:
         session: UploadSession | None = None
         header: UploadHeader | None = None
+        # One chunk is written (in a worker thread) while the next one is received.
+        pending: asyncio.Future[None] | None = None
         try:
             async for chunk in request_iterator:
                 if session is None:
@@ -76,17 +78,27 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
                     session = await asyncio.to_thread(
                         self._service.begin, header, int(chunk.offset)
                     )
-                await asyncio.to_thread(
-                    session.write, int(chunk.offset), chunk.data, int(chunk.crc32)
+                if pending is not None:
+                    await pending
+                pending = asyncio.ensure_future(
+                    asyncio.to_thread(session.write, int(chunk.offset), chunk.data, chunk.crc32)
                 )
             if session is None:
                 raise InvalidArgument("empty upload: no UploadChunk was sent")
+            if pending is not None:
+                await pending
             return _response(await asyncio.to_thread(session.commit))
         except ServerError as err:
             if header is not None:
                 self._service.record_rejection(header.sha256, header.size, err)
             raise
         finally:
+            if pending is not None and not pending.done():
+                # Cancelled (client gone, server stopping): let the write in flight end first,
+                # so nothing is written to the partial file after this call ended.
+                await asyncio.wait([pending])
+            if pending is not None and pending.done() and not pending.cancelled():
+                pending.exception()  # retrieved: an error here was superseded by the first one
             if session is not None:
                 session.close()
 

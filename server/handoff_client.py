@@ -278,27 +278,30 @@ class HandoffClient:
             header = handoff_pb2.UploadHeader(name=outcome.path.name, sha256=sha, size=size)
             try:
                 with open(outcome.path, "rb") as f:
-                    f.seek(offset)
-                    index = 0
-                    first = True
-                    while first or offset < size:
-                        data, crc = _read_chunk(f, min(self.chunk_size, size - offset))
-                        if not data and offset < size:
-                            raise UsageError(f"{outcome.path}: file shrank during the handoff")
-                        msg = handoff_pb2.UploadChunk(offset=offset, data=data, crc32=crc)
-                        if first:
-                            msg.header.CopyFrom(header)
-                            first = False
-                        await call.write(msg)
-                        offset += len(data)
-                        sent[0] += len(data)
-                        index += 1
-                        if progress is not None:
-                            progress(offset, size)
-                        if chunk_hook is not None:
-                            maybe = chunk_hook(offset, index)
-                            if inspect.isawaitable(maybe):
-                                await maybe
+                    reader = _ChunkReader(f, offset, size, self.chunk_size)
+                    try:
+                        index = 0
+                        while True:
+                            data, crc = await reader.next()
+                            if not data and offset < size:
+                                raise UsageError(f"{outcome.path}: file shrank during the handoff")
+                            msg = handoff_pb2.UploadChunk(offset=offset, data=data, crc32=crc)
+                            if index == 0:
+                                msg.header.CopyFrom(header)
+                            await call.write(msg)
+                            offset += len(data)
+                            sent[0] += len(data)
+                            index += 1
+                            if progress is not None:
+                                progress(offset, size)
+                            if chunk_hook is not None:
+                                maybe = chunk_hook(offset, index)
+                                if inspect.isawaitable(maybe):
+                                    await maybe
+                            if offset >= size:
+                                break
+                    finally:
+                        await reader.aclose()
                 await call.done_writing()
             except asyncio.InvalidStateError:
                 pass  # the call already ended (the server answered early); its status follows
@@ -306,3 +309,30 @@ class HandoffClient:
                 call.cancel()
                 raise
             return await call
+
+
+class _ChunkReader:
+    """Reads a file's chunks (with their crc32) one ahead, in a worker thread."""
+
+    def __init__(self, f: BinaryIO, offset: int, size: int, chunk_size: int) -> None:
+        f.seek(offset)
+        self._f = f
+        self._left = size - offset
+        self._chunk = chunk_size
+        self._ahead: asyncio.Future[tuple[bytes, int]] = self._read()
+
+    def _read(self) -> asyncio.Future[tuple[bytes, int]]:
+        n = min(self._chunk, self._left)
+        self._left -= n
+        return asyncio.ensure_future(asyncio.to_thread(_read_chunk, self._f, n))
+
+    async def next(self) -> tuple[bytes, int]:
+        data, crc = await self._ahead
+        self._ahead = self._read()
+        return data, crc
+
+    async def aclose(self) -> None:
+        """Waits for the read in flight (the file closes after this)."""
+        await asyncio.wait([self._ahead])
+        if not self._ahead.cancelled():
+            self._ahead.exception()
