@@ -24,6 +24,9 @@ from recorder.pointcloud import bounding_box
 # uuid5 namespace for detection ids that are not UUIDs themselves.
 INSTANCE_NAMESPACE: Final = uuid_mod.uuid5(uuid_mod.NAMESPACE_URL, "sensorvault:instance")
 
+# tf2 (BufferCore::setTransform) rejects quaternions whose squared norm is off by more.
+QUATERNION_TOLERANCE: Final = 0.01
+
 # Horizontal field of view assumed for placeholder intrinsics (no usable CameraInfo).
 PLACEHOLDER_HFOV_DEG: Final = 90.0
 
@@ -229,8 +232,9 @@ def pointcloud_from_ros(msg: Any, uuid: str) -> PointCloud:
 def transforms_from_ros(msg: Any, static: bool) -> list[Transform]:
     """tf2_msgs/TFMessage (or ROS 1 tf/tfMessage) -> Transforms.
 
-    Entries with an empty parent or child frame, parent == child, or non-finite numbers are
-    left out (one broken entry does not cost the others).
+    Entries with an empty parent or child frame, parent == child, non-finite numbers or a
+    quaternion that is not unit length (tf2's rule: ``|q|^2`` off by more than
+    :data:`QUATERNION_TOLERANCE`) are left out; one broken entry does not cost the others.
     """
     out: list[Transform] = []
     for ts in msg.transforms:
@@ -243,6 +247,8 @@ def transforms_from_ros(msg: Any, static: bool) -> list[Transform]:
             continue
         if not all(math.isfinite(v) for v in (*translation, *rotation)):
             continue
+        if abs(sum(v * v for v in rotation) - 1.0) > QUATERNION_TOLERANCE:
+            continue  # tf2 rejects these too (TF_DENORMALIZED_QUATERNION)
         out.append(
             Transform(
                 stamp_ns=header.stamp_ns,

@@ -309,7 +309,10 @@ def test_tf_invalid_entries_left_out() -> None:
     same = bm.transform_stamped(bm.T0, "a", "/a", (1.0, 2.0, 3.0))
     empty = bm.transform_stamped(bm.T0, "", "b", (1.0, 2.0, 3.0))
     nan = bm.transform_stamped(bm.T0, "a", "b", (float("nan"), 0.0, 0.0))
-    tfs = convert.transforms_from_ros(bm.tf_msg([same, good, empty, nan]), static=True)
+    zero_q = bm.transform_stamped(bm.T0, "a", "b", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    long_q = bm.transform_stamped(bm.T0, "a", "b", (0.0, 0.0, 0.0), (0.0, 0.0, 0.2, 1.0))
+    msg = bm.tf_msg([same, good, empty, nan, zero_q, long_q])
+    tfs = convert.transforms_from_ros(msg, static=True)
     assert [(t.parent, t.child, t.static, t.translation) for t in tfs] == [
         ("odom", "base", True, (1.0, 2.0, 3.0))
     ]
