@@ -86,10 +86,14 @@ def _np_str(value: str) -> np.ndarray:
 
 
 def _attr(gid: Any, name: bytes, tid: Any, value: np.ndarray) -> None:
-    """Create attribute ``name`` of file type ``tid`` on object ``gid`` and write ``value``."""
+    """Create attribute ``name`` of type ``tid`` on object ``gid`` and write ``value``.
+
+    For numbers ``value``'s dtype matches ``tid`` (little-endian), which is then also the
+    memory type: no per-call type lookup. Strings go through h5py's own conversion.
+    """
     space = _SCALAR if value.ndim == 0 else h5s.create_simple(value.shape)
     attr = h5a.create(gid, name, tid, space)
-    attr.write(value)
+    attr.write(value, mtype=None if tid is _Types.STR else tid)
 
 
 def _a_i64(gid: Any, name: str, v: int) -> None:
@@ -128,10 +132,20 @@ def _as_u8(data: np.ndarray | bytes | memoryview) -> np.ndarray:
     return np.frombuffer(data, dtype=np.uint8)
 
 
+def _untimed(kind: Any) -> Any:
+    plist = h5p.create(kind)
+    plist.set_obj_track_times(False)
+    return plist
+
+
+_DCPL = _untimed(h5p.DATASET_CREATE)  # contiguous (the default), no filters, no mtime
+_GCPL = _untimed(h5p.GROUP_CREATE)
+
+
 def _raw_dataset(gid: Any, name: str, data: np.ndarray) -> None:
     """A contiguous, unfiltered uint8 1-D dataset holding ``data``."""
     space = h5s.create_simple((data.size,))
-    dset = h5d.create(gid, name.encode(), _Types.U8, space)
+    dset = h5d.create(gid, name.encode(), _Types.U8, space, dcpl=_DCPL)
     if data.size:
         dset.write(h5s.ALL, h5s.ALL, data)
 
@@ -524,7 +538,7 @@ class ProjectWriter:
         uid = L.canonical_uuid(uuid)
         if uid in self._kinds:
             raise WriterError(f"{self._path}: uuid {uid} already written ({self._kinds[uid]})")
-        gid = h5g.create(self._g[top], uid.encode())
+        gid = h5g.create(self._g[top], uid.encode(), gcpl=_GCPL)
         self._kinds[uid] = kind
         return gid
 
