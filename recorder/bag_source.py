@@ -100,9 +100,7 @@ class BagSource:
                         msgtype=msgtype,
                         count=sum(int(c.msgcount) for c in conns),
                         supported=ros_types.is_supported(msgtype),
-                        as_object=not all(
-                            _connection_matches(c, reader, msgtype) for c in conns
-                        ),
+                        as_object=not all(_connection_matches(c, reader, msgtype) for c in conns),
                     )
                 )
             if reader.message_count:

@@ -175,6 +175,11 @@ def _new_uuid() -> str:
 
 
 class MessageRouter:
+    """Routes envelopes of one recording into a sink (see the module docstring).
+
+    Not thread-safe: one thread (the session's writer loop) calls every method.
+    """
+
     def __init__(
         self,
         sink: Sink,
