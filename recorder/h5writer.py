@@ -33,7 +33,7 @@ import os
 import re
 import resource
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, TypeVar
@@ -745,7 +745,7 @@ class ProjectWriter:
             series.pending.clear()
 
     # ------------------------------------------------------------ labels
-    def add_labels(self, data_uuid: str, kind: str, labels: list[Label]) -> None:
+    def add_labels(self, data_uuid: str, kind: str, labels: Sequence[Label]) -> None:
         """Append labels to an image or point cloud written earlier in this file."""
         if kind not in _KIND_GROUP:
             raise WriterError(f"label kind must be 'image' or 'pointcloud', got {kind!r}")
@@ -756,7 +756,7 @@ class ProjectWriter:
                 raise WriterError(f"{self._path}: no {kind} {uid} in this file")
             self._guard("labels", lambda: self._add_labels_locked(uid, kind, labels))
 
-    def _add_labels_locked(self, uid: str, kind: str, labels: list[Label]) -> None:
+    def _add_labels_locked(self, uid: str, kind: str, labels: Sequence[Label]) -> None:
         if not labels:
             return
         group = self._f[_KIND_GROUP[kind]][uid]
@@ -837,7 +837,9 @@ def discard_changes(f: h5py.File) -> None:
         os.close(null)
 
 
-def add_labels_to_file(path: str | os.PathLike[str], data_uuid: str, labels: list[Label]) -> str:
+def add_labels_to_file(
+    path: str | os.PathLike[str], data_uuid: str, labels: Sequence[Label]
+) -> str:
     """Add labels to an image or point cloud of a closed file; returns its kind.
 
     Labels are merged (appended) per category, and the summary labels table, when present,
