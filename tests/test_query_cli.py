@@ -232,3 +232,16 @@ def test_token_guards_labels(tmp_path: Path) -> None:
         assert "c=x" in ok.stdout
         # Reading stays open.
         assert cli("projects", "--server", address).returncode == 0
+
+
+def test_serve_refuses_a_busy_port_in_one_line(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = cli("serve", "--data", str(tmp_path), "--listen", f"127.0.0.1:{port}")
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert f"cannot listen on 127.0.0.1:{port}" in proc.stderr

@@ -6,9 +6,14 @@ import argparse
 import asyncio
 import json
 import logging
+import os
 import signal
 import sys
 from pathlib import Path
+
+# gRPC core logs bind failures itself; the command reports them as one line instead. Must be
+# set before grpc is imported; GRPC_VERBOSITY=debug still works when a user sets it.
+os.environ.setdefault("GRPC_VERBOSITY", "NONE")
 
 from recorder.errors import UsageError
 from server.app import DEFAULT_LISTEN, RunningServer, parse_listen, serve
