@@ -239,6 +239,7 @@ def _category_datasets(labels: list[Label]) -> dict[str, np.ndarray]:
 
 
 _TMP_PREFIX: Final = ".sv_tmp_"
+_ALL_LABEL_PREFIXES: Final = (*L.LABEL_PREFIXES, L.LABEL_CONFIDENCE_PREFIX)
 
 
 def stage_labels(group: h5py.Group, labels: Iterable[Label]) -> list[tuple[str, str]]:
@@ -247,12 +248,8 @@ def stage_labels(group: h5py.Group, labels: Iterable[Label]) -> list[tuple[str, 
     Existing labels of a category are kept and the new ones appended. Nothing visible changes
     until :func:`commit_staged` moves the links.
     """
-    by_cat: dict[str, list[Label]] = {}
-    for lb in labels:
-        cat = L.label_category_name(lb.category)
-        by_cat.setdefault(cat, []).append(lb if lb.category == cat else _with_category(lb, cat))
     moves: list[tuple[str, str]] = []
-    for cat, new in by_cat.items():
+    for cat, new in by_category(labels).items():
         old = read_category(group, cat) if (L.LABEL_PREFIX + cat) in group else []
         for prefix, arr in _category_datasets(old + new).items():
             final = prefix + cat
@@ -262,6 +259,30 @@ def stage_labels(group: h5py.Group, labels: Iterable[Label]) -> list[tuple[str, 
             group.create_dataset(tmp, data=arr)
             moves.append((tmp, final))
     return moves
+
+
+def by_category(labels: Iterable[Label]) -> dict[str, list[Label]]:
+    """Labels grouped by their sanitized category (``layout.label_category_name``)."""
+    out: dict[str, list[Label]] = {}
+    for lb in labels:
+        cat = L.label_category_name(lb.category)
+        out.setdefault(cat, []).append(lb if lb.category == cat else _with_category(lb, cat))
+    return out
+
+
+def _write_category(gid: Any, cat: str, labels: list[Label]) -> None:
+    """The label datasets of one category, low-level (the writer's hot path)."""
+    for prefix, arr in _category_datasets(labels).items():
+        if arr.dtype.kind == "O":
+            tid, mtype = _Types.STR, None
+        elif arr.dtype == L.DTYPE_LABEL_ID:
+            tid = mtype = _Types.I32
+        else:
+            tid = mtype = _Types.F32
+        space = _SCALAR if arr.ndim == 0 else h5s.create_simple(arr.shape)
+        dset = h5d.create(gid, (prefix + cat).encode(), tid, space, dcpl=_DCPL)
+        if arr.size:
+            dset.write(h5s.ALL, h5s.ALL, arr, mtype=mtype)
 
 
 def commit_staged(group: h5py.Group, moves: list[tuple[str, str]]) -> None:
@@ -624,7 +645,7 @@ class ProjectWriter:
             )
         )
         if img.labels:
-            self._add_labels_locked(uid, KIND_IMAGE, img.labels)
+            self._add_labels_locked(uid, KIND_IMAGE, img.labels, gid)
 
     def write_pointcloud(self, pc: PointCloud) -> None:
         data = _as_u8(pc.data)
@@ -681,7 +702,7 @@ class ProjectWriter:
             )
         )
         if pc.labels:
-            self._add_labels_locked(uid, KIND_POINTCLOUD, pc.labels)
+            self._add_labels_locked(uid, KIND_POINTCLOUD, pc.labels, gid)
 
     def write_transform(self, tf: Transform) -> None:
         """Buffer one transform row; rows reach the file at the next flush (or close)."""
@@ -756,11 +777,24 @@ class ProjectWriter:
                 raise WriterError(f"{self._path}: no {kind} {uid} in this file")
             self._guard("labels", lambda: self._add_labels_locked(uid, kind, labels))
 
-    def _add_labels_locked(self, uid: str, kind: str, labels: Sequence[Label]) -> None:
+    def _add_labels_locked(
+        self, uid: str, kind: str, labels: Sequence[Label], gid: Any = None
+    ) -> None:
+        """Merge labels into a data group of this file (written before the next flush, so
+        no temp-name dance is needed: nothing reaches the disk in between)."""
         if not labels:
             return
-        group = self._f[_KIND_GROUP[kind]][uid]
-        commit_staged(group, stage_labels(group, labels))
+        if gid is None:
+            gid = h5g.open(self._g[_KIND_GROUP[kind]], uid.encode())
+        for cat, new in by_category(labels).items():
+            names = [(prefix + cat).encode() for prefix in _ALL_LABEL_PREFIXES]
+            merged = new
+            if names[0] in gid:
+                merged = read_category(h5py.Group(gid), cat) + new
+                for name in names:
+                    if name in gid:
+                        gid.unlink(name)
+            _write_category(gid, cat, merged)
         self._label_rows.extend(label_rows(uid, kind, labels))
 
     # ------------------------------------------------------------ flush / close
