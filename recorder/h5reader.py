@@ -60,6 +60,8 @@ def describe_open_error(path: str | os.PathLike[str], err: BaseException) -> str
             f"{path}: file is marked open for writing by a writer that did not close it "
             f"(run `sensorvault recover`)"
         )
+    if "unable to lock file" in low:
+        return f"{path}: in use by another process (a writer still running?)"
     if "signature" in low or "not an hdf5" in low:
         return f"{path}: not an HDF5 file"
     return f"{path}: cannot open HDF5 file: {text.splitlines()[0] if text else err!r}"

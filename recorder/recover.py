@@ -19,10 +19,13 @@ A readable message is never removed.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import fcntl
 import os
 import shutil
 import subprocess
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -84,6 +87,27 @@ def _try_open_ro(path: Path) -> tuple[bool, str]:
     return True, ""
 
 
+@contextlib.contextmanager
+def _exclusive(path: Path) -> Iterator[None]:
+    """Hold an exclusive flock on ``path`` (libhdf5 writers hold one while the file is
+    open), so a file still being written is never patched."""
+    try:
+        fh = open(path, "rb")  # noqa: SIM115 - held for the duration of the block
+    except OSError as err:
+        raise RecoverError(f"{path}: cannot open: {err}") from err
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            raise RecoverError(
+                f"{path}: in use by another process (a writer still running?); "
+                f"stop it before recovering"
+            ) from err
+        yield
+    finally:
+        fh.close()
+
+
 def _h5clear(path: Path) -> bool:
     exe = shutil.which("h5clear")
     if exe is None:
@@ -107,6 +131,8 @@ def recover(path: str | os.PathLike[str]) -> RecoverResult:
         raise RecoverError(f"{p}: cannot read: {err}") from err
     if sb is None:
         raise LayoutError(f"{p}: not an HDF5 file (no superblock signature)")
+    with _exclusive(p):
+        pass  # refuse early while a writer still holds the file
     result = RecoverResult(path=os.fspath(p), needed_repair=False, message="")
     size = p.stat().st_size
     flags_set = sb.version in (2, 3) and sb.status_flags != 0
@@ -129,11 +155,12 @@ def recover(path: str | os.PathLike[str]) -> RecoverResult:
 
     result.needed_repair = True
     try:
-        if flags_set:
-            result.flags_cleared = clear_status_flags(p)
-        if truncated:
-            os.truncate(p, sb.stored_eof)
-            result.padded_bytes = sb.stored_eof - size
+        with _exclusive(p):
+            if flags_set:
+                result.flags_cleared = clear_status_flags(p)
+            if truncated:
+                os.truncate(p, sb.stored_eof)
+                result.padded_bytes = sb.stored_eof - size
     except OSError as err:
         raise RecoverError(f"{p}: cannot repair the superblock / length: {err}") from err
     opens, reason = _try_open_ro(p)

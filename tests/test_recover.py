@@ -24,7 +24,7 @@ import pytest
 from h5py import h5f
 
 from recorder.cli import main as cli_main
-from recorder.errors import LayoutError
+from recorder.errors import LayoutError, RecoverError
 from recorder.h5reader import ProjectReader
 from recorder.h5writer import ProjectWriter
 from recorder.model import Header, Image, Transform
@@ -306,6 +306,29 @@ def test_superblock_checksum_is_libhdf5s_lookup3(tmp_path: Path) -> None:
     corrupted = bytearray(head)
     corrupted[20] ^= 0xFF
     assert not checksum_ok(bytes(corrupted), sb)
+
+
+def test_a_file_still_being_written_is_not_touched(tmp_path: Path) -> None:
+    path = new_file(tmp_path)
+    proc = subprocess.Popen(
+        writer_cmd(tmp_path, path, 1024, -1, 2, "all"), stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None
+        assert int(proc.stdout.readline()) > 0  # open, written and flushed once
+        with pytest.raises(RecoverError, match="in use by another process"):
+            recover(path)
+        with pytest.raises(LayoutError, match="in use by another process"):
+            ProjectReader(path)
+        sb = read_superblock(path)
+        assert sb is not None and sb.status_flags != 0  # the live writer's mark, untouched
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+        if proc.stdout is not None:
+            proc.stdout.close()
+    assert recover(path).needed_repair
+    h5tools_ok(path)
 
 
 # ---------------------------------------------------------------- clean files, bad input
