@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -498,3 +499,25 @@ def test_add_labels_to_file_killed_leaves_old_labels(tmp_path: Path, where: str)
     with ProjectReader(w.path) as r:
         assert [lb.name for lb in r.read_image(img.uuid).labels] == ["car", "bus"]
         assert len(r.index_tables().labels) == 2
+
+
+def test_info_command_on_a_seerep_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from recorder.cli import main as cli_main
+
+    path = tmp_path / f"{uuid.uuid4()}.h5"
+    write_seerep_file(path)
+    assert cli_main(["info", str(path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["name"] == "seerep-project" and info["closed_cleanly"] is False
+    assert info["counts"]["images"] == 2 and info["counts"]["pointclouds"] == 1
+    assert info["counts"]["labels"] == 4 and info["counts"]["transforms"] == 4
+    assert info["topics"] == {} and info["summary_tables"] is False
+    assert info["frames"] == ["base_link", "camera", "lidar", "map"]
+    assert info["time_range"]["start_ns"] == 10 * 10**9 + 500  # earliest tf row
+    assert info["time_range"]["end_ns"] == 1_600_000_003 * 10**9
+    assert cli_main(["info", str(path)]) == 0
+    assert "2 images, 1 point clouds" in capsys.readouterr().out
+    text = tmp_path / "plain.txt"
+    text.write_text("x" * 600)
+    assert cli_main(["info", str(text)]) == 1
+    assert capsys.readouterr().err.strip().endswith("not an HDF5 file")
