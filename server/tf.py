@@ -42,6 +42,10 @@ class _Edge:
         return int(self.stamps[0]), int(self.stamps[-1])
 
 
+def _series_of(e: _Edge) -> TransformSeries:
+    return TransformSeries(e.parent, e.child, e.static, e.stamps, e.translations, e.rotations)
+
+
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of quaternions (..., 4) given as x, y, z, w."""
     q = np.asarray(q, dtype=np.float64)
@@ -167,6 +171,19 @@ class TfTree:
                     f = g
         self._paths[key] = result
         return result
+
+    def edges(self) -> list[TransformSeries]:
+        """Every edge of the graph as the lookups use it (cleaned, sorted samples; a static
+        edge shadowed by a dynamic one for the same pair left out). Arrays are shared."""
+        return [_series_of(e) for e in self._edges]
+
+    def chain(self, source: str, target: str | None = None) -> list[TransformSeries] | None:
+        """The edges of the path ``source -> target`` (default: the project frame), as
+        :meth:`edges` gives them, from the source on; None when there is no path."""
+        p = self.path(self.project_frame if target is None else target, source)
+        if p is None:
+            return None
+        return [_series_of(self._edges[ei]) for ei, _ in p]
 
     def time_range(self, source: str, target: str | None = None) -> tuple[int, int] | None:
         """Inclusive stamp range where ``source -> target`` resolves; None when never.
