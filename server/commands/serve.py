@@ -48,6 +48,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-handoff", action="store_true", help="do not accept project files over gRPC"
     )
+    parser.add_argument(
+        "--max-upload-gib",
+        type=float,
+        default=64.0,
+        help="largest project file the handoff accepts, GiB (default %(default)s)",
+    )
     parser.add_argument("--verbose", "-v", action="store_true", help="log every loaded file")
 
 
@@ -86,7 +92,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_handoff:
         from server.grpc_handoff import handoff_services
 
-        extra.append(handoff_services())
+        if args.max_upload_gib <= 0:
+            raise UsageError("--max-upload-gib must be positive")
+        extra.append(handoff_services(int(args.max_upload_gib * (1 << 30))))
     interceptors = [TokenInterceptor(token_from(args.token))]
 
     async def main() -> None:
