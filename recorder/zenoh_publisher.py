@@ -74,6 +74,12 @@ def _as_buffer(data: memoryview | bytes | bytearray) -> bytes | bytearray:
     return data
 
 
+def is_matched(publisher: Any) -> bool:
+    """zenoh's ``matching_status`` is a MatchingStatus object (always truthy); read .matching."""
+    status = publisher.matching_status
+    return bool(getattr(status, "matching", status))
+
+
 class RmwZenohPublisher:
     """One simulated ROS node publishing topics in the rmw_zenoh wire format."""
 
@@ -135,7 +141,8 @@ class RmwZenohPublisher:
         return len(payload)
 
     def all_matched(self) -> bool:
-        return all(t.publisher.matching_status for t in self._topics.values())
+        """Whether every declared publisher has a matching subscriber right now."""
+        return all(is_matched(t.publisher) for t in self._topics.values())
 
     def wait_for_subscribers(self, timeout_s: float, stop: threading.Event | None = None) -> bool:
         """Wait until every declared publisher has a matching subscriber; False on timeout."""
