@@ -110,6 +110,7 @@ class HandoffOutcome:
             "mib_per_s": round(self.mib_per_s, 3),
             "already_present": self.already_present,
             "attempts": len(self.attempts),
+            "resumed_from": self.attempts[0].offset if self.attempts else 0,
         }
 
 

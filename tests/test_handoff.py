@@ -16,6 +16,7 @@ import json
 import os
 import signal
 import subprocess
+import time
 import uuid as uuid_mod
 import zlib
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
@@ -50,8 +51,16 @@ CHUNK = 64 * 1024
 FAST = Backoff(initial=0.05, factor=2.0, cap=0.5)
 
 
-def write_project(folder: Path, *, images: int = 6, seed: int = 0, name: str = "mission") -> Path:
-    """A closed recorder project of ``images`` random 160x120 rgb8 images (~58 KiB each)."""
+def write_project(
+    folder: Path,
+    *,
+    images: int = 6,
+    seed: int = 0,
+    name: str = "mission",
+    width: int = 160,
+    height: int = 120,
+) -> Path:
+    """A closed recorder project of ``images`` random rgb8 images (160x120: ~58 KiB each)."""
     rng = np.random.default_rng(seed)
     project_uuid = str(uuid_mod.UUID(int=int(rng.integers(1, 2**62)) << 40))
     path = folder / layout.file_name(project_uuid)
@@ -61,11 +70,11 @@ def write_project(folder: Path, *, images: int = 6, seed: int = 0, name: str = "
             CameraIntrinsics(
                 uuid=intr_uuid,
                 header=Header(1_000_000_000, "cam"),
-                height=120,
-                width=160,
+                height=height,
+                width=width,
                 distortion_model="plumb_bob",
                 distortion=np.zeros(5),
-                k=np.array([100.0, 0, 80, 0, 100.0, 60, 0, 0, 1]),
+                k=np.array([100.0, 0, width / 2, 0, 100.0, height / 2, 0, 0, 1]),
                 r=np.eye(3).reshape(9),
                 p=np.zeros(12),
             )
@@ -78,12 +87,12 @@ def write_project(folder: Path, *, images: int = 6, seed: int = 0, name: str = "
                 Image(
                     uuid=str(uuid_mod.UUID(int=int(rng.integers(1, 2**62)))),
                     header=Header(1_000_000_000 + i * 100_000_000, "cam"),
-                    height=120,
-                    width=160,
+                    height=height,
+                    width=width,
                     encoding="rgb8",
                     is_bigendian=False,
-                    step=480,
-                    data=rng.integers(0, 256, 120 * 480, dtype=np.uint8),
+                    step=3 * width,
+                    data=rng.integers(0, 256, height * width * 3, dtype=np.uint8),
                     camera_intrinsics_uuid=intr_uuid,
                 )
             )
@@ -633,3 +642,78 @@ def test_cli_handoff_and_watch_only_closed_recordings(tmp_path: Path, data: Path
             )
     finally:
         writer.close()
+
+
+def test_killed_client_process_resumes_without_resending(tmp_path: Path, data: Path) -> None:
+    robot = tmp_path / "robot"
+    robot.mkdir()
+    big = write_project(robot, images=40, width=640, height=480, seed=3)  # ~35 MiB
+    size = big.stat().st_size
+    sha = file_sha256(big)
+    part = data / INCOMING_DIR / f"{sha}-{size}{PART_SUFFIX}"
+    with serve_process(data) as address:
+        env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
+        proc = subprocess.Popen(
+            ["sensorvault", "handoff", str(big), "--server", address, "--chunk-mib", "0.0625"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
+        try:
+            while proc.poll() is None and not (part.exists() and part.stat().st_size > 0):
+                time.sleep(0.005)
+            proc.kill()  # kill -9 mid-upload
+        finally:
+            proc.wait()
+        assert not (data / big.name).exists(), "upload finished before the kill"
+
+        async def held_now() -> int:
+            async with grpc.aio.insecure_channel(address) as ch:
+                st = await handoff_pb2_grpc.HandoffServiceStub(ch).GetUploadStatus(
+                    handoff_pb2.UploadStatusRequest(sha256=sha, size=size)
+                )
+            return int(st.received_bytes)
+
+        held = run(held_now)
+        assert 0 < held < size
+        res = handoff_cli(str(big), "--server", address, "--json")
+        assert res.returncode == 0, res.stderr
+        report = json.loads(res.stdout)["handoffs"][0]
+        # it resumed where the server stood (a chunk in flight at the kill may land after
+        # the status read above) and sent only the rest
+        assert report["resumed_from"] >= held
+        assert report["bytes_sent"] == size - report["resumed_from"]
+        assert report["attempts"] == 1
+        assert (data / big.name).read_bytes() == big.read_bytes()
+
+
+def test_concurrent_handoffs_of_one_file_make_one_project(recording: Path, data: Path) -> None:
+    async def main() -> None:
+        async with serving(data) as srv:
+            clients = [HandoffClient(srv.address, chunk_size=CHUNK, backoff=FAST) for _ in range(3)]
+            outs = await asyncio.gather(*(c.handoff(recording) for c in clients))
+            assert {o.project_uuid for o in outs} == {recording.name[:-3]}
+            assert sum(not o.already_present for o in outs) == 1
+            assert [p.uuid for p in await srv.projects()] == [recording.name[:-3]]
+            assert (data / recording.name).read_bytes() == recording.read_bytes()
+            assert parts(data) == []
+
+    run(main)
+
+
+def test_cli_upload_limit_is_one_error_line(recording: Path, data: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
+    cmd = ["sensorvault", "serve", "--data", str(data), "--listen", "127.0.0.1:0", "--json-ready"]
+    proc = subprocess.Popen(
+        [*cmd, "--max-upload-gib", "0.00001"], stdout=subprocess.PIPE, text=True, env=env
+    )
+    try:
+        assert proc.stdout is not None
+        address = json.loads(proc.stdout.readline())["address"]
+        res = handoff_cli(str(recording), "--server", address)
+        assert res.returncode != 0
+        assert "RESOURCE_EXHAUSTED" in res.stderr and "limit" in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
