@@ -396,7 +396,10 @@ class ProjectWriter:
         disk_reserve: int | None = DEFAULT_DISK_RESERVE,
     ) -> None:
         self._path = Path(path)
-        self._project_uuid = L.canonical_uuid(project_uuid)
+        try:
+            self._project_uuid = L.canonical_uuid(project_uuid)
+        except ValueError as err:
+            raise WriterError(f"project uuid {project_uuid!r} is not a UUID") from err
         self._disk_reserve = disk_reserve
         self._bytes = 0
         self._messages = 0

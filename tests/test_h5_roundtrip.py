@@ -403,6 +403,16 @@ def test_writer_refuses_bad_use(tmp_path: Path) -> None:
     w.close()  # idempotent
     with pytest.raises(WriterError, match="closed"):
         w.write_image(image(ci.uuid))
+    with pytest.raises(WriterError, match="not a UUID"):
+        ProjectWriter(tmp_path / "y.h5", project_uuid="nope", name="x", frame_id="m")
+    w2 = ProjectWriter(
+        tmp_path / f"{uuid.uuid4()}.h5", project_uuid=w.project_uuid, name="x", frame_id="m"
+    )
+    with pytest.raises(WriterError, match="cannot write image"):
+        w2.write_image(image(ci.uuid, uuid="not-a-uuid"))
+    w2.close()
+    with ProjectReader(w2.path) as r:
+        assert r.image_uuids() == []
     with pytest.raises(WriterError, match="cannot create"):
         ProjectWriter(
             tmp_path / "missing-dir" / "x.h5", project_uuid=w.project_uuid, name="x", frame_id="m"
