@@ -15,8 +15,11 @@ raises :class:`RemoteError` carrying the gRPC status code name and the server's 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+import os
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from types import TracebackType
+from typing import TYPE_CHECKING
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -32,6 +35,9 @@ from server.api.v1 import (
 )
 from server.errors import ServerError
 from server.query import DataKind, Polygon, Query
+
+if TYPE_CHECKING:
+    from server.handoff_client import HandoffOutcome
 
 MIB = 1 << 20
 DEFAULT_MAX_MESSAGE_BYTES = 64 * MIB
@@ -205,3 +211,26 @@ class Client:
             )
         except grpc.RpcError as err:
             raise _remote(err) from None
+
+    def handoff(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        token: str | None = None,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> HandoffOutcome:
+        """Hand a project file to the server: resumable, retrying while it is unreachable.
+
+        Blocking wrapper of :meth:`server.handoff_client.HandoffClient.handoff`; ``token``
+        defaults to the bearer token of this client's metadata.
+        """
+        import asyncio
+
+        from server.handoff_client import HandoffClient
+
+        if token is None:
+            for key, value in self._metadata:
+                if key.lower() == "authorization" and value.startswith("Bearer "):
+                    token = value[len("Bearer ") :]
+        client = HandoffClient(self.target, token=token)
+        return asyncio.run(client.handoff(Path(path), progress=progress))

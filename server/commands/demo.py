@@ -18,7 +18,6 @@ process is stopped at the end, also on failure or Ctrl-C.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import os
 import secrets
@@ -292,14 +291,13 @@ def _demo(work: Path, duration: float, children: Children) -> None:
     address = str(ready["address"])
     step(3, f"serve: server ready on {address} over {data_dir} (writing RPCs need a token)")
 
-    # 4: hand off
-    from server.handoff_client import HandoffClient
+    # 4: hand off, through the Python client API
+    from server.auth import bearer_metadata
+    from server.client import Client
 
-    client = HandoffClient(address, token=token)
-    outcomes = []
     started = time.perf_counter()
-    for path in files:
-        outcomes.append(asyncio.run(client.handoff(path)))
+    with Client(address, metadata=bearer_metadata(token)) as client:
+        outcomes = [client.handoff(path) for path in files]
     seconds = time.perf_counter() - started
     sent = sum(o.bytes_sent for o in outcomes)
     projects = [o.project_uuid for o in outcomes]
