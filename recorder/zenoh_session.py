@@ -7,6 +7,7 @@ gossip scouting are off unless asked for, so nothing leaves the endpoints that w
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -67,4 +68,10 @@ def open_session(cfg: ZenohConfig | zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as err:
-        raise SourceError(f"cannot open Zenoh session: {err}") from err
+        raise SourceError(f"cannot open Zenoh session: {_short(err)}") from err
+
+
+def _short(err: Exception) -> str:
+    """zenoh's message without the Rust source locations (`` at /root/.cargo/...rs:61.``)."""
+    text = re.sub(r"\s+at\s+\S+\.rs:\d+\.?", "", str(err))
+    return " ".join(text.split())

@@ -318,3 +318,18 @@ def test_simulate_bad_usage(args: list[str]) -> None:
     assert proc.returncode == 2, (out, err)
     assert len(err.strip().splitlines()) == 1, err
     assert "Traceback" not in err and out == ""
+
+
+def test_simulate_port_in_use_is_one_line_error() -> None:
+    ep = loopback_endpoint()
+    holder = open_session(peer_config(listen=[ep]))
+    try:
+        proc = sensorvault("simulate", "--listen", ep, "--duration", "1")
+        out, err = proc.communicate(timeout=60)
+    finally:
+        stop_process(proc)
+        holder.close()
+    assert proc.returncode == 1
+    assert err.startswith("sensorvault simulate: error: cannot open Zenoh session")
+    assert "Address already in use" in err and ".rs:" not in err
+    assert len(err.strip().splitlines()) == 1 and out == ""
