@@ -19,7 +19,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from recorder.errors import UsageError
-from server import grpc_api
+from server import grpc_api, grpc_transforms
 from server.loader import LoadReport
 from server.vault import DEFAULT_MAX_MESSAGE_BYTES, Vault
 
@@ -83,6 +83,7 @@ async def start(
         options=channel_options(limit), interceptors=list(interceptors) or None
     )
     services = grpc_api.add_servicers(server, vault)
+    services.extend(grpc_transforms.add_servicer(server, vault))  # sub-dataset tf samples
     for hook in extra_services:
         services.extend(hook(server, vault))
     health_servicer = health.aio.HealthServicer()

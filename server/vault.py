@@ -18,14 +18,14 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from recorder import layout
 from recorder.h5lock import H5_LOCK
-from recorder.model import CameraIntrinsics, Image, Label, PointCloud
+from recorder.model import CameraIntrinsics, Image, Label, PointCloud, TransformSeries
 from server.errors import InvalidArgument, NotFound, ResourceExhausted
 from server.index import Catalog, DatumRecord
 from server.loader import LoadedProject, LoadReport, inside, load_directory, load_project
@@ -212,6 +212,42 @@ class Vault:
             translation=(float(t[0]), float(t[1]), float(t[2])),
             rotation=matrix_to_quaternion(m),
         )
+
+    def transform_samples(
+        self,
+        project: str,
+        *,
+        data_uuids: Sequence[str] = (),
+        query: Query | None = None,
+        frames: Sequence[str] = (),
+        all_frames: bool = False,
+        interval: tuple[int, int] | None = None,
+    ) -> list[TransformSeries]:
+        """The tf samples placing the selected data / frames in the project frame (the
+        selection rules are in ``server.export.plan``; used to export sub-datasets)."""
+        from server.export import plan
+
+        p = self._project(project)
+        if query is not None:
+            if any(project_uuid(q) != p.uuid for q in query.projects):
+                raise InvalidArgument(f"the query of a transform request must be in {p.uuid}")
+            query = replace(query, projects=(p.uuid,), with_data=False)
+        uuids = [project_uuid(u, "data") for u in data_uuids]
+        lo, hi = interval if interval is not None else (None, None)
+        with self._lock:
+            records = list(self._catalog.query(query)) if query is not None else []
+            for uuid in uuids:
+                record = p.index.get(uuid)
+                if record is None:
+                    raise NotFound(f"project {p.uuid} holds no datum {uuid}")
+                records.append(record)
+            tree = p.index.tf
+            sel = plan.place_data(tree, ((r.frame_id, r.stamp_ns) for r in records))
+            if frames:
+                plan.place_frames(tree, frames, lo, hi, sel)
+            if all_frames:
+                plan.all_edges(tree, lo, hi, sel)
+        return sel.result()
 
     # ---------------------------------------------------------------- queries
     def select(self, query: Query) -> list[DatumRecord]:
