@@ -1,7 +1,8 @@
 """Live source: ROS 2 topics published by rmw_zenoh, received with Zenoh callbacks.
 
 A subscriber callback runs on a Zenoh thread and does the minimum: parse the key (cached),
-copy the payload bytes, wrap them in an :class:`Envelope` and ``ingest.offer`` it. It never
+copy the payload bytes, wrap them in an :class:`Envelope` and ``ingest.offer`` it; the
+attachment's sequence number only feeds a counter of messages lost upstream (``missed``). It never
 blocks and never raises; a refused offer is counted as dropped. Decoding happens later, in
 the ingest pipeline. ``ingest.offer`` is therefore called from a non-asyncio thread and must
 be thread-safe.
@@ -24,6 +25,7 @@ from recorder.errors import SourceError, UsageError
 from recorder.rmw_zenoh import (
     KIND_PUBLISHER,
     all_topics_key,
+    decode_attachment,
     liveliness_query_key,
     normalize_topic,
     parse_liveliness_key,
@@ -49,6 +51,7 @@ class TopicCounters:
     received: int = 0  # offered and accepted
     dropped: int = 0  # offered and refused by the ingest
     nbytes: int = 0  # payload bytes of accepted messages
+    missed: int = 0  # gaps in the publishers' attachment sequence numbers (lost upstream)
 
 
 class ZenohSource:
@@ -79,6 +82,7 @@ class ZenohSource:
             self._config = session_or_config
         self._lock = threading.Lock()
         self._keys: dict[str, tuple[str, str] | None] = {}
+        self._last_seq: dict[tuple[str, bytes | None], int] = {}
         self._topic_set = frozenset(self.topics) if self.topics else None
         self.counters: dict[str, TopicCounters] = {}
         self.unparsable = 0  # samples whose key is not an rmw_zenoh data key
@@ -176,12 +180,22 @@ class ZenohSource:
                 recv_ns=time.time_ns(),
                 nbytes=len(payload),
             )
+            att = sample.attachment
+            seq = gid = None
+            if att is not None:
+                info = decode_attachment(att.to_bytes())
+                seq, gid = info.sequence_number, info.source_gid
             ingest = self._ingest
             accepted = bool(ingest.offer(env)) if ingest is not None else False
             with self._lock:
                 c = self.counters.get(topic)
                 if c is None:
                     c = self.counters[topic] = TopicCounters(msgtype)
+                if seq is not None:
+                    last = self._last_seq.get((topic, gid))
+                    if last is not None and seq > last + 1:
+                        c.missed += seq - last - 1
+                    self._last_seq[(topic, gid)] = seq
                 if accepted:
                     c.received += 1
                     c.nbytes += len(payload)
@@ -224,6 +238,11 @@ class ZenohSource:
     def stats(self) -> dict[str, dict[str, int]]:
         with self._lock:
             return {
-                t: {"received": c.received, "dropped": c.dropped, "bytes": c.nbytes}
+                t: {
+                    "received": c.received,
+                    "dropped": c.dropped,
+                    "bytes": c.nbytes,
+                    "missed": c.missed,
+                }
                 for t, c in sorted(self.counters.items())
             }

@@ -150,7 +150,7 @@ def test_simulate_publishes_exactly_the_synthetic_robot() -> None:
                 cam = int(topic.split("_")[1].split("/")[0])
                 np.testing.assert_array_equal(decoded.data, robot.image_data(cam, k))
     assert source.stats() == {
-        t: {"received": len(v), "dropped": 0, "bytes": sum(e.nbytes for e in v)}
+        t: {"received": len(v), "dropped": 0, "bytes": sum(e.nbytes for e in v), "missed": 0}
         for t, v in got.items()
     }
     assert source.unparsable == 0 and source.errors == 0
@@ -238,7 +238,7 @@ def test_refusing_ingest_never_blocks_the_callback() -> None:
     assert ingest.offers == n
     assert ingest.put_calls == 0
     assert threading.main_thread().name not in ingest.threads  # offers came from Zenoh
-    assert source.stats() == {"/tf": {"received": 0, "dropped": n, "bytes": 0}}
+    assert source.stats() == {"/tf": {"received": 0, "dropped": n, "bytes": 0, "missed": 0}}
     assert source.errors == 0
 
 
@@ -333,3 +333,26 @@ def test_simulate_port_in_use_is_one_line_error() -> None:
     assert err.startswith("sensorvault simulate: error: cannot open Zenoh session")
     assert "Address already in use" in err and ".rs:" not in err
     assert len(err.strip().splitlines()) == 1 and out == ""
+
+
+def test_sequence_gaps_are_counted_as_missed() -> None:
+    ep = loopback_endpoint()
+    pub_session = _publisher_session(ep)
+    source = ZenohSource(peer_config(connect=[ep]))
+    ingest = CollectingIngest()
+    key = rz.topic_key(0, "/chatter", "std_msgs/msg/String", None)
+    gid_a, gid_b = bytes(range(16)), bytes(range(1, 17))
+    sent = [(gid_a, 1), (gid_a, 2), (gid_a, 5), (gid_b, 1), (gid_b, 2), (gid_a, 6), (gid_a, 10)]
+    sent += [(gid_b, 1)]  # a restarted publisher starts again at 1: no gap
+    try:
+        source.start(ingest)
+        pub = pub_session.declare_publisher(key)
+        assert wait_until(lambda: is_matched(pub), 20.0)
+        for gid, seq in sent:
+            pub.put(b"\x00\x01\x00\x00", attachment=rz.encode_attachment(seq, 0, gid))
+        assert wait_until(lambda: len(ingest.items) == len(sent), 20.0)
+        pub.undeclare()
+    finally:
+        source.close()
+        pub_session.close()
+    assert source.stats()["/chatter"]["missed"] == (5 - 2 - 1) + (10 - 6 - 1)
