@@ -199,14 +199,17 @@ def _line(out: HandoffOutcome) -> str:
     )
 
 
-def summary(outcomes: list[HandoffOutcome], seconds: float) -> dict[str, object]:
+def summary(outcomes: list[HandoffOutcome], wall_seconds: float) -> dict[str, object]:
+    """The --json object; ``seconds`` and ``mib_per_s`` count the handoffs, not idle polling."""
     sent = sum(o.bytes_sent for o in outcomes)
+    seconds = sum(o.seconds for o in outcomes)
     return {
         "files": len(outcomes),
         "bytes": sum(o.size for o in outcomes),
         "bytes_sent": sent,
         "seconds": round(seconds, 6),
         "mib_per_s": round(sent / MIB / seconds, 3) if seconds > 0 else 0.0,
+        "wall_seconds": round(wall_seconds, 6),
         "projects": [o.project_uuid for o in outcomes],
         "handoffs": [o.to_dict() for o in outcomes],
     }
