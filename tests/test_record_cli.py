@@ -302,3 +302,71 @@ def test_progress_lines_go_to_stderr_json_to_stdout(tmp_path: Path) -> None:
     lines = proc.stderr.strip().splitlines()
     assert lines and all("msgs" in line for line in lines)
     assert "15 written" not in proc.stdout
+
+
+def test_record_zenoh_from_a_simulated_robot(tmp_path: Path) -> None:
+    """The live path on loopback: `simulate` publishes rmw_zenoh topics, `record` stores them."""
+    from zenoh_util import loopback_endpoint
+
+    endpoint = loopback_endpoint()
+    out = tmp_path / "out"
+    recorder = subprocess.Popen(
+        cli("record", "--source", "zenoh", "--listen", endpoint, "--all", "--out", out, "--json"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    simulator = None
+    try:
+        # the recorder subscribes right after creating its file; start the robot after that
+        deadline = time.monotonic() + 30
+        while not list(out.glob("*.h5")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        simulator = subprocess.run(
+            cli(
+                "simulate",
+                "--connect",
+                endpoint,
+                "--cameras",
+                "2",
+                "--width",
+                "64",
+                "--height",
+                "48",
+                "--no-lidar",
+                "--no-detections",
+                "--duration",
+                "2",
+                "--wait-subscribers",
+                "20",
+                "--linger",
+                "1.0",
+                "--json",
+            ),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert simulator.returncode == 0, simulator.stderr
+        recorder.send_signal(signal.SIGINT)
+        stdout, stderr = recorder.communicate(timeout=30)
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+            recorder.wait()
+    assert recorder.returncode == 0, stderr
+    published = json.loads(simulator.stdout)["topics"]
+    result = json.loads(stdout)
+    assert result["stopped_by"] == "signal SIGINT"
+    assert result["dropped"] == 0
+    for topic, t in published.items():
+        assert result["topics"][topic]["received"] == t["messages"], topic
+    (entry,) = result["files"]
+    with ProjectReader(entry["path"]) as reader:
+        assert reader.info().closed_cleanly
+        assert len(reader.image_uuids()) == (
+            published["/camera_0/image_raw"]["messages"]
+            + published["/camera_1/image_raw"]["messages"]
+        )
+        assert len(reader.intrinsics_uuids()) == 2
