@@ -6,11 +6,14 @@
   for room without blocking the loop, so nothing is ever dropped.
 
 Once the queue is closed (the session is stopping) messages are ignored and not counted.
+With ``topics`` given, messages of other topics are ignored too (not counted; both methods
+return True: handled by not recording them) -- for sources that cannot filter themselves.
 """
 
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Collection
 
 from recorder.byte_queue import ByteQueue, QueueClosed
 from recorder.envelope import Envelope
@@ -22,9 +25,15 @@ _PUT_SLICE_S = 0.1
 
 
 class Ingest:
-    def __init__(self, queue: ByteQueue[Envelope], stats: RecorderStats) -> None:
+    def __init__(
+        self,
+        queue: ByteQueue[Envelope],
+        stats: RecorderStats,
+        topics: Collection[str] | None = None,
+    ) -> None:
         self.queue = queue
         self.stats = stats
+        self.topics = frozenset(topics) if topics else None
 
     @property
     def closed(self) -> bool:
@@ -32,6 +41,8 @@ class Ingest:
 
     def offer(self, env: Envelope) -> bool:
         """Enqueue now or count a drop; never blocks. False when dropped or closed."""
+        if self.topics is not None and env.topic not in self.topics:
+            return True
         if self.queue.try_put(env):
             self.stats.count_received(env.topic, env.nbytes)
             return True
@@ -42,6 +53,8 @@ class Ingest:
 
     async def put(self, env: Envelope) -> bool:
         """Enqueue, waiting for room without blocking the event loop. False when closed."""
+        if self.topics is not None and env.topic not in self.topics:
+            return True
         if self.queue.try_put(env):
             self.stats.count_received(env.topic, env.nbytes)
             return True

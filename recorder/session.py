@@ -230,7 +230,9 @@ class RecordingSession:
         self._clock = clock
         self.stats = RecorderStats()
         self.queue: ByteQueue[Envelope] = ByteQueue(config.queue_size)
-        self.ingest = Ingest(self.queue, self.stats)
+        # Zenoh and bag sources subscribe to / read only the selected topics themselves.
+        own_filter = config.topics if config.source == "synthetic" else None
+        self.ingest = Ingest(self.queue, self.stats, own_filter)
         self.policy = SplitPolicy(config.max_size, config.max_duration)
         self.mission = config.mission or str(uuid_mod.uuid4())
         self.project_name = config.project_name or time.strftime(
@@ -357,6 +359,7 @@ class RecordingSession:
         try:
             self._router.route(env)
         except (WriterError, OSError, MemoryError):
+            self.stats.count_dropped(env.topic)  # the message the writer refused
             raise
         except (DecodeError, SensorvaultError, ValueError, TypeError, KeyError, AttributeError):
             self.stats.count_bad(env.topic)

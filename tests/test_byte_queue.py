@@ -193,3 +193,14 @@ def test_async_put_returns_false_when_closed_while_waiting() -> None:
         return await asyncio.wait_for(putter, 5)
 
     assert asyncio.run(main()) is False
+
+
+def test_topic_filter_ignores_other_topics() -> None:
+    q: ByteQueue[Envelope] = ByteQueue(1000)
+    stats = RecorderStats()
+    ingest = Ingest(q, stats, topics=["/keep"])
+    assert ingest.offer(env("/keep", 10))
+    assert ingest.offer(env("/other", 10))
+    assert asyncio.run(ingest.put(env("/other", 10)))
+    assert len(q) == 1
+    assert list(stats.snapshot()) == ["/keep"]

@@ -370,3 +370,73 @@ def test_record_zenoh_from_a_simulated_robot(tmp_path: Path) -> None:
             + published["/camera_1/image_raw"]["messages"]
         )
         assert len(reader.intrinsics_uuids()) == 2
+
+
+def test_disk_full_stops_with_the_file_closed(tmp_path: Path) -> None:
+    """A file size limit (RLIMIT_FSIZE) plays a full disk: one line, exit 1, a clean file."""
+    import resource
+
+    limit = 3_000_000
+
+    def small_files() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        cli(
+            "record",
+            "--source",
+            "synthetic",
+            "--cameras",
+            "1",
+            "--width",
+            "160",
+            "--height",
+            "120",
+            "--duration",
+            "5",
+            "--no-realtime",
+            "--out",
+            out,
+            "--json",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=small_files,
+    )
+    _bad(proc, "disk full")
+    assert proc.returncode == 1
+    (path,) = out.glob("*.h5")
+    assert path.stat().st_size <= limit
+    with ProjectReader(path) as reader:
+        info = reader.info()
+        assert info.closed_cleanly
+        n = len(reader.image_uuids())
+        assert n > 0
+        counts = info.stats["/camera_0/image_raw"]
+    assert counts["written"] == n
+    assert counts["received"] == counts["written"] + counts["dropped"]
+
+
+def test_topic_selection_of_the_synthetic_robot(tmp_path: Path) -> None:
+    result = record_json(
+        "--cameras",
+        "2",
+        "--width",
+        "32",
+        "--height",
+        "24",
+        "--duration",
+        "1",
+        "--no-realtime",
+        "--topic",
+        "/camera_1/image_raw",
+        "--topic",
+        "/camera_1/camera_info",
+        "--out",
+        tmp_path / "o",
+    )
+    assert set(result["topics"]) == {"/camera_1/image_raw", "/camera_1/camera_info"}
+    (entry,) = result["files"]
+    assert images_per_frame(Path(entry["path"])) == {"camera_1": 15}
