@@ -75,8 +75,12 @@ async def start(
     max_message_bytes: int | None = None,
     interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
     extra_services: Sequence[ExtraServices] = (),
+    credentials: grpc.ServerCredentials | None = None,
 ) -> RunningServer:
-    """Build, bind and start the server; ``listen`` port 0 picks a free port."""
+    """Build, bind and start the server; ``listen`` port 0 picks a free port.
+
+    With ``credentials`` (``server.auth.server_credentials``) the port speaks TLS only.
+    """
     host, _ = parse_listen(listen)
     limit = vault.max_message_bytes if max_message_bytes is None else max_message_bytes
     server = grpc.aio.server(
@@ -97,7 +101,10 @@ async def start(
         server,
     )
     try:
-        port = server.add_insecure_port(listen)
+        if credentials is None:
+            port = server.add_insecure_port(listen)
+        else:
+            port = server.add_secure_port(listen, credentials)
     except RuntimeError as err:
         raise UsageError(f"cannot listen on {listen}: {err}") from err
     if port == 0:
@@ -118,6 +125,7 @@ async def serve(
     interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
     extra_services: Sequence[ExtraServices] = (),
     grace: float = DEFAULT_GRACE_SECONDS,
+    credentials: grpc.ServerCredentials | None = None,
 ) -> LoadReport:
     """Load ``data_dir``, serve it until ``stop`` is set, stop gracefully; returns the report."""
     vault, report = await asyncio.to_thread(
@@ -129,6 +137,7 @@ async def serve(
         max_message_bytes=max_message_bytes,
         interceptors=interceptors,
         extra_services=extra_services,
+        credentials=credentials,
     )
     log.info("serving %s on %s", report.describe(), running.address)
     if on_ready is not None:

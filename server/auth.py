@@ -1,9 +1,12 @@
-"""Bearer-token access control for the RPCs that write (handoff, labels).
+"""Access: bearer-token control for the RPCs that write (handoff, labels), and TLS files.
 
 When the server has a token (``--token`` or ``SENSORVAULT_TOKEN``), every call to a writing
 service must carry ``authorization: Bearer <token>`` metadata, else it ends with
 UNAUTHENTICATED before its handler runs. Reading RPCs (queries, meta, health, reflection)
 stay open. Tokens are compared with :func:`hmac.compare_digest`.
+
+TLS: :func:`server_credentials` (``serve --tls-cert/--tls-key``) and
+:func:`channel_credentials` (clients' ``--tls-ca``) read PEM files into gRPC credentials.
 """
 
 from __future__ import annotations
@@ -11,9 +14,12 @@ from __future__ import annotations
 import hmac
 import os
 from collections.abc import Awaitable, Callable, Iterable
+from pathlib import Path
 from typing import Any
 
 import grpc
+
+from recorder.errors import UsageError
 
 TOKEN_ENV = "SENSORVAULT_TOKEN"
 METADATA_KEY = "authorization"
@@ -29,6 +35,30 @@ def token_from(flag: str | None) -> str | None:
     """The server's token: the flag, else the environment variable; None (open) when neither."""
     token = flag if flag is not None else os.environ.get(TOKEN_ENV)
     return token or None
+
+
+def _read_pem(path: str | os.PathLike[str], what: str) -> bytes:
+    try:
+        data = Path(path).read_bytes()
+    except OSError as err:
+        raise UsageError(f"cannot read the {what} {path}: {err.strerror or err}") from err
+    if b"-----BEGIN" not in data:
+        raise UsageError(f"the {what} {path} is not a PEM file")
+    return data
+
+
+def server_credentials(
+    cert: str | os.PathLike[str], key: str | os.PathLike[str]
+) -> grpc.ServerCredentials:
+    """TLS credentials of a server from its PEM certificate (chain) and private key."""
+    return grpc.ssl_server_credentials(
+        [(_read_pem(key, "TLS key"), _read_pem(cert, "TLS certificate"))]
+    )
+
+
+def channel_credentials(ca: str | os.PathLike[str]) -> grpc.ChannelCredentials:
+    """TLS credentials of a client that trusts the PEM CA certificate(s) in ``ca``."""
+    return grpc.ssl_channel_credentials(root_certificates=_read_pem(ca, "TLS CA certificate"))
 
 
 def bearer_metadata(token: str | None) -> tuple[tuple[str, str], ...]:

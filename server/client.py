@@ -114,17 +114,23 @@ class Client:
         timeout: float | None = 30.0,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         metadata: Sequence[tuple[str, str]] = (),
+        tls_ca: str | os.PathLike[str] | None = None,
     ) -> None:
         self.target = target
         self.timeout = timeout
         self._metadata = tuple(metadata)
-        self._channel = grpc.insecure_channel(
-            target,
-            options=[
-                ("grpc.max_send_message_length", max_message_bytes),
-                ("grpc.max_receive_message_length", max_message_bytes),
-            ],
-        )
+        self._tls_ca = tls_ca
+        options = [
+            ("grpc.max_send_message_length", max_message_bytes),
+            ("grpc.max_receive_message_length", max_message_bytes),
+        ]
+        if tls_ca is None:
+            self._channel = grpc.insecure_channel(target, options=options)
+        else:
+            from server.auth import channel_credentials
+
+            creds = channel_credentials(tls_ca)
+            self._channel = grpc.secure_channel(target, creds, options=options)
         self._query = query_pb2_grpc.QueryServiceStub(self._channel)
         self._meta = meta_pb2_grpc.MetaServiceStub(self._channel)
         self._labels = labels_pb2_grpc.LabelServiceStub(self._channel)
@@ -232,5 +238,6 @@ class Client:
             for key, value in self._metadata:
                 if key.lower() == "authorization" and value.startswith("Bearer "):
                     token = value[len("Bearer ") :]
-        client = HandoffClient(self.target, token=token)
+        tls_ca = None if self._tls_ca is None else Path(self._tls_ca)
+        client = HandoffClient(self.target, token=token, tls_ca=tls_ca)
         return asyncio.run(client.handoff(Path(path), progress=progress))

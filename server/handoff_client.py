@@ -26,7 +26,7 @@ import grpc
 from recorder import layout
 from recorder.errors import UsageError
 from server.api.v1 import handoff_pb2, handoff_pb2_grpc, meta_pb2
-from server.auth import bearer_metadata
+from server.auth import bearer_metadata, channel_credentials
 from server.errors import ServerError
 from server.handoff import CHUNK_SIZE
 
@@ -163,11 +163,7 @@ class HandoffClient:
         self.give_up_after = give_up_after
         self.rpc_timeout = rpc_timeout
         self._metadata = bearer_metadata(token)
-        self._credentials = (
-            grpc.ssl_channel_credentials(root_certificates=Path(tls_ca).read_bytes())
-            if tls_ca is not None
-            else None
-        )
+        self._credentials = channel_credentials(tls_ca) if tls_ca is not None else None
 
     def _channel(self) -> grpc.aio.Channel:
         options = [

@@ -40,7 +40,16 @@ from server.api.v1 import (
     meta_pb2,
     meta_pb2_grpc,
 )
-from server.auth import TOKEN_ENV, TokenInterceptor, is_writing_method, token_from, token_matches
+from server.auth import (
+    TOKEN_ENV,
+    TokenInterceptor,
+    channel_credentials,
+    is_writing_method,
+    server_credentials,
+    token_from,
+    token_matches,
+)
+from server.client import Client
 from server.grpc_handoff import handoff_services
 from server.handoff import INCOMING_DIR, PART_SUFFIX, IncomingStorage, project_uuid_of_name
 from server.handoff_client import Backoff, HandoffClient, HandoffFailed, file_sha256
@@ -717,3 +726,56 @@ def test_cli_upload_limit_is_one_error_line(recording: Path, data: Path) -> None
     finally:
         proc.terminate()
         proc.wait(timeout=20)
+
+
+# ---------------------------------------------------------------- TLS
+
+
+def make_cert(folder: Path) -> tuple[Path, Path]:
+    """A self-signed certificate for 127.0.0.1 (openssl, offline)."""
+    cert, key = folder / "cert.pem", folder / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+         "-keyout", str(key), "-out", str(cert), "-subj", "/CN=127.0.0.1",
+         "-addext", "subjectAltName=IP:127.0.0.1"],
+        check=True,
+        capture_output=True,
+    )  # fmt: skip
+    return cert, key
+
+
+def test_tls_handoff_and_queries(recording: Path, data: Path, tmp_path: Path) -> None:
+    cert, key = make_cert(tmp_path)
+
+    async def main() -> None:
+        vault, _ = await asyncio.to_thread(Vault.open, data)
+        running = await app.start(
+            vault,
+            "127.0.0.1:0",
+            interceptors=[TokenInterceptor("t")],
+            extra_services=[handoff_services()],
+            credentials=server_credentials(cert, key),
+        )
+        try:
+            plain = HandoffClient(running.address, token="t", chunk_size=CHUNK, backoff=FAST)
+            with pytest.raises(HandoffFailed) as info:
+                await plain.handoff(recording, max_attempts=2)
+            assert info.value.code == grpc.StatusCode.UNAVAILABLE
+            assert not (data / recording.name).exists()
+            secure = HandoffClient(running.address, token="t", chunk_size=CHUNK, tls_ca=cert)
+            out = await secure.handoff(recording)
+            assert out.bytes_sent == recording.stat().st_size
+
+            def list_projects() -> list[str]:
+                with Client(running.address, tls_ca=cert) as client:
+                    return [p.uuid for p in client.projects()]
+
+            assert await asyncio.to_thread(list_projects) == [out.project_uuid]
+        finally:
+            await running.stop(0)
+
+    run(main)
+    with pytest.raises(UsageError):
+        server_credentials(recording, key)  # not a PEM file
+    with pytest.raises(UsageError):
+        channel_credentials(tmp_path / "missing.pem")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from pathlib import Path
 
 from recorder.errors import UsageError
 from server.auth import bearer_metadata, token_from
@@ -13,6 +14,7 @@ from server.client import Client, new_label
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--server", required=True, metavar="HOST:PORT")
+    parser.add_argument("--tls-ca", type=Path, default=None, help="CA certificate (PEM) for TLS")
     parser.add_argument("--uuid", required=True, metavar="U", help="the image or point cloud")
     parser.add_argument("--project", default="", metavar="UUID", help="(found when omitted)")
     parser.add_argument("--category", required=True, metavar="C")
@@ -30,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--confidence must be within 0..1")
     labels = [new_label(n, args.instance, args.confidence) for n in args.names]
     metadata = bearer_metadata(token_from(args.token))
-    with Client(args.server, metadata=metadata) as client:
+    with Client(args.server, metadata=metadata, tls_ca=args.tls_ca) as client:
         resp = client.add_labels(args.uuid, args.category, labels, project=args.project)
     if args.json:
         print(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from server.api.v1 import meta_pb2
 from server.client import Client
@@ -12,6 +13,7 @@ from server.timeparse import format_time_ns
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--server", required=True, metavar="HOST:PORT")
+    parser.add_argument("--tls-ca", type=Path, default=None, help="CA certificate (PEM) for TLS")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
 
 
@@ -49,7 +51,7 @@ def project_line(p: meta_pb2.ProjectSummary) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    with Client(args.server) as client:
+    with Client(args.server, tls_ca=args.tls_ca) as client:
         for p in client.projects():
             print(json.dumps(project_json(p)) if args.json else project_line(p), flush=True)
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from recorder.errors import UsageError
 from server.api.v1 import common_pb2, query_pb2
@@ -17,6 +18,7 @@ _TYPE_NAMES = {common_pb2.DATA_TYPE_IMAGE: "image", common_pb2.DATA_TYPE_POINTCL
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--server", required=True, metavar="HOST:PORT")
+    parser.add_argument("--tls-ca", type=Path, default=None, help="CA certificate (PEM) for TLS")
     parser.add_argument("--project", action="append", default=[], metavar="UUID")
     parser.add_argument("--type", choices=sorted(_KINDS), help="image or pointcloud only")
     parser.add_argument("--polygon", metavar='"x,y x,y x,y ..."', help="polygon in the xy plane")
@@ -129,7 +131,7 @@ def result_line(res: query_pb2.Result) -> str:
 
 def run(args: argparse.Namespace) -> int:
     query = build_query(args)
-    with Client(args.server) as client:
+    with Client(args.server, tls_ca=args.tls_ca) as client:
         for res in client.query(query):
             print(json.dumps(result_json(res)) if args.json else result_line(res), flush=True)
     return 0

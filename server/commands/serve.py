@@ -48,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-handoff", action="store_true", help="do not accept project files over gRPC"
     )
+    parser.add_argument("--tls-cert", type=Path, default=None, help="TLS certificate (PEM)")
+    parser.add_argument("--tls-key", type=Path, default=None, help="TLS private key (PEM)")
     parser.add_argument(
         "--max-upload-gib",
         type=float,
@@ -96,6 +98,13 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError("--max-upload-gib must be positive")
         extra.append(handoff_services(int(args.max_upload_gib * (1 << 30))))
     interceptors = [TokenInterceptor(token_from(args.token))]
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise UsageError("--tls-cert and --tls-key go together")
+    credentials = None
+    if args.tls_cert is not None:
+        from server.auth import server_credentials
+
+        credentials = server_credentials(args.tls_cert, args.tls_key)
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -110,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
             on_ready=on_ready,
             interceptors=interceptors,
             extra_services=extra,
+            credentials=credentials,
         )
 
     asyncio.run(main())
