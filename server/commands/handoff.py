@@ -178,6 +178,13 @@ class _Bar:
         if self._progress is not None:
             self._progress.stop()
 
+    def log(self, text: str) -> None:
+        """One line on stderr (above the bar while it is shown)."""
+        if self._progress is not None:
+            self._progress.console.print(text, markup=False, highlight=False)
+        else:
+            print(text, file=sys.stderr, flush=True)
+
     def track(self, name: str, size: int) -> Progress | None:
         if self._progress is None:
             return None
@@ -240,7 +247,7 @@ async def _handoff_all(
     for path in files:
         out = await client.handoff(path, progress=bar.track(path.name, path.stat().st_size))
         outcomes.append(out)
-        print(_line(out), file=sys.stderr, flush=True)
+        bar.log(_line(out))
 
 
 async def _watch(
@@ -270,13 +277,13 @@ async def _watch(
                 out = await client.handoff(path, progress=bar.track(name, by_name[name].size))
             except HandoffFailed as err:
                 failed[name] = by_name[name]
-                print(f"sensorvault handoff: {err}", file=sys.stderr, flush=True)
+                bar.log(f"sensorvault handoff: {err}")
                 continue
             outcomes.append(out)
             facts = by_name[name]
             state[name] = HandedOff(out.sha256, facts.size, facts.mtime_ns, out.project_uuid)
             save_state(folder, state)
-            print(_line(out), file=sys.stderr, flush=True)
+            bar.log(_line(out))
         previous = by_name
         if once:
             return
