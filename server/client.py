@@ -37,6 +37,7 @@ from server.errors import ServerError
 from server.query import DataKind, Polygon, Query
 
 if TYPE_CHECKING:
+    from recorder.model import TransformSeries
     from server.handoff_client import HandoffOutcome
 
 MIB = 1 << 20
@@ -241,3 +242,43 @@ class Client:
         tls_ca = None if self._tls_ca is None else Path(self._tls_ca)
         client = HandoffClient(self.target, token=token, tls_ca=tls_ca)
         return asyncio.run(client.handoff(Path(path), progress=progress))
+
+    # ---------------------------------------------------------------- sub-datasets
+    def transform_samples(
+        self,
+        project: str,
+        *,
+        query: Query | None = None,
+        data_uuids: Sequence[str] = (),
+        frames: Sequence[str] = (),
+        all_frames: bool = False,
+        interval: tuple[int, int] | None = None,
+    ) -> list[TransformSeries]:
+        """The tf samples placing the selected data / frames in ``project``'s frame
+        (``TransformService.GetTransformSamples``), one series per edge."""
+        from server.api.v1 import transforms_pb2, transforms_pb2_grpc
+        from server.export.plan import merge_series
+        from server.grpc_transforms import series_from_wire
+
+        request = transforms_pb2.TransformSamplesRequest(
+            project=project, data_uuids=list(data_uuids), frames=list(frames),
+            all_frames=all_frames,
+        )
+        if query is not None:
+            request.query.CopyFrom(query_to_wire(query))
+        if interval is not None:
+            request.interval.from_ns, request.interval.to_ns = interval
+        stub = transforms_pb2_grpc.TransformServiceStub(self._channel)
+        try:
+            parts = [series_from_wire(m) for m in stub.GetTransformSamples(request)]
+        except grpc.RpcError as err:
+            raise _remote(err) from None
+        return merge_series(parts)
+
+    def export(self, query: Query, out: str, fmt: str | None = None) -> dict[str, object]:
+        """Write the sub-dataset of ``query`` (with payloads) to ``out``: ``PATH.h5``,
+        ``PATH.mcap`` or ``PATH/`` (``fmt`` = h5 | mcap | folder overrides the suffix);
+        returns the report. See :mod:`server.export.runner`."""
+        from server.export.runner import run_export
+
+        return run_export(self, query, out, fmt)

@@ -37,6 +37,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=0, metavar="N", help="at most N results")
     parser.add_argument("--sort-time", action="store_true", help="order by stamp, then uuid")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
+    parser.add_argument(
+        "--out", metavar="PATH", default=None,
+        help="write the matches with payloads as a sub-dataset: PATH.h5 (project in the same "
+        "layout), PATH.mcap (ROS 2) or PATH/ (PNG/.npy files + labels.json)",
+    )
+    parser.add_argument(
+        "--format", choices=["h5", "mcap", "folder"], default=None,
+        help="sub-dataset format when PATH's suffix does not tell it (with --out DIR/, h5 "
+        "writes DIR/<new uuid>.h5)",
+    )
 
 
 def parse_polygon(text: str, z: float | None, height: float | None) -> Polygon:
@@ -129,8 +139,29 @@ def result_line(res: query_pb2.Result) -> str:
     )
 
 
+def export_line(report: dict[str, object]) -> str:
+    """One line about a written sub-dataset (``--out``)."""
+    text = (
+        f"sensorvault query: wrote {report.get('results', 0)} results as {report['format']} "
+        f"to {report.get('path')} ({report.get('file_bytes', 0):,} bytes, "
+        f"{report.get('seconds', 0):.2f} s)"
+    )
+    if "project_uuid" in report:
+        text += f"; project {report['project_uuid']}"
+    if "serve_as" in report:
+        text += f" (a server loads it as {report['serve_as']})"
+    return text
+
+
 def run(args: argparse.Namespace) -> int:
     query = build_query(args)
+    if args.format is not None and args.out is None:
+        raise UsageError("--format needs --out PATH")
+    if args.out is not None:
+        with Client(args.server, tls_ca=args.tls_ca) as client:
+            report = client.export(query, args.out, args.format)
+        print(json.dumps(report) if args.json else export_line(report), flush=True)
+        return 0
     with Client(args.server, tls_ca=args.tls_ca) as client:
         for res in client.query(query):
             print(json.dumps(result_json(res)) if args.json else result_line(res), flush=True)

@@ -18,14 +18,17 @@ Pure: numpy and :mod:`recorder.model` only; no files, no gRPC.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+import math
+import re
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Final
+from typing import Final, Protocol
 
 import numpy as np
 
 from recorder import layout
-from recorder.model import TransformSeries
+from recorder.model import CameraIntrinsics, Image, Label, PointCloud, TransformSeries
 from server.tf import TfTree
 
 DEFAULT_SAMPLES_PER_MESSAGE: Final = 32_768
@@ -263,3 +266,80 @@ def compressed_extension(fmt: str) -> str:
         if key in text:
             return ext
     return ".bin"
+
+
+# ------------------------------------------------------------------ what the writers get
+@dataclass(slots=True)
+class ExportProject:
+    """A source project of an export: identity and the tf samples placing its data."""
+
+    uuid: str
+    name: str
+    frame_id: str
+    tf: list[TransformSeries] = field(default_factory=list)
+
+
+@dataclass(slots=True)
+class ExportItem:
+    """One matched datum with its payload (and, for images, the intrinsics it references)."""
+
+    project: str
+    payload: Image | PointCloud
+    intrinsics: CameraIntrinsics | None = None
+
+    @property
+    def kind(self) -> str:
+        return "image" if isinstance(self.payload, Image) else "pointcloud"
+
+    @property
+    def uuid(self) -> str:
+        return self.payload.uuid
+
+    @property
+    def stamp_ns(self) -> int:
+        return self.payload.header.stamp_ns
+
+    @property
+    def frame_id(self) -> str:
+        return self.payload.header.frame_id
+
+    @property
+    def labels(self) -> list[Label]:
+        return self.payload.labels
+
+    @property
+    def nbytes(self) -> int:
+        data = self.payload.data
+        return int(data.nbytes) if isinstance(data, np.ndarray) else memoryview(data).nbytes
+
+
+class ExportWriter(Protocol):
+    """What the runner drives: ``begin`` once, ``write`` per item, then ``close`` (or
+    ``abort`` after a failure, which removes what was written)."""
+
+    def begin(self, projects: Sequence[ExportProject]) -> None: ...
+
+    def write(self, item: ExportItem) -> None: ...
+
+    def close(self) -> dict[str, object]: ...
+
+    def abort(self) -> None: ...
+
+
+def labels_json(labels: Iterable[Label]) -> list[dict[str, object]]:
+    out: list[dict[str, object]] = []
+    for lb in labels:
+        item: dict[str, object] = {"category": lb.category, "name": lb.name}
+        if lb.instance_uuid:
+            item["instance_uuid"] = lb.instance_uuid
+        if not math.isnan(lb.confidence):
+            item["confidence"] = round(float(lb.confidence), 6)
+        out.append(item)
+    return out
+
+
+def safe_topic_part(frame: str) -> str:
+    """A frame id usable inside a ROS topic name (``[A-Za-z0-9_/]``, no empty tokens)."""
+    cleaned = re.sub(r"[^A-Za-z0-9_/]", "_", frame.strip("/"))
+    parts = [p if not p[0].isdigit() else f"_{p}" for p in cleaned.split("/") if p]
+    return "/".join(parts) or "unknown"
