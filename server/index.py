@@ -1,0 +1,646 @@
+"""Spatial, temporal and semantic indices of one project, and the catalog of all projects.
+
+:meth:`ProjectIndex.build` turns a :class:`~recorder.model.Summary` (a few numpy tables) into
+columnar arrays, one row per datum, rows sorted by uuid (so "order by uuid" is "order by
+row"):
+
+* spatial: every datum's extent in the project frame (an image's view pyramid from K, width,
+  height and ``max_viewing_distance``; a cloud's bounding box corners), transformed with the
+  tf at its stamp (batched per frame, :meth:`server.tf.TfTree.rt_at`). An ``rtree`` R-tree
+  over the extents' axis-aligned boxes, bulk loaded from arrays, gives candidates; the exact
+  tests of ``server.geometry`` decide. A second R-tree holds the sensor origins.
+* temporal: the stamps sorted once (numpy); an interval is two binary searches.
+* semantic: (category, label) -> sorted row array; instance uuid -> rows.
+
+A query (semantics in ``server.query``) picks the filter with the fewest candidates as the
+generator and tests the others on those candidates, vectorized; the exact geometric test
+runs last, in result order and only as far as ``max_results`` needs.
+
+Data whose tf cannot be resolved at its stamp are listed in :attr:`ProjectIndex.missing_tf`;
+images without usable intrinsics and clouds without a finite bounding box are listed in
+:attr:`ProjectIndex.no_extent`. Neither ever matches a ``polygon`` filter (data without tf
+never match ``sensor_polygon`` either); both match queries without a spatial filter.
+
+Pure: no file I/O, no gRPC.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from rtree import index as rtree_index
+
+from recorder import layout
+from recorder.model import Label, Summary
+from server import geometry
+from server.errors import NotFound
+from server.query import DataKind, LabelFilter, Query
+from server.tf import TfTree
+
+KIND_CODE = {DataKind.IMAGE: layout.SUMMARY_KIND_IMAGE,
+             DataKind.POINTCLOUD: layout.SUMMARY_KIND_POINTCLOUD}
+KIND_OF_CODE = {v: k for k, v in KIND_CODE.items()}
+_TF_CHUNK = 131_072
+_EXACT_CHUNK = 4096
+
+
+@dataclass(slots=True)
+class DatumRecord:
+    """One datum's metadata as the index holds it (extent etc. in the project frame)."""
+
+    uuid: str
+    project: str
+    kind: DataKind
+    stamp_ns: int
+    frame_id: str
+    labels: list[Label]
+    intrinsics_uuid: str
+    extent: np.ndarray | None  # (5, 3) pyramid or (8, 3) box corners; None: no tf / no extent
+    aabb: np.ndarray | None  # float64[6] min xyz, max xyz of the extent
+    sensor_position: np.ndarray | None  # float64[3] sensor origin; None without tf
+    has_tf: bool = True
+
+
+@dataclass(slots=True)
+class IndexStats:
+    image_count: int
+    pointcloud_count: int
+    time_range: tuple[int, int] | None
+    bbox: np.ndarray | None  # float64[6] over all extents
+    categories: dict[str, set[str]]
+    missing_tf_count: int
+    no_extent_count: int
+
+
+def _factorize(values: Iterable[object]) -> tuple[np.ndarray, list[str]]:
+    """Integer codes and the distinct values (first-seen order) of a sequence of strings."""
+    table: dict[object, int] = {}
+    codes = np.fromiter((table.setdefault(v, len(table)) for v in values), dtype=np.int64)
+    return codes, [str(k.decode() if isinstance(k, bytes) else k) for k in table]
+
+
+def _member(cands: np.ndarray, sorted_rows: np.ndarray) -> np.ndarray:
+    """Mask of ``cands`` found in the sorted array ``sorted_rows``."""
+    if sorted_rows.size == 0 or cands.size == 0:
+        return np.zeros(cands.shape[0], dtype=bool)
+    pos = np.searchsorted(sorted_rows, cands)
+    pos[pos >= sorted_rows.size] = 0
+    return np.asarray(sorted_rows[pos] == cands)
+
+
+def _rtree(ids: np.ndarray, mins: np.ndarray, maxs: np.ndarray) -> rtree_index.Index:
+    prop = rtree_index.Property()
+    prop.dimension = 3
+    if ids.size == 0:
+        return rtree_index.Index(properties=prop)
+    try:  # rtree >= 1.1: bulk load from arrays (fastest)
+        return rtree_index.Index(
+            (ids.astype(np.int64), np.ascontiguousarray(mins), np.ascontiguousarray(maxs)),
+            properties=prop,
+        )
+    except TypeError:  # older rtree: bulk load from a stream
+        stream = ((int(i), (*lo, *hi), None) for i, lo, hi in
+                  zip(ids.tolist(), mins.tolist(), maxs.tolist(), strict=True))
+        return rtree_index.Index(stream, properties=prop)
+
+
+def _rtree_ids(tree: rtree_index.Index, bounds: Sequence[float]) -> np.ndarray:
+    lo = np.asarray([bounds[:3]], dtype=np.float64)
+    hi = np.asarray([bounds[3:]], dtype=np.float64)
+    try:
+        ids, _ = tree.intersection_v(lo, hi)
+        return np.sort(np.asarray(ids, dtype=np.int64))
+    except AttributeError:  # older rtree
+        return np.sort(np.fromiter(tree.intersection(tuple(bounds)), dtype=np.int64))
+
+
+@dataclass(slots=True)
+class _Filter:
+    estimate: int
+    produce: Callable[[], np.ndarray]
+    test: Callable[[np.ndarray], np.ndarray]
+    cost: int = 1  # order of the tests: cheap first
+
+
+def _set_filter(rows: np.ndarray) -> _Filter:
+    def produce() -> np.ndarray:
+        return rows
+
+    def test(c: np.ndarray) -> np.ndarray:
+        return _member(c, rows)
+
+    return _Filter(int(rows.size), produce, test)
+
+
+class ProjectIndex:
+    """All indices of one project; build with :meth:`build`."""
+
+    def __init__(self) -> None:  # use build()
+        self.project = ""
+        self.project_frame = ""
+        self.tf = TfTree([], "")
+        self.n = 0
+        self.uuids = np.zeros(0, dtype=layout.UUID_DTYPE)
+        self.kind = np.zeros(0, dtype=np.uint8)
+        self.stamp = np.zeros(0, dtype=np.int64)
+        self.frame_code = np.zeros(0, dtype=np.int64)
+        self.frame_names: list[str] = []
+        self.intr_code = np.zeros(0, dtype=np.int64)
+        self.intr_names: list[str] = []
+        self.kidx = np.zeros(0, dtype=np.int64)  # position among the rows of its kind
+        self.pyramids = np.zeros((0, 5, 3))
+        self.boxes = np.zeros((0, 8, 3))
+        self.has_tf = np.zeros(0, dtype=bool)
+        self.has_extent = np.zeros(0, dtype=bool)
+        self.aabb = np.zeros((0, 6))
+        self.sensor = np.zeros((0, 3))
+        self._t_order = np.zeros(0, dtype=np.int64)
+        self._t_sorted = np.zeros(0, dtype=np.int64)
+        self._label_rows: dict[tuple[str, str], np.ndarray] = {}
+        self._name_cats: dict[str, set[str]] = {}
+        self._inst_sorted = np.zeros(0, dtype=str)
+        self._inst_rows = np.zeros(0, dtype=np.int64)
+        self._inst_extra: dict[str, set[int]] = {}
+        self._lab_off = np.zeros(1, dtype=np.int64)
+        self._lab_cat = np.zeros(0, dtype=np.int64)
+        self._lab_name = np.zeros(0, dtype=np.int64)
+        self._lab_inst: list[str] = []
+        self._lab_conf = np.zeros(0, dtype=np.float32)
+        self._cat_names: list[str] = []
+        self._name_names: list[str] = []
+        self._extra_labels: dict[int, list[Label]] = {}
+        self._rt = _rtree(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
+        self._rt_sensor = self._rt
+
+    # ------------------------------------------------------------ build
+    @classmethod
+    def build(cls, summary: Summary, project_frame: str | None = None) -> ProjectIndex:
+        """Index one project's summary tables (pure, vectorized)."""
+        self = cls()
+        self.project = summary.info.uuid
+        self.project_frame = layout.normalize_frame(project_frame or summary.info.frame_id)
+        self.tf = TfTree(summary.transforms, self.project_frame)
+        img, pc = summary.images, summary.pointclouds
+        ni, npc = len(img), len(pc)
+        uuids = np.concatenate([np.asarray(img["uuid"], dtype=layout.UUID_DTYPE),
+                                np.asarray(pc["uuid"], dtype=layout.UUID_DTYPE)])
+        kinds = np.concatenate([np.full(ni, layout.SUMMARY_KIND_IMAGE, np.uint8),
+                                np.full(npc, layout.SUMMARY_KIND_POINTCLOUD, np.uint8)])
+        src = np.concatenate([np.arange(ni), np.arange(npc)]).astype(np.int64)
+        _, first = np.unique(uuids, return_index=True)  # sorted by uuid, duplicates dropped
+        order = first
+        self.n = n = order.size
+        self.uuids = uuids[order]
+        self.kind = kinds[order]
+        src = src[order]
+        is_img = self.kind == layout.SUMMARY_KIND_IMAGE
+        img_src, pc_src = src[is_img], src[~is_img]
+        self.kidx = np.zeros(n, dtype=np.int64)
+        self.kidx[is_img] = np.arange(img_src.size)
+        self.kidx[~is_img] = np.arange(pc_src.size)
+        stamps = np.zeros(n, dtype=np.int64)
+        if ni:
+            stamps[is_img] = (img["stamp_seconds"].astype(np.int64)[img_src] * 1_000_000_000
+                              + img["stamp_nanos"].astype(np.int64)[img_src])
+        if npc:
+            stamps[~is_img] = (pc["stamp_seconds"].astype(np.int64)[pc_src] * 1_000_000_000
+                               + pc["stamp_nanos"].astype(np.int64)[pc_src])
+        self.stamp = stamps
+        frames = np.empty(n, dtype=object)
+        frames[is_img] = np.asarray(img["frame_id"], dtype=object)[img_src] if ni else []
+        frames[~is_img] = np.asarray(pc["frame_id"], dtype=object)[pc_src] if npc else []
+        codes, names = _factorize(frames.tolist())
+        norm = [layout.normalize_frame(f) for f in names]
+        ncodes, self.frame_names = _factorize(norm)
+        self.frame_code = ncodes[codes] if n else np.zeros(0, dtype=np.int64)
+        self._build_extents(summary, is_img, img_src, pc_src)
+        self._t_order = np.argsort(self.stamp, kind="stable")
+        self._t_sorted = self.stamp[self._t_order]
+        self._build_labels(summary.labels)
+        ext_rows = np.flatnonzero(self.has_extent)
+        self._rt = _rtree(ext_rows, self.aabb[ext_rows, :3], self.aabb[ext_rows, 3:])
+        tf_rows = np.flatnonzero(self.has_tf)
+        self._rt_sensor = _rtree(tf_rows, self.sensor[tf_rows], self.sensor[tf_rows])
+        return self
+
+    def _build_extents(self, summary: Summary, is_img: np.ndarray, img_src: np.ndarray,
+                       pc_src: np.ndarray) -> None:
+        n = self.n
+        img, pc, intr = summary.images, summary.pointclouds, summary.intrinsics
+        # --- local (sensor frame) extents
+        ni = img_src.size
+        local_pyr = np.full((ni, 5, 3), np.nan)
+        img_ok = np.zeros(ni, dtype=bool)
+        self.intr_code = np.full(n, -1, dtype=np.int64)
+        self.intr_names = []
+        if ni:
+            iu = np.asarray(img["intrinsics_uuid"], dtype=layout.UUID_DTYPE)[img_src]
+            icodes, inames = _factorize(iu.tolist())
+            self.intr_names = inames
+            self.intr_code[is_img] = np.where(iu == b"", -1, icodes)
+            if len(intr):
+                tu = np.asarray(intr["uuid"], dtype=layout.UUID_DTYPE)
+                tord = np.argsort(tu)
+                pos = np.searchsorted(tu[tord], iu)
+                pos = np.clip(pos, 0, len(tu) - 1)
+                found = tu[tord][pos] == iu
+                irow = tord[pos]
+                w = np.asarray(img["width"], dtype=np.float64)[img_src]
+                h = np.asarray(img["height"], dtype=np.float64)[img_src]
+                w = np.where(w > 0, w, np.asarray(intr["width"], np.float64)[irow])
+                h = np.where(h > 0, h, np.asarray(intr["height"], np.float64)[irow])
+                k = np.asarray(intr["intrinsic_matrix"], dtype=np.float64).reshape(-1, 9)[irow]
+                dist = np.asarray(intr["max_viewing_distance"], dtype=np.float64)[irow]
+                dist = np.where(np.isfinite(dist) & (dist > 0), dist,
+                                layout.DEFAULT_MAX_VIEWING_DISTANCE)
+                good = (found & (w > 0) & (h > 0) & np.all(np.isfinite(k), axis=1)
+                        & (k[:, 0] != 0) & (k[:, 4] != 0))
+                with np.errstate(all="ignore"):
+                    good &= np.abs(np.linalg.det(k.reshape(-1, 3, 3))) > 0
+                sel = np.flatnonzero(good)
+                if sel.size:
+                    combo = np.column_stack([irow[sel], w[sel], h[sel], dist[sel]])
+                    uniq, inv = np.unique(combo, axis=0, return_inverse=True)
+                    kk = np.asarray(intr["intrinsic_matrix"], np.float64).reshape(-1, 9)
+                    pyr = geometry.view_pyramids(kk[uniq[:, 0].astype(np.int64)], uniq[:, 1],
+                                                 uniq[:, 2], uniq[:, 3])
+                    local_pyr[sel] = pyr[inv.reshape(-1)]
+                    img_ok[sel] = np.all(np.isfinite(local_pyr[sel]), axis=(1, 2))
+        npc = pc_src.size
+        bb = (np.asarray(pc["boundingbox"], dtype=np.float64).reshape(-1, 6)[pc_src]
+              if npc else np.zeros((0, 6)))
+        pc_ok = np.all(np.isfinite(bb), axis=1) & np.all(bb[:, :3] <= bb[:, 3:], axis=1)
+        local_box = geometry.boxes_corners(np.where(pc_ok[:, None], bb, 0.0))
+        # --- transform per frame, in chunks
+        self.pyramids = np.full((ni, 5, 3), np.nan)
+        self.boxes = np.full((npc, 8, 3), np.nan)
+        self.has_tf = np.zeros(n, dtype=bool)
+        self.sensor = np.full((n, 3), np.nan)
+        by_frame = np.argsort(self.frame_code, kind="stable")
+        bounds = np.searchsorted(self.frame_code[by_frame], np.arange(len(self.frame_names) + 1))
+        for code, frame in enumerate(self.frame_names):
+            rows_f = by_frame[bounds[code]:bounds[code + 1]]
+            for start in range(0, rows_f.size, _TF_CHUNK):
+                rows = rows_f[start:start + _TF_CHUNK]
+                r, t, ok = self.tf.rt_at(frame, self.stamp[rows])
+                self.has_tf[rows] = ok
+                self.sensor[rows[ok]] = t[ok]
+                im = is_img[rows] & ok
+                if im.any():
+                    kk = self.kidx[rows[im]]
+                    self.pyramids[kk] = (np.einsum("nij,npj->npi", r[im], local_pyr[kk])
+                                         + t[im][:, None, :])
+                cl = ~is_img[rows] & ok
+                if cl.any():
+                    kk = self.kidx[rows[cl]]
+                    self.boxes[kk] = (np.einsum("nij,npj->npi", r[cl], local_box[kk])
+                                      + t[cl][:, None, :])
+        self.has_extent = self.has_tf.copy()
+        self.has_extent[is_img] &= img_ok[self.kidx[is_img]]
+        self.has_extent[~is_img] &= pc_ok[self.kidx[~is_img]]
+        self.aabb = np.full((n, 6), np.nan)
+        im_rows = np.flatnonzero(is_img & self.has_extent)
+        if im_rows.size:
+            p = self.pyramids[self.kidx[im_rows]]
+            self.aabb[im_rows] = np.hstack([p.min(axis=1), p.max(axis=1)])
+        pc_rows = np.flatnonzero(~is_img & self.has_extent)
+        if pc_rows.size:
+            p = self.boxes[self.kidx[pc_rows]]
+            self.aabb[pc_rows] = np.hstack([p.min(axis=1), p.max(axis=1)])
+
+    def _build_labels(self, labels: np.ndarray) -> None:
+        if len(labels) == 0 or self.n == 0:
+            self._lab_off = np.zeros(self.n + 1, dtype=np.int64)
+            return
+        du = np.asarray(labels["data_uuid"], dtype=layout.UUID_DTYPE)
+        pos = np.clip(np.searchsorted(self.uuids, du), 0, self.n - 1)
+        keep = np.flatnonzero(self.uuids[pos] == du)
+        rows = pos[keep]
+        order = np.argsort(rows, kind="stable")
+        rows, keep = rows[order], keep[order]
+        cats = [str(c) for c in np.asarray(labels["category"], dtype=object)[keep].tolist()]
+        cat_codes, self._cat_names = _factorize(cats)
+        name_codes, self._name_names = _factorize(
+            str(v) for v in np.asarray(labels["label"], dtype=object)[keep].tolist())
+        self._lab_cat, self._lab_name = cat_codes, name_codes
+        self._lab_inst = [str(v) for v in np.asarray(labels["instance_uuid"],
+                                                     dtype=object)[keep].tolist()]
+        self._lab_conf = np.asarray(labels["confidence"], dtype=np.float32)[keep]
+        self._lab_off = np.searchsorted(rows, np.arange(self.n + 1)).astype(np.int64)
+        nn = max(1, len(self._name_names))
+        key = cat_codes * nn + name_codes
+        korder = np.argsort(key, kind="stable")
+        ks = key[korder]
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+        ends = np.r_[starts[1:], ks.size]
+        for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
+            kv = int(ks[s])
+            cat, name = self._cat_names[kv // nn], self._name_names[kv % nn]
+            self._label_rows[(cat, name)] = np.unique(rows[korder[s:e]])
+            self._name_cats.setdefault(name, set()).add(cat)
+        inst = np.asarray(self._lab_inst, dtype=str)
+        has = inst != ""
+        if has.any():
+            iord = np.argsort(inst[has], kind="stable")
+            self._inst_sorted = inst[has][iord]
+            self._inst_rows = rows[has][iord]
+
+    # ------------------------------------------------------------ records
+    def _labels_of(self, row: int) -> list[Label]:
+        out = [
+            Label(category=self._cat_names[int(self._lab_cat[i])],
+                  name=self._name_names[int(self._lab_name[i])],
+                  instance_uuid=self._lab_inst[i], confidence=float(self._lab_conf[i]))
+            for i in range(int(self._lab_off[row]), int(self._lab_off[row + 1]))
+        ]
+        out.extend(self._extra_labels.get(row, ()))
+        return out
+
+    def record(self, row: int) -> DatumRecord:
+        kind = KIND_OF_CODE[int(self.kind[row])]
+        extent: np.ndarray | None = None
+        aabb: np.ndarray | None = None
+        if self.has_extent[row]:
+            k = int(self.kidx[row])
+            extent = (self.pyramids[k] if kind is DataKind.IMAGE else self.boxes[k]).copy()
+            aabb = self.aabb[row].copy()
+        ic = int(self.intr_code[row])
+        return DatumRecord(
+            uuid=self.uuids[row].decode(),
+            project=self.project,
+            kind=kind,
+            stamp_ns=int(self.stamp[row]),
+            frame_id=self.frame_names[int(self.frame_code[row])],
+            labels=self._labels_of(row),
+            intrinsics_uuid=self.intr_names[ic] if ic >= 0 else "",
+            extent=extent,
+            aabb=aabb,
+            sensor_position=self.sensor[row].copy() if self.has_tf[row] else None,
+            has_tf=bool(self.has_tf[row]),
+        )
+
+    def row_of(self, uuid: str) -> int | None:
+        key = np.asarray([uuid.encode()], dtype=layout.UUID_DTYPE)
+        if self.n == 0:
+            return None
+        pos = int(np.searchsorted(self.uuids, key)[0])
+        if pos < self.n and self.uuids[pos] == key[0]:
+            return pos
+        return None
+
+    def get(self, uuid: str) -> DatumRecord | None:
+        row = self.row_of(uuid)
+        return None if row is None else self.record(row)
+
+    @property
+    def missing_tf(self) -> list[str]:
+        """Uuids of data whose tf cannot be resolved at their stamp (sorted)."""
+        return [u.decode() for u in self.uuids[~self.has_tf]]
+
+    @property
+    def no_extent(self) -> list[str]:
+        """Uuids of data with tf but no extent (image without intrinsics, cloud without bbox)."""
+        return [u.decode() for u in self.uuids[self.has_tf & ~self.has_extent]]
+
+    # ------------------------------------------------------------ metadata
+    def stats(self) -> IndexStats:
+        cats: dict[str, set[str]] = {}
+        for cat, name in self._label_rows:
+            cats.setdefault(cat, set()).add(name)
+        ext = self.aabb[self.has_extent]
+        bbox = (np.concatenate([ext[:, :3].min(axis=0), ext[:, 3:].max(axis=0)])
+                if ext.size else None)
+        return IndexStats(
+            image_count=int(np.count_nonzero(self.kind == layout.SUMMARY_KIND_IMAGE)),
+            pointcloud_count=int(np.count_nonzero(self.kind == layout.SUMMARY_KIND_POINTCLOUD)),
+            time_range=(int(self._t_sorted[0]), int(self._t_sorted[-1])) if self.n else None,
+            bbox=bbox,
+            categories=cats,
+            missing_tf_count=int(np.count_nonzero(~self.has_tf)),
+            no_extent_count=int(np.count_nonzero(self.has_tf & ~self.has_extent)),
+        )
+
+    def frames(self) -> list[str]:
+        """Frames of the tf tree and of the data, sorted."""
+        return sorted(set(self.tf.frames()) | set(self.frame_names))
+
+    def lookup_transform(self, target: str, source: str, stamp_ns: int) -> np.ndarray:
+        return self.tf.lookup(target, source, int(stamp_ns))
+
+    # ------------------------------------------------------------ labels
+    def add_labels(self, uuid: str, labels: Sequence[Label]) -> None:
+        """Add labels to a datum; queryable at once. NotFound for an unknown uuid."""
+        row = self.row_of(uuid)
+        if row is None:
+            raise NotFound(f"project {self.project} holds no datum {uuid}")
+        for lb in labels:
+            self._extra_labels.setdefault(row, []).append(lb)
+            key = (lb.category, lb.name)
+            old = self._label_rows.get(key, np.zeros(0, dtype=np.int64))
+            self._label_rows[key] = np.union1d(old, np.asarray([row], dtype=np.int64))
+            self._name_cats.setdefault(lb.name, set()).add(lb.category)
+            if lb.instance_uuid:
+                self._inst_extra.setdefault(lb.instance_uuid, set()).add(row)
+
+    # ------------------------------------------------------------ queries
+    def _rows_of_label(self, lf: LabelFilter) -> np.ndarray:
+        if lf.category:
+            return self._label_rows.get((lf.category, lf.name), np.zeros(0, dtype=np.int64))
+        parts = [self._label_rows[(c, lf.name)] for c in sorted(self._name_cats.get(lf.name, ()))]
+        if not parts:
+            return np.zeros(0, dtype=np.int64)
+        return parts[0] if len(parts) == 1 else np.unique(np.concatenate(parts))
+
+    def _rows_of_instances(self, instances: Sequence[str]) -> np.ndarray:
+        parts = []
+        for inst in instances:
+            if self._inst_sorted.size:
+                lo = np.searchsorted(self._inst_sorted, inst, side="left")
+                hi = np.searchsorted(self._inst_sorted, inst, side="right")
+                parts.append(self._inst_rows[lo:hi])
+            parts.append(np.fromiter(self._inst_extra.get(inst, ()), dtype=np.int64))
+        if not parts:
+            return np.zeros(0, dtype=np.int64)
+        return np.unique(np.concatenate(parts))
+
+    def _rows_of_uuids(self, uuids: Sequence[str]) -> np.ndarray:
+        rows = [r for r in (self.row_of(u) for u in uuids) if r is not None]
+        return np.unique(np.asarray(rows, dtype=np.int64))
+
+    def _filters(self, q: Query) -> list[_Filter]:
+        fl: list[_Filter] = []
+        if q.uuids:
+            ur = self._rows_of_uuids(q.uuids)
+            fl.append(_set_filter(ur))
+        if q.kind is not None:
+            code = KIND_CODE[q.kind]
+            cnt = int(np.count_nonzero(self.kind == code))
+            fl.append(_Filter(cnt, lambda: np.flatnonzero(self.kind == code),
+                              lambda c: self.kind[c] == code))
+        if q.intervals:
+            spans = [(int(np.searchsorted(self._t_sorted, iv.start_ns, side="left")),
+                      int(np.searchsorted(self._t_sorted, iv.end_ns, side="right")))
+                     for iv in q.intervals]
+            ivs = [(iv.start_ns, iv.end_ns) for iv in q.intervals]
+
+            def t_produce() -> np.ndarray:
+                parts = [self._t_order[a:b] for a, b in spans if b > a]
+                if not parts:
+                    return np.zeros(0, dtype=np.int64)
+                return np.unique(np.concatenate(parts))
+
+            def t_test(c: np.ndarray) -> np.ndarray:
+                s = self.stamp[c]
+                m = np.zeros(c.shape[0], dtype=bool)
+                for lo, hi in ivs:
+                    m |= (s >= lo) & (s <= hi)
+                return m
+
+            fl.append(_Filter(sum(max(0, b - a) for a, b in spans), t_produce, t_test))
+        if q.labels:
+            arrays = [self._rows_of_label(lf) for lf in q.labels]
+            if q.must_have_all_labels:
+                smallest = min(arrays, key=len)
+
+                def all_produce() -> np.ndarray:
+                    c = smallest
+                    for a in arrays:
+                        if a is not smallest:
+                            c = c[_member(c, a)]
+                    return c
+
+                def all_test(c: np.ndarray) -> np.ndarray:
+                    m = np.ones(c.shape[0], dtype=bool)
+                    for a in arrays:
+                        m &= _member(c, a)
+                    return m
+
+                fl.append(_Filter(int(smallest.size), all_produce, all_test))
+            else:
+
+                def any_produce() -> np.ndarray:
+                    return np.unique(np.concatenate(arrays))
+
+                def any_test(c: np.ndarray) -> np.ndarray:
+                    m = np.zeros(c.shape[0], dtype=bool)
+                    for a in arrays:
+                        m |= _member(c, a)
+                    return m
+
+                fl.append(_Filter(sum(a.size for a in arrays), any_produce, any_test))
+        if q.instance_uuids:
+            ir = self._rows_of_instances(q.instance_uuids)
+            fl.append(_set_filter(ir))
+        if q.polygon is not None:
+            fl.append(self._box_filter(self._rt, geometry.prism_of(q.polygon).bounds,
+                                       self.aabb, self.has_extent))
+        if q.sensor_polygon is not None:
+            b = geometry.prism_of(q.sensor_polygon).bounds
+            pts6 = np.hstack([self.sensor, self.sensor])
+            fl.append(self._box_filter(self._rt_sensor, b, pts6, self.has_tf))
+        return fl
+
+    @staticmethod
+    def _box_filter(tree: rtree_index.Index, b: tuple[float, ...], boxes: np.ndarray,
+                    valid: np.ndarray) -> _Filter:
+        lo, hi = np.asarray(b[:3]), np.asarray(b[3:])
+
+        def test(c: np.ndarray) -> np.ndarray:
+            bx = boxes[c]
+            return np.asarray(valid[c] & np.all(bx[:, :3] <= hi, axis=1)
+                              & np.all(bx[:, 3:] >= lo, axis=1))
+
+        return _Filter(int(tree.count(b)), lambda: _rtree_ids(tree, b), test, cost=2)
+
+    def _exact(self, rows: np.ndarray, q: Query) -> np.ndarray:
+        """Mask of ``rows`` passing the exact polygon / sensor-polygon tests."""
+        m = np.ones(rows.shape[0], dtype=bool)
+        if q.sensor_polygon is not None:
+            m &= self.has_tf[rows]
+            sel = np.flatnonzero(m)
+            m[sel] = geometry.points_in_prism(self.sensor[rows[sel]], q.sensor_polygon)
+        if q.polygon is not None:
+            m &= self.has_extent[rows]
+            test = geometry.solids_inside_prism if q.fully_inside else \
+                geometry.solids_intersect_prism
+            for code, arr, kind in ((layout.SUMMARY_KIND_IMAGE, self.pyramids, "pyramid"),
+                                    (layout.SUMMARY_KIND_POINTCLOUD, self.boxes, "box")):
+                sel = np.flatnonzero(m & (self.kind[rows] == code))
+                if sel.size:
+                    m[sel] = test(arr[self.kidx[rows[sel]]], q.polygon, kind)
+        return m
+
+    def query_rows(self, q: Query) -> np.ndarray:
+        """Rows matching ``q`` (validated), in result order, cut to ``max_results``."""
+        if q.projects and self.project not in q.projects:
+            return np.zeros(0, dtype=np.int64)
+        fl = self._filters(q)
+        if fl:
+            gen = min(fl, key=lambda f: (f.estimate, f.cost))
+            cands = np.asarray(gen.produce(), dtype=np.int64)
+            for f in sorted((f for f in fl if f is not gen), key=lambda f: f.cost):
+                if cands.size == 0:
+                    break
+                cands = cands[f.test(cands)]
+        else:
+            cands = np.arange(self.n, dtype=np.int64)
+        order = np.lexsort((cands, self.stamp[cands])) if q.sort_by_time else np.argsort(cands)
+        cands = cands[order]
+        limit = q.max_results if q.max_results > 0 else cands.size
+        if not q.is_spatial:
+            return cands[:limit]
+        out: list[np.ndarray] = []
+        got = 0
+        step = max(_EXACT_CHUNK, 2 * limit) if q.max_results else max(cands.size, 1)
+        for start in range(0, cands.size, step):
+            chunk = cands[start:start + step]
+            keep = chunk[self._exact(chunk, q)]
+            out.append(keep)
+            got += keep.size
+            if got >= limit:
+                break
+        res = np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+        return res[:limit]
+
+    def query(self, q: Query) -> list[DatumRecord]:
+        """The records matching ``q`` in the documented order (see ``server.query``)."""
+        return self.query_validated(q.validate())
+
+    def query_validated(self, q: Query) -> list[DatumRecord]:
+        """:meth:`query` for a query that went through :meth:`Query.validate` already."""
+        return [self.record(r) for r in self.query_rows(q).tolist()]
+
+
+@dataclass(slots=True)
+class Catalog:
+    """The indices of many projects; a query runs over the selected ones and is merged."""
+
+    indices: dict[str, ProjectIndex] = field(default_factory=dict)
+
+    def add(self, project: str, index: ProjectIndex) -> None:
+        self.indices[project] = index
+
+    def remove(self, project: str) -> None:
+        self.indices.pop(project, None)
+
+    def query(self, q: Query) -> list[DatumRecord]:
+        """Merged results in the documented order; NotFound for an unknown project."""
+        q = q.validate()
+        if q.projects:
+            for p in q.projects:
+                if p not in self.indices:
+                    raise NotFound(f"unknown project {p}")
+            selected = sorted(set(q.projects))
+        else:
+            selected = sorted(self.indices)
+        per: list[list[DatumRecord]] = [self.indices[p].query_validated(q) for p in selected]
+
+        def key(r: DatumRecord) -> tuple[int, str, str] | tuple[str, str]:
+            return (r.stamp_ns, r.uuid, r.project) if q.sort_by_time else (r.uuid, r.project)
+
+        merged = list(heapq.merge(*per, key=key))
+        return merged[: q.max_results] if q.max_results > 0 else merged
+
