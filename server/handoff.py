@@ -39,6 +39,7 @@ import shutil
 import threading
 import zlib
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Protocol
@@ -61,6 +62,9 @@ PART_SUFFIX = ".part"
 DONE_SUFFIX = ".done"
 
 _SHA256_RE = re.compile(r"[0-9a-f]{64}")
+# sha256 updates of received chunks run here, beside the crc32 check and the file write
+# (hashlib and zlib release the GIL on large buffers).
+_HASH_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sensorvault-sha256")
 _HASH_BLOCK = 8 * MIB
 
 
@@ -117,17 +121,27 @@ def validate_header(header: UploadHeader, max_upload_bytes: int) -> str:
     return project_uuid_of_name(header.name)
 
 
-def check_chunk(expected_offset: int, size: int, offset: int, data: bytes, crc32: int) -> int:
-    """Validates one chunk against the session's position; returns the next offset."""
+def check_position(expected_offset: int, size: int, offset: int, length: int) -> int:
+    """Validates a chunk's place against the session's position; returns the next offset."""
     if offset != expected_offset:
         raise InvalidArgument(f"chunk at offset {offset}, expected offset {expected_offset}")
-    end = offset + len(data)
+    end = offset + length
     if end > size:
         raise InvalidArgument(f"chunk ends at byte {end}, beyond the declared size {size}")
+    return end
+
+
+def check_crc(offset: int, data: bytes, crc32: int) -> None:
     if zlib.crc32(data) != crc32:
         raise UploadCorrupted(
             f"chunk at offset {offset} ({len(data)} bytes) is corrupted: crc32 differs"
         )
+
+
+def check_chunk(expected_offset: int, size: int, offset: int, data: bytes, crc32: int) -> int:
+    """Validates one chunk (place and crc32); returns the next offset."""
+    end = check_position(expected_offset, size, offset, len(data))
+    check_crc(offset, data, crc32)
     return end
 
 
@@ -456,16 +470,20 @@ class UploadSession:
         self._service.storage.discard(self.header.sha256, self.header.size)
 
     def write(self, offset: int, data: bytes, crc32: int) -> None:
+        """Appends one chunk; its sha256 update runs beside its crc32 check and file write."""
         with self._slot.lock:
             f = self._own()
+            end = check_position(self.offset, self.header.size, offset, len(data))
+            hashing = _HASH_POOL.submit(self._hasher.update, data)
             try:
-                end = check_chunk(self.offset, self.header.size, offset, data, crc32)
+                check_crc(offset, data, crc32)
+                f.write(data)
+                f.flush()
             except UploadCorrupted:
+                hashing.result()
                 self._reject()
                 raise
-            f.write(data)
-            f.flush()
-            self._hasher.update(data)
+            hashing.result()
             self.offset = end
 
     def commit(self) -> HandoffResult:
