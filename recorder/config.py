@@ -8,8 +8,8 @@ a flag that is given wins over the file. Example::
     project_name = "field-trial-3"
     project_frame = "map"
     duration = 600                  # seconds; absent: until Ctrl-C
-    max_size = "2G"                 # split into files of at most this size (K/M/G/T = 1024^n)
-    max_duration = 300              # split every 300 s
+    max_size = "2G"                 # split: at most this much data per file (K/M/G = 1024^n)
+    max_duration = 300              # split every 300 s of receive time (bags: log time)
     flush_interval = 1.0            # seconds between HDF5 flushes
     queue_size = "512M"             # ingest queue bound, bytes
     topics = ["/camera0/image_raw"] # absent or empty: every topic
@@ -35,7 +35,9 @@ a flag that is given wins over the file. Example::
     [detections]                    # detection topic -> label category
     "/camera0/detections" = "people"
 
-Cameras without an entry use ``default_max_viewing_distance``, which defaults to
+A camera is named by the namespace of its CameraInfo topic (``camera0`` for
+``/camera0/camera_info``) or by its frame id. Cameras without an entry use
+``default_max_viewing_distance``, which defaults to
 ``layout.DEFAULT_MAX_VIEWING_DISTANCE`` (10 m). Unknown keys, wrong types and negative values
 raise :class:`~recorder.errors.ConfigError` naming the key.
 """

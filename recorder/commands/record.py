@@ -91,10 +91,16 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         "--topic", action="append", metavar="T", help="record only this topic (repeatable)"
     )
     parser.add_argument(
-        "--max-size", type=_size_arg, metavar="B", help="split files at this size (500M, 2G)"
+        "--max-size",
+        type=_size_arg,
+        metavar="B",
+        help="split so that a file holds at most B bytes of data (500M, 2G)",
     )
     parser.add_argument(
-        "--max-duration", type=_positive_float, metavar="S", help="split files every S seconds"
+        "--max-duration",
+        type=_positive_float,
+        metavar="S",
+        help="split every S seconds of receive time (a bag's log time)",
     )
     parser.add_argument(
         "--flush-interval", type=_positive_float, metavar="S", help="seconds between flushes"
