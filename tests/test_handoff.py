@@ -50,8 +50,18 @@ from server.auth import (
     token_matches,
 )
 from server.client import Client
+from server.errors import InvalidArgument, ResourceExhausted
 from server.grpc_handoff import handoff_services
-from server.handoff import INCOMING_DIR, PART_SUFFIX, IncomingStorage, project_uuid_of_name
+from server.handoff import (
+    INCOMING_DIR,
+    PART_SUFFIX,
+    IncomingStorage,
+    UploadCorrupted,
+    UploadHeader,
+    check_chunk,
+    project_uuid_of_name,
+    validate_header,
+)
 from server.handoff_client import Backoff, HandoffClient, HandoffFailed, file_sha256
 from server.vault import Vault
 from server.watch import FileFacts, HandedOff, state_from_json, state_to_json, to_hand_off
@@ -779,3 +789,27 @@ def test_tls_handoff_and_queries(recording: Path, data: Path, tmp_path: Path) ->
         server_credentials(recording, key)  # not a PEM file
     with pytest.raises(UsageError):
         channel_credentials(tmp_path / "missing.pem")
+
+
+# ---------------------------------------------------------------- pure checks
+
+
+def test_header_chunk_and_backoff_rules() -> None:
+    good = f"{uuid_mod.UUID(int=7)}.h5"
+    sha = "ab" * 32
+    assert validate_header(UploadHeader(good, sha, 10), max_upload_bytes=10) == good[:-3]
+    with pytest.raises(ResourceExhausted):
+        validate_header(UploadHeader(good, sha, 11), max_upload_bytes=10)
+    for bad in (UploadHeader(good, sha, 0), UploadHeader(good, "AB" * 32, 5)):
+        with pytest.raises(InvalidArgument):
+            validate_header(bad, max_upload_bytes=10)
+    data = b"0123456789"
+    assert check_chunk(0, 20, 0, data, zlib.crc32(data)) == 10
+    with pytest.raises(InvalidArgument, match="expected offset 10"):
+        check_chunk(10, 20, 0, data, zlib.crc32(data))
+    with pytest.raises(InvalidArgument, match="beyond the declared size"):
+        check_chunk(15, 20, 15, data, zlib.crc32(data))
+    with pytest.raises(UploadCorrupted):
+        check_chunk(0, 20, 0, data, zlib.crc32(data) ^ 1)
+    delays = Backoff(initial=0.5, factor=3.0, cap=4.0).delays()
+    assert [next(delays) for _ in range(5)] == [0.5, 1.5, 4.0, 4.0, 4.0]
