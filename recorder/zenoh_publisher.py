@@ -170,6 +170,21 @@ class RmwZenohPublisher:
             self._node_token.undeclare()
 
 
+def _warm_up(robot: SyntheticRobot) -> None:
+    """Build and serialize one message per topic, so the first real ones are not late.
+
+    rosbags compiles a type's serializer on first use; that and the first image pattern
+    cost some 10-20 ms each.
+    """
+    pending = set(robot.topics())
+    for m in robot.messages(1.0):
+        if m.topic in pending:
+            TYPESTORE.serialize_cdr(m.msg, m.msgtype)
+            pending.discard(m.topic)
+            if not pending:
+                return
+
+
 def publish_robot(
     publisher: RmwZenohPublisher,
     robot: SyntheticRobot,
@@ -185,6 +200,7 @@ def publish_robot(
     report = PublishReport(start_ns=robot.config.start_ns, duration_s=duration_s)
     for topic, msgtype in robot.topics().items():
         publisher.declare(topic, msgtype)
+    _warm_up(robot)
     if wait_subscribers_s > 0:
         report.matched = publisher.wait_for_subscribers(wait_subscribers_s, stop)
     else:
