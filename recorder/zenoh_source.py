@@ -136,9 +136,9 @@ class ZenohSource:
             self._session = None
 
     async def run(self, ingest: Ingest, stop: asyncio.Event) -> None:
-        """Receive until ``stop`` is set, then undeclare everything."""
-        self.start(ingest)
+        """Receive until ``stop`` is set, then undeclare everything (also on failure)."""
         try:
+            self.start(ingest)
             await stop.wait()
         finally:
             self.close()
@@ -210,7 +210,10 @@ class ZenohSource:
 
     # ------------------------------------------------------------ discovery
     def list_topics(self, timeout: float = 1.0) -> dict[str, str]:
-        """Topics with a live rmw_zenoh publisher in this domain: ``{topic: msgtype}``."""
+        """Topics with a live rmw_zenoh publisher in this domain: ``{topic: msgtype}``.
+
+        Blocks up to ``timeout`` seconds; from a coroutine use ``asyncio.to_thread``.
+        """
         found: dict[str, str] = {}
         try:
             replies = self.session.liveliness().get(
