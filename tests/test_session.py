@@ -375,3 +375,24 @@ def test_out_dir_that_is_a_file_is_a_usage_error(tmp_path: Path) -> None:
     with pytest.raises(UsageError, match="not a directory"):
         s.run_sync()
     assert writers == []
+
+
+def test_slow_writer_file_source_waits_and_never_drops(tmp_path: Path) -> None:
+    envs = [env("/cam", i, 1000) for i in range(150)]
+    gate = threading.Event()
+    s, writers, _ = make_session(
+        tmp_path, [ListSource(envs)], writer_kw={"delay_s": 0.001, "gate": gate}, queue_size=3000
+    )
+
+    def open_when_full() -> None:  # the writer starts only once the source had to wait
+        while s.queue.bytes < 3000:
+            time.sleep(0.005)
+        gate.set()
+
+    opener = threading.Thread(target=open_when_full, daemon=True)
+    opener.start()
+    result = s.run_sync()
+    opener.join(5)
+    assert result["dropped"] == 0
+    assert [e.payload for e in writers[0].records] == list(range(150))
+    assert s.queue.high_water == 3000
