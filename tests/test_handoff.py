@@ -63,6 +63,7 @@ from server.handoff import (
     validate_header,
 )
 from server.handoff_client import Backoff, HandoffClient, HandoffFailed, file_sha256
+from server.query import Query
 from server.vault import Vault
 from server.watch import FileFacts, HandedOff, state_from_json, state_to_json, to_hand_off
 
@@ -813,3 +814,32 @@ def test_header_chunk_and_backoff_rules() -> None:
         check_chunk(0, 20, 0, data, zlib.crc32(data) ^ 1)
     delays = Backoff(initial=0.5, factor=3.0, cap=4.0).delays()
     assert [next(delays) for _ in range(5)] == [0.5, 1.5, 4.0, 4.0, 4.0]
+
+
+def test_handoff_again_after_labels_were_added_is_still_one_project(
+    recording: Path, data: Path
+) -> None:
+    async def main() -> None:
+        async with serving(data, token="t") as srv:
+            client = HandoffClient(srv.address, token="t", chunk_size=CHUNK)
+            first = await client.handoff(recording)
+            assert srv.running is not None
+            datum = srv.running.vault.select(Query())[0]
+            async with grpc.aio.insecure_channel(srv.address) as ch:
+                await labels_pb2_grpc.LabelServiceStub(ch).AddLabels(
+                    labels_pb2.AddLabelsRequest(
+                        data_uuid=datum.uuid,
+                        category="review",
+                        labels=[labels_pb2.NewLabel(name="checked")],
+                    ),
+                    metadata=_md("t"),
+                )
+            placed = data / recording.name
+            assert placed.read_bytes() != recording.read_bytes()  # labels live in the file
+            again = await client.handoff(recording)
+            assert again.already_present and again.bytes_sent == 0
+            assert again.summary is not None
+            assert [c.name for c in again.summary.categories] == ["review"]
+            assert [p.uuid for p in await srv.projects()] == [first.project_uuid]
+
+    run(main)
