@@ -339,6 +339,7 @@ class HandoffService:
             header = UploadHeader(name, sha256, size)
             project_uuid = validate_header(header, self.max_upload_bytes)
             if done != project_uuid:
+                done = None  # the same bytes under another project's name: a new upload
                 self._check_target(header, project_uuid)
         if done is not None:
             return UploadStatus(received_bytes=size, complete=True, project_uuid=done)

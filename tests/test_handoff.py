@@ -843,3 +843,23 @@ def test_handoff_again_after_labels_were_added_is_still_one_project(
             assert [p.uuid for p in await srv.projects()] == [first.project_uuid]
 
     run(main)
+
+
+def test_same_bytes_under_another_project_name_is_a_second_project(
+    recording: Path, data: Path, tmp_path: Path
+) -> None:
+    twin_dir = tmp_path / "twin"
+    twin_dir.mkdir()
+    twin = twin_dir / layout.file_name(str(uuid_mod.uuid4()))
+    twin.write_bytes(recording.read_bytes())
+
+    async def main() -> None:
+        async with serving(data) as srv:
+            a = await HandoffClient(srv.address, chunk_size=CHUNK).handoff(recording)
+            b = await HandoffClient(srv.address, chunk_size=CHUNK).handoff(twin)
+            assert not b.already_present and b.bytes_sent == twin.stat().st_size
+            assert sorted(p.uuid for p in await srv.projects()) == sorted(
+                [a.project_uuid, b.project_uuid]
+            )
+
+    run(main)
