@@ -15,6 +15,7 @@ import hashlib
 import json
 import os
 import signal
+import socket
 import subprocess
 import time
 import uuid as uuid_mod
@@ -861,5 +862,31 @@ def test_same_bytes_under_another_project_name_is_a_second_project(
             assert sorted(p.uuid for p in await srv.projects()) == sorted(
                 [a.project_uuid, b.project_uuid]
             )
+
+    run(main)
+
+
+def test_client_waits_for_a_server_that_is_not_up_yet(recording: Path, data: Path) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+
+    async def main() -> None:
+        srv = Server(data)
+        srv.port = port
+        client = HandoffClient(srv.address, chunk_size=CHUNK, backoff=FAST)
+        task = asyncio.create_task(client.handoff(recording))
+        try:
+            await asyncio.sleep(0.5)  # the robot is still in the field for a moment
+            assert not task.done()
+            await srv.start()  # it reaches its base station
+            out = await task
+            assert len(out.attempts) >= 2
+            assert {a.error for a in out.attempts[:-1]} == {"UNAVAILABLE"}
+            assert out.bytes_sent == recording.stat().st_size
+            assert [p.uuid for p in await srv.projects()] == [out.project_uuid]
+        finally:
+            task.cancel()
+            await srv.stop()
 
     run(main)
