@@ -144,14 +144,33 @@ class RmwZenohPublisher:
         """Whether every declared publisher has a matching subscriber right now."""
         return all(is_matched(t.publisher) for t in self._topics.values())
 
-    def wait_for_subscribers(self, timeout_s: float, stop: threading.Event | None = None) -> bool:
-        """Wait until every declared publisher has a matching subscriber; False on timeout."""
+    def any_matched(self) -> bool:
+        return any(is_matched(t.publisher) for t in self._topics.values())
+
+    def wait_for_subscribers(
+        self,
+        timeout_s: float,
+        stop: threading.Event | None = None,
+        settle_s: float = 1.0,
+    ) -> bool:
+        """Wait for subscribers; True when every declared publisher has one.
+
+        Gives up after ``timeout_s``; once some publisher has a subscriber, waits at most
+        ``settle_s`` more for the rest (a recorder of a few topics never matches them all; a
+        subscriber's declarations arrive together, so the others match within milliseconds).
+        """
         deadline = time.monotonic() + timeout_s
+        settling = False
         while not self.all_matched():
-            remaining = deadline - time.monotonic()
-            if remaining <= 0 or (stop is not None and stop.is_set()):
+            now = time.monotonic()
+            if stop is not None and stop.is_set():
                 return False
-            time.sleep(min(0.02, remaining))
+            if not settling and self.any_matched():
+                settling = True
+                deadline = min(deadline, now + settle_s)
+            if now >= deadline:
+                return False
+            time.sleep(min(0.01, deadline - now))
         return True
 
     def stats(self) -> dict[str, dict[str, Any]]:

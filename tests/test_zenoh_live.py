@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import json
 import signal
-import subprocess
 import threading
 from collections import defaultdict
 from typing import Any
@@ -15,6 +14,7 @@ import pytest
 import zenoh
 
 from recorder import rmw_zenoh as rz
+from recorder.cli import main
 from recorder.envelope import Encoding, Envelope
 from recorder.ros_types import TYPESTORE, rihs01
 from recorder.synthetic import NS, RobotConfig, SyntheticRobot
@@ -307,17 +307,32 @@ def test_topic_filter_and_humble_keys() -> None:
         ["--encoding", "yuv", "--listen", "tcp/127.0.0.1:9"],
         ["--listen", "no-protocol"],
         ["--speed", "-1", "--listen", "tcp/127.0.0.1:9"],
+        ["--rate", "fast", "--listen", "tcp/127.0.0.1:9"],
     ],
 )
-def test_simulate_bad_usage(args: list[str]) -> None:
-    proc = sensorvault("simulate", *args)
+def test_simulate_bad_usage(args: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    handlers = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+    code: int | str | None
     try:
-        out, err = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        out, err = stop_process(proc)
-    assert proc.returncode == 2, (out, err)
+        code = main(["simulate", *args])
+    except SystemExit as exc:  # argparse
+        code = exc.code
+    out, err = capsys.readouterr()
+    assert code == 2, (out, err)
     assert len(err.strip().splitlines()) == 1, err
     assert "Traceback" not in err and out == ""
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
+
+
+def test_simulate_bad_usage_subprocess() -> None:
+    proc = sensorvault("simulate", "--listen", "tcp/127.0.0.1:9", "--width", "0")
+    try:
+        out, err = proc.communicate(timeout=60)
+    finally:
+        stop_process(proc)
+    assert proc.returncode == 2
+    assert err.startswith("sensorvault simulate: error: image size")
+    assert len(err.strip().splitlines()) == 1 and out == ""
 
 
 def test_simulate_port_in_use_is_one_line_error() -> None:
@@ -356,3 +371,30 @@ def test_sequence_gaps_are_counted_as_missed() -> None:
         source.close()
         pub_session.close()
     assert source.stats()["/chatter"]["missed"] == (5 - 2 - 1) + (10 - 6 - 1)
+
+
+def test_wait_subscribers_with_a_recorder_of_one_topic() -> None:
+    """Some topics never match: simulate starts once the subscriber's topics matched."""
+    ep = loopback_endpoint()
+    source = ZenohSource(peer_config(listen=[ep]), topics=["/camera_1/image_raw"])
+    ingest = CollectingIngest()
+    source.start(ingest)
+    proc = sensorvault(
+        "simulate", "--connect", ep, "--wait-subscribers", "600", "--duration", "0.5",
+        "--json", *SIM_ARGS,
+    )  # fmt: skip
+    try:
+        out, err = proc.communicate(timeout=120)  # far less than --wait-subscribers
+        report = json.loads(out)
+        n = report["topics"]["/camera_1/image_raw"]["messages"]
+        assert wait_until(lambda: len(ingest.items) >= n, 20.0)
+    finally:
+        stop_process(proc)
+        source.close()
+    assert proc.returncode == 0, err
+    assert report["matched"] is False
+    assert n == SyntheticRobot(SIM_CONFIG).expected_image_count(0.5)
+    assert [e.topic for e in ingest.items] == ["/camera_1/image_raw"] * n  # none lost at start
+    robot = SyntheticRobot(SIM_CONFIG)
+    for k, env in enumerate(ingest.items):
+        assert _decode(env).data.tobytes() == robot.image_data(1, k).tobytes()

@@ -20,10 +20,12 @@ import time
 from types import FrameType
 from typing import Any
 
+import zenoh
+
 from recorder.errors import UsageError
 from recorder.synthetic import RobotConfig, SyntheticRobot
 from recorder.zenoh_publisher import PublishReport, RmwZenohPublisher, publish_robot
-from recorder.zenoh_session import ZenohConfig, open_session
+from recorder.zenoh_session import ZenohConfig, build_config, open_session
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -150,15 +152,31 @@ def _print_report(report: PublishReport, as_json: bool) -> None:
 def run(args: argparse.Namespace) -> int:
     _check(args)
     robot = SyntheticRobot(robot_config(args))
-    zconf = ZenohConfig(mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen))
+    zconf = build_config(
+        ZenohConfig(mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen))
+    )
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         stop.set()
 
     previous: dict[signal.Signals, Any] = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, on_signal)
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+        report = _simulate(args, robot, zconf, stop)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    _print_report(report, args.json)
+    if not report.matched and not args.json:
+        print("sensorvault simulate: warning: not every topic had a subscriber", file=sys.stderr)
+    return 0
+
+
+def _simulate(
+    args: argparse.Namespace, robot: SyntheticRobot, zconf: zenoh.Config, stop: threading.Event
+) -> PublishReport:
     session = open_session(zconf)
     try:
         publisher = RmwZenohPublisher(session, domain=args.domain)
@@ -177,9 +195,4 @@ def run(args: argparse.Namespace) -> int:
             publisher.close()
     finally:
         session.close()
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-    _print_report(report, args.json)
-    if not report.matched and not args.json:
-        print("sensorvault simulate: warning: not every topic had a subscriber", file=sys.stderr)
-    return 0
+    return report
