@@ -348,6 +348,26 @@ def _solid_features(points: np.ndarray, kind: str | None) -> tuple[np.ndarray, n
 _ZHAT = np.array([0.0, 0.0, 1.0])
 
 
+def _prism_samples_inside(p: np.ndarray, normals: np.ndarray, pr: Prism) -> np.ndarray:
+    """(M,) bool: some sample point of the prism lies in the solid (a sound quick accept).
+
+    A full-dimensional convex polytope is the intersection of the supporting half-spaces of
+    its facet normals (both orientations are supporting, so the sign does not matter).
+    Solids with a zero normal (flat or degenerate) are never accepted here.
+    """
+    xy = np.vstack([pr.polygon, pr.triangles.mean(axis=1)])
+    zs = np.array([pr.z0, 0.5 * (pr.z0 + pr.z1), pr.z1])
+    q = np.column_stack([np.repeat(xy, zs.size, axis=0), np.tile(zs, xy.shape[0])])  # (Q, 3)
+    nn = np.linalg.norm(normals, axis=2)  # (M, F)
+    scale = np.max(np.abs(p), axis=(1, 2)) + 1.0
+    full = np.all(nn > 1e-9 * scale[:, None] ** 2, axis=1)
+    sup_p = np.matmul(p, normals.transpose(0, 2, 1))  # (M, P, F)
+    hi, lo = sup_p.max(axis=1), sup_p.min(axis=1)  # (M, F)
+    proj = np.matmul(q[None, :, :], normals.transpose(0, 2, 1))  # (M, Q, F)
+    inside = np.all((proj <= hi[:, None, :]) & (proj >= lo[:, None, :]), axis=2)  # (M, Q)
+    return np.asarray(full & np.any(inside, axis=1))
+
+
 def solids_intersect_prism(points: np.ndarray, prism: PolygonLike | Prism,
                            kind: str | None = None) -> np.ndarray:
     """(M,) bool: the convex hull of each ``points[m]`` (M, P, 3) meets the closed prism."""
@@ -359,7 +379,21 @@ def solids_intersect_prism(points: np.ndarray, prism: PolygonLike | Prism,
         return result
     lo, hi = p.min(axis=1), p.max(axis=1)
     zok = (lo[:, 2] <= pr.z1) & (hi[:, 2] >= pr.z0)
+    zok &= np.all(lo[:, :2] <= pr.xy_max, axis=1) & np.all(hi[:, :2] >= pr.xy_min, axis=1)
+    # quick accept: a vertex of the solid inside the prism
+    cand = np.flatnonzero(zok)
+    if cand.size:
+        result[cand] = np.any(points_in_prism(p[cand].reshape(-1, 3), pr).reshape(
+            cand.size, -1), axis=1)
+    if np.all(result | ~zok):
+        return result
     edges, normals = _solid_features(p, kind)
+    # quick accept: a sample point of the prism inside a (full-dimensional) solid
+    cand = np.flatnonzero(zok & ~result)
+    if cand.size:
+        result[cand] = _prism_samples_inside(p[cand], normals[cand], pr)
+    if np.all(result | ~zok):
+        return result
     for tri in pr.triangles:
         tlo, thi = tri.min(axis=0), tri.max(axis=0)
         pending = (~result & zok & np.all(lo[:, :2] <= thi, axis=1)
@@ -383,9 +417,9 @@ def solids_intersect_prism(points: np.ndarray, prism: PolygonLike | Prism,
             axes = np.concatenate(
                 [normals[chunk], np.broadcast_to(b_normals, (chunk.size, 4, 3)), cross], axis=1
             )
-            pa = np.einsum("mpk,mak->map", p[chunk], axes)
-            pb = np.einsum("vk,mak->mav", bverts, axes)
-            sep = (pa.max(axis=2) < pb.min(axis=2)) | (pb.max(axis=2) < pa.min(axis=2))
+            pa = np.matmul(p[chunk], axes.transpose(0, 2, 1))  # (m, P, K)
+            pb = np.matmul(bverts, axes.transpose(0, 2, 1))  # (m, 6, K)
+            sep = (pa.max(axis=1) < pb.min(axis=1)) | (pb.max(axis=1) < pa.min(axis=1))
             result[chunk[~np.any(sep, axis=1)]] = True
     return result
 
