@@ -27,7 +27,7 @@ Pure: no file I/O, no gRPC.
 from __future__ import annotations
 
 import heapq
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,11 +75,14 @@ class IndexStats:
     no_extent_count: int
 
 
-def _factorize(values: Iterable[object]) -> tuple[np.ndarray, list[str]]:
-    """Integer codes and the distinct values (first-seen order) of a sequence of strings."""
-    table: dict[object, int] = {}
-    codes = np.fromiter((table.setdefault(v, len(table)) for v in values), dtype=np.int64)
-    return codes, [str(k.decode() if isinstance(k, bytes) else k) for k in table]
+def _factorize(values: np.ndarray | Sequence[object]) -> tuple[np.ndarray, list[str]]:
+    """Integer codes and the sorted distinct values of an array of strings (or bytes)."""
+    arr = np.asarray(values)
+    if arr.dtype == object:
+        arr = arr.astype(str) if arr.size else np.zeros(0, dtype=str)
+    uniq, inv = np.unique(arr, return_inverse=True)
+    names = [u.decode() if isinstance(u, bytes) else str(u) for u in uniq.tolist()]
+    return inv.reshape(-1).astype(np.int64), names
 
 
 def _member(cands: np.ndarray, sorted_rows: np.ndarray) -> np.ndarray:
@@ -167,7 +170,7 @@ class ProjectIndex:
         self._lab_off = np.zeros(1, dtype=np.int64)
         self._lab_cat = np.zeros(0, dtype=np.int64)
         self._lab_name = np.zeros(0, dtype=np.int64)
-        self._lab_inst: list[str] = []
+        self._lab_inst = np.zeros(0, dtype=str)
         self._lab_conf = np.zeros(0, dtype=np.float32)
         self._cat_names: list[str] = []
         self._name_names: list[str] = []
@@ -212,7 +215,7 @@ class ProjectIndex:
         frames = np.empty(n, dtype=object)
         frames[is_img] = np.asarray(img["frame_id"], dtype=object)[img_src] if ni else []
         frames[~is_img] = np.asarray(pc["frame_id"], dtype=object)[pc_src] if npc else []
-        codes, names = _factorize(frames.tolist())
+        codes, names = _factorize(frames)
         norm = [layout.normalize_frame(f) for f in names]
         ncodes, self.frame_names = _factorize(norm)
         self.frame_code = ncodes[codes] if n else np.zeros(0, dtype=np.int64)
@@ -238,7 +241,7 @@ class ProjectIndex:
         self.intr_names = []
         if ni:
             iu = np.asarray(img["intrinsics_uuid"], dtype=layout.UUID_DTYPE)[img_src]
-            icodes, inames = _factorize(iu.tolist())
+            icodes, inames = _factorize(iu)
             self.intr_names = inames
             self.intr_code[is_img] = np.where(iu == b"", -1, icodes)
             if len(intr):
@@ -321,13 +324,11 @@ class ProjectIndex:
         rows = pos[keep]
         order = np.argsort(rows, kind="stable")
         rows, keep = rows[order], keep[order]
-        cats = [str(c) for c in np.asarray(labels["category"], dtype=object)[keep].tolist()]
-        cat_codes, self._cat_names = _factorize(cats)
-        name_codes, self._name_names = _factorize(
-            str(v) for v in np.asarray(labels["label"], dtype=object)[keep].tolist())
+        cat_codes, self._cat_names = _factorize(np.asarray(labels["category"], dtype=object)[keep])
+        name_codes, self._name_names = _factorize(np.asarray(labels["label"], dtype=object)[keep])
         self._lab_cat, self._lab_name = cat_codes, name_codes
-        self._lab_inst = [str(v) for v in np.asarray(labels["instance_uuid"],
-                                                     dtype=object)[keep].tolist()]
+        inst_obj = np.asarray(labels["instance_uuid"], dtype=object)[keep]
+        self._lab_inst = inst_obj.astype(str) if inst_obj.size else np.zeros(0, dtype=str)
         self._lab_conf = np.asarray(labels["confidence"], dtype=np.float32)[keep]
         self._lab_off = np.searchsorted(rows, np.arange(self.n + 1)).astype(np.int64)
         nn = max(1, len(self._name_names))
@@ -339,9 +340,10 @@ class ProjectIndex:
         for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
             kv = int(ks[s])
             cat, name = self._cat_names[kv // nn], self._name_names[kv % nn]
-            self._label_rows[(cat, name)] = np.unique(rows[korder[s:e]])
+            grp = rows[korder[s:e]]  # ascending: both sorts are stable
+            self._label_rows[(cat, name)] = grp[np.r_[True, grp[1:] != grp[:-1]]]
             self._name_cats.setdefault(name, set()).add(cat)
-        inst = np.asarray(self._lab_inst, dtype=str)
+        inst = self._lab_inst
         has = inst != ""
         if has.any():
             iord = np.argsort(inst[has], kind="stable")
@@ -353,7 +355,7 @@ class ProjectIndex:
         out = [
             Label(category=self._cat_names[int(self._lab_cat[i])],
                   name=self._name_names[int(self._lab_name[i])],
-                  instance_uuid=self._lab_inst[i], confidence=float(self._lab_conf[i]))
+                  instance_uuid=str(self._lab_inst[i]), confidence=float(self._lab_conf[i]))
             for i in range(int(self._lab_off[row]), int(self._lab_off[row + 1]))
         ]
         out.extend(self._extra_labels.get(row, ()))
