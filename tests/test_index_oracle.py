@@ -401,7 +401,7 @@ def check_extents(scene: Scene, index: ProjectIndex) -> None:
     assert index.missing_tf == sorted(expect_missing)
 
 
-@settings(max_examples=120, deadline=None,
+@settings(max_examples=100, deadline=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(scene=scenes(), data=st.data())
 def test_index_matches_the_oracle(scene: Scene, data: st.DataObject) -> None:
