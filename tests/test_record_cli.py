@@ -440,3 +440,34 @@ def test_topic_selection_of_the_synthetic_robot(tmp_path: Path) -> None:
     assert set(result["topics"]) == {"/camera_1/image_raw", "/camera_1/camera_info"}
     (entry,) = result["files"]
     assert images_per_frame(Path(entry["path"])) == {"camera_1": 15}
+
+
+def test_detection_categories_from_the_config(tmp_path: Path) -> None:
+    cfg = tmp_path / "rec.toml"
+    cfg.write_text('[detections]\n"/camera_0/detections" = "people"\n')
+    result = record_json(
+        "--config",
+        cfg,
+        "--cameras",
+        "2",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--duration",
+        "2",
+        "--no-realtime",
+        "--detections",
+        "--out",
+        tmp_path / "o",
+    )
+    (entry,) = result["files"]
+    categories: dict[str, set[str]] = {}
+    with ProjectReader(entry["path"]) as reader:
+        for u in reader.image_uuids():
+            img = reader.read_image(u, with_data=False)
+            categories.setdefault(img.header.frame_id, set()).update(
+                lb.category for lb in img.labels
+            )
+    assert categories["camera_0"] == {"people"}
+    assert categories["camera_1"] == {layout.label_category_name("/camera_1/detections")}
