@@ -6,8 +6,9 @@ and encode its answers. They hold no logic of their own. Every domain error is m
 subclasses map like their base); anything else is a bug: it is logged with its traceback and
 the client gets INTERNAL with a generic message, and the server keeps running.
 
-Blocking work (HDF5 reads and writes) runs in worker threads via ``asyncio.to_thread``; the
-index is consulted on the event loop (metadata queries take milliseconds).
+Blocking work (HDF5 reads and writes, index queries) runs in worker threads via
+``asyncio.to_thread``; the vault serializes index access with its own lock and h5py calls
+with ``recorder.h5lock.H5_LOCK``.
 """
 
 from __future__ import annotations
@@ -316,7 +317,8 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
         query_pb2.Result
     ]:
         query = query_from_wire(request, forced)
-        records = self._vault.select(query)
+        # In a worker thread: a large query must not stall the event loop (health, others).
+        records = await asyncio.to_thread(self._vault.select, query)
         for rec in records:
             if query.with_data:
                 res = await asyncio.to_thread(self._vault.load, rec)
