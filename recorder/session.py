@@ -155,7 +155,6 @@ class FilePart:
     path: Path
     project_uuid: str
     part: int
-    opened_mono: float
     start_counts: dict[str, TopicCounts]
     first_recv_ns: int | None = None
     messages: int = 0
@@ -304,7 +303,7 @@ class RecordingSession:
             mission=self.mission,
             part=part,
         )
-        fp = FilePart(path, project_uuid, part, self._clock(), self.stats.snapshot())
+        fp = FilePart(path, project_uuid, part, self.stats.snapshot())
         self.files.append(fp)
         self._writer, self._current = writer, fp
         if part > 0 and self._router is not None:
