@@ -101,6 +101,49 @@ def measure(folder: Path, repeat: int) -> tuple[list[float], int, str]:
     return rates, data, used
 
 
+def grpc_latency(folder: Path, n: int) -> tuple[float, float, int]:
+    """p50 / p99 (ms) of a metadata-only time + label query through a real grpc.aio server."""
+    import asyncio
+
+    import grpc
+
+    from server import app
+    from server.api.v1 import common_pb2, query_pb2, query_pb2_grpc
+    from server.vault import Vault
+
+    vault, _ = Vault.open(folder)
+    [stats] = vault.projects()
+    assert stats.time_range is not None
+    start, end = stats.time_range
+    window = (end - start) // 20
+
+    async def run() -> tuple[list[float], int]:
+        running = await app.start(vault, "127.0.0.1:0")
+        times: list[float] = []
+        count = 0
+        try:
+            async with grpc.aio.insecure_channel(running.address) as channel:
+                stub = query_pb2_grpc.QueryServiceStub(channel)
+                for i in range(n):
+                    lo = start + (i * 7919 % 19) * window
+                    q = query_pb2.Query(
+                        intervals=[common_pb2.TimeInterval(from_ns=lo, to_ns=lo + window)],
+                        labels=[query_pb2.LabelFilter(category="objects", name="car")],
+                        sort_by_time=True,
+                    )
+                    t0 = time.perf_counter()
+                    got = [r async for r in stub.Query(q)]
+                    times.append((time.perf_counter() - t0) * 1e3)
+                    count += len(got)
+        finally:
+            await running.stop(0)
+        return times, count
+
+    times, count = asyncio.run(run())
+    arr = np.asarray(times)
+    return float(np.percentile(arr, 50)), float(np.percentile(arr, 99)), count // max(n, 1)
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=int, default=10_000)
@@ -121,6 +164,9 @@ def main(argv: list[str]) -> int:
         rates, data, used = measure(folder, args.repeat)
         print(f"{name:<22} {data:>7} {used:>8} {max(rates):>12,.0f} "
               f"{statistics.median(rates):>14,.0f}")
+    p50, p99, per_query = grpc_latency(with_dir, 200)
+    print(f"gRPC time+label query (metadata only, ~{per_query} results each, loopback): "
+          f"p50 {p50:.2f} ms, p99 {p99:.2f} ms")
     if args.keep is None:
         shutil.rmtree(base)
     return 0
