@@ -47,9 +47,8 @@ class H5Export:
         self._writer = ProjectWriter(
             self.path,
             project_uuid=self.project_uuid,
-            name=f"{src.name} (sub-dataset)" if src.name else "sub-dataset",
+            name=f"{src.name or 'project'} (sub-dataset of {src.uuid})",
             frame_id=src.frame_id,
-            mission=src.uuid,
         )
         self._created = True
         rows = 0
