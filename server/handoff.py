@@ -248,11 +248,8 @@ class IncomingStorage:
 
     @staticmethod
     def file_sha256(path: Path) -> str:
-        digest = hashlib.sha256()
         with open(path, "rb") as f:
-            while block := f.read(_HASH_BLOCK):
-                digest.update(block)
-        return digest.hexdigest()
+            return hashlib.file_digest(f, "sha256").hexdigest()
 
     def place(self, sha256: str, size: int, project_uuid: str) -> bool:
         """Moves the complete partial file to ``DATA/<uuid>.h5`` atomically, never overwriting.

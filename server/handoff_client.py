@@ -118,12 +118,9 @@ Progress = Callable[[int, int], None]  # (bytes the server holds or was sent, fi
 ChunkHook = Callable[[int, int], Awaitable[None] | None]  # (offset after chunk, chunk index)
 
 
-def file_sha256(path: Path, block: int = 8 << 20) -> str:
-    digest = hashlib.sha256()
+def file_sha256(path: Path) -> str:
     with open(path, "rb") as f:
-        while data := f.read(block):
-            digest.update(data)
-    return digest.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def project_uuid_of_path(path: Path) -> str:
