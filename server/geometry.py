@@ -45,7 +45,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-MAX_POLYGON_VERTICES = 1024
+MAX_POLYGON_VERTICES = 256  # validation is O(n^2), ear clipping O(n^2) numpy steps
 
 # Index pairs of the extent topologies (see module docstring).
 BOX_EDGES: tuple[tuple[int, int], ...] = tuple(
@@ -199,13 +199,24 @@ def polygon_problem(vertices: Sequence[Sequence[float]] | np.ndarray) -> str | N
     return None
 
 
+_WORK = 1 << 21  # elements per vectorized step (bounds temporary memory)
+
+
 def points_in_polygon(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Boundary-inclusive point-in-polygon for pts (..., 2) against a simple polygon (n, 2)."""
     p = np.asarray(pts, dtype=np.float64)
     shape = p.shape[:-1]
     p = p.reshape(-1, 2)
-    px, py = p[:, 0:1], p[:, 1:2]
     a = np.asarray(poly, dtype=np.float64)
+    step = max(1, _WORK // a.shape[0])
+    if p.shape[0] <= step:
+        return _pip(p, a).reshape(shape)
+    out = np.concatenate([_pip(p[i:i + step], a) for i in range(0, p.shape[0], step)])
+    return out.reshape(shape)
+
+
+def _pip(p: np.ndarray, a: np.ndarray) -> np.ndarray:
+    px, py = p[:, 0:1], p[:, 1:2]
     b = np.roll(a, -1, axis=0)
     ax, ay, bx, by = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
     # crossing number (half-open rule on y)
@@ -215,7 +226,7 @@ def points_in_polygon(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
     crosses = cond & (px < xint)
     inside = (np.count_nonzero(crosses, axis=1) % 2) == 1
     on = (_orient(ax, ay, bx, by, px, py) == 0) & _on_segment(ax, ay, bx, by, px, py)
-    return np.asarray(inside | np.any(on, axis=1)).reshape(shape)
+    return np.asarray(inside | np.any(on, axis=1))
 
 
 @functools.lru_cache(maxsize=256)
@@ -368,11 +379,28 @@ def _prism_samples_inside(p: np.ndarray, normals: np.ndarray, pr: Prism) -> np.n
     return np.asarray(full & np.any(inside, axis=1))
 
 
-def solids_intersect_prism(points: np.ndarray, prism: PolygonLike | Prism,
-                           kind: str | None = None) -> np.ndarray:
-    """(M,) bool: the convex hull of each ``points[m]`` (M, P, 3) meets the closed prism."""
+def _chunked(fn: Any, points: np.ndarray, prism: PolygonLike | Prism,
+             kind: str | None) -> np.ndarray:
     pr = prism_of(prism)
     p = np.asarray(points, dtype=np.float64)
+    per = p.shape[1] * (8 * pr.polygon.shape[0] + 64)
+    step = max(64, _WORK // per)
+    if p.shape[0] <= step:
+        return np.asarray(fn(p, pr, kind))
+    return np.concatenate([fn(p[i:i + step], pr, kind) for i in range(0, p.shape[0], step)])
+
+
+def solids_intersect_prism(points: np.ndarray, prism: PolygonLike | Prism,
+                           kind: str | None = None) -> np.ndarray:
+    """(M,) bool: the convex hull of each ``points[m]`` (M, P, 3) meets the closed prism.
+
+    ``kind`` "box" / "pyramid" selects the known topology of those extents (faster); None
+    works for any point set.
+    """
+    return _chunked(_intersect, points, prism, kind)
+
+
+def _intersect(p: np.ndarray, pr: Prism, kind: str | None) -> np.ndarray:
     m = p.shape[0]
     result = np.zeros(m, dtype=bool)
     if m == 0:
@@ -445,8 +473,10 @@ def _segment_inside(s0: np.ndarray, s1: np.ndarray, poly: np.ndarray) -> bool:
 def solids_inside_prism(points: np.ndarray, prism: PolygonLike | Prism,
                         kind: str | None = None) -> np.ndarray:
     """(M,) bool: the convex hull of each ``points[m]`` (M, P, 3) lies in the closed prism."""
-    pr = prism_of(prism)
-    p = np.asarray(points, dtype=np.float64)
+    return _chunked(_inside, points, prism, kind)
+
+
+def _inside(p: np.ndarray, pr: Prism, kind: str | None) -> np.ndarray:
     m, npts = p.shape[0], p.shape[1]
     if m == 0:
         return np.zeros(0, dtype=bool)

@@ -469,8 +469,11 @@ class ProjectIndex:
         return np.unique(np.concatenate(parts))
 
     def _rows_of_uuids(self, uuids: Sequence[str]) -> np.ndarray:
-        rows = [r for r in (self.row_of(u) for u in uuids) if r is not None]
-        return np.unique(np.asarray(rows, dtype=np.int64))
+        if self.n == 0 or not uuids:
+            return np.zeros(0, dtype=np.int64)
+        keys = np.asarray([u.encode() for u in uuids], dtype=layout.UUID_DTYPE)
+        pos = np.clip(np.searchsorted(self.uuids, keys), 0, self.n - 1)
+        return np.unique(pos[self.uuids[pos] == keys]).astype(np.int64)
 
     def _filters(self, q: Query) -> list[_Filter]:
         fl: list[_Filter] = []
@@ -538,22 +541,21 @@ class ProjectIndex:
             fl.append(_set_filter(ir))
         if q.polygon is not None:
             fl.append(self._box_filter(self._rt, geometry.prism_of(q.polygon).bounds,
-                                       self.aabb, self.has_extent))
+                                       self.aabb[:, :3], self.aabb[:, 3:], self.has_extent))
         if q.sensor_polygon is not None:
             b = geometry.prism_of(q.sensor_polygon).bounds
-            pts6 = np.hstack([self.sensor, self.sensor])
-            fl.append(self._box_filter(self._rt_sensor, b, pts6, self.has_tf))
+            fl.append(self._box_filter(self._rt_sensor, b, self.sensor, self.sensor,
+                                       self.has_tf))
         return fl
 
     @staticmethod
-    def _box_filter(tree: rtree_index.Index, b: tuple[float, ...], boxes: np.ndarray,
-                    valid: np.ndarray) -> _Filter:
+    def _box_filter(tree: rtree_index.Index, b: tuple[float, ...], mins: np.ndarray,
+                    maxs: np.ndarray, valid: np.ndarray) -> _Filter:
         lo, hi = np.asarray(b[:3]), np.asarray(b[3:])
 
         def test(c: np.ndarray) -> np.ndarray:
-            bx = boxes[c]
-            return np.asarray(valid[c] & np.all(bx[:, :3] <= hi, axis=1)
-                              & np.all(bx[:, 3:] >= lo, axis=1))
+            return np.asarray(valid[c] & np.all(mins[c] <= hi, axis=1)
+                              & np.all(maxs[c] >= lo, axis=1))
 
         return _Filter(int(tree.count(b)), lambda: _rtree_ids(tree, b), test, cost=2)
 

@@ -47,11 +47,14 @@ from __future__ import annotations
 
 import enum
 import math
+import operator
 from dataclasses import dataclass, replace
 
 from recorder import layout
 from server import geometry
 from server.errors import InvalidArgument
+
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 
 
 class DataKind(enum.Enum):
@@ -109,11 +112,19 @@ class TimeInterval:
     end_ns: int
 
     def validate(self) -> TimeInterval:
-        if self.end_ns < self.start_ns:
-            raise InvalidArgument(
-                f"time interval ends ({self.end_ns}) before it starts ({self.start_ns})"
-            )
-        return TimeInterval(int(self.start_ns), int(self.end_ns))
+        bounds = []
+        for v in (self.start_ns, self.end_ns):
+            try:
+                iv = operator.index(v)
+            except TypeError:
+                iv = None
+            if iv is None or not _INT64_MIN <= iv <= _INT64_MAX:
+                raise InvalidArgument(f"time {v!r} is not an int64 nanosecond stamp")
+            bounds.append(iv)
+        start, end = bounds
+        if end < start:
+            raise InvalidArgument(f"time interval ends ({end}) before it starts ({start})")
+        return TimeInterval(start, end)
 
 
 @dataclass(frozen=True, slots=True)

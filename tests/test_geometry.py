@@ -283,3 +283,18 @@ def test_batched_tests_equal_one_by_one(pg: Polygon, data: st.DataObject) -> Non
 def test_points_in_polygon_matches_exact(pg: Polygon, pts: list[tuple[float, float]]) -> None:
     exact = [exact_pip(p, pg.vertices) for p in pts]
     assert g.points_in_polygon(np.asarray(pts), np.asarray(pg.vertices)).tolist() == exact
+
+
+def test_chunked_evaluation_equals_one_pass(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(7)
+    u = poly(U_SHAPE, 0.0, 1.0)
+    lo = rng.uniform(-1, 4, size=(3000, 3))
+    boxes = g.boxes_corners(np.hstack([lo, lo + rng.uniform(0, 1.5, size=(3000, 3))]))
+    one = g.solids_intersect_prism(boxes, u, "box"), g.solids_inside_prism(boxes, u, "box")
+    pts = rng.uniform(-1, 5, size=(5000, 2))
+    pip = g.points_in_polygon(pts, np.asarray(U_SHAPE))
+    monkeypatch.setattr(g, "_WORK", 512)
+    assert np.array_equal(g.solids_intersect_prism(boxes, u, "box"), one[0])
+    assert np.array_equal(g.solids_inside_prism(boxes, u, "box"), one[1])
+    assert np.array_equal(g.points_in_polygon(pts, np.asarray(U_SHAPE)), pip)
+    assert one[0].any() and not one[0].all() and one[1].any()

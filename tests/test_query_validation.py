@@ -85,3 +85,11 @@ def test_kinds_limits_and_labels() -> None:
 def test_error_hierarchy() -> None:
     assert issubclass(MissingTransform, NotFound) and issubclass(NotFound, ServerError)
     assert InvalidArgument("x").exit_code == 2
+
+
+def test_time_bounds_must_be_int64_integers() -> None:
+    with pytest.raises(InvalidArgument, match="int64"):
+        TimeInterval(0, 2**63).validate()
+    with pytest.raises(InvalidArgument, match="int64"):
+        TimeInterval(0.5, 1).validate()  # type: ignore[arg-type]
+    assert TimeInterval(-(2**63), 2**63 - 1).validate().end_ns == 2**63 - 1
