@@ -270,12 +270,19 @@ def result_to_wire(res: QueryResult) -> query_pb2.Result:
         missing_tf=not rec.has_tf,
         intrinsics_uuid=rec.intrinsics_uuid or "",
     )
+    extent = msg.extent
     if rec.extent is not None:
-        msg.extent.points.extend(_point3(p) for p in np.asarray(rec.extent))
+        add = extent.points.add
+        for x, y, z in np.asarray(rec.extent, dtype=np.float64).tolist():
+            add(x=x, y=y, z=z)
     if rec.aabb is not None:
-        msg.extent.aabb.CopyFrom(_aabb(rec.aabb))
+        x0, y0, z0, x1, y1, z1 = np.asarray(rec.aabb, dtype=np.float64).reshape(6).tolist()
+        box = extent.aabb
+        box.min.x, box.min.y, box.min.z = x0, y0, z0
+        box.max.x, box.max.y, box.max.z = x1, y1, z1
     if rec.sensor_position is not None:
-        msg.extent.sensor_position.CopyFrom(_point3(rec.sensor_position))
+        sp = extent.sensor_position
+        sp.x, sp.y, sp.z = np.asarray(rec.sensor_position, dtype=np.float64).reshape(3).tolist()
     if isinstance(res.payload, Image):
         msg.image.CopyFrom(_image_payload(res.payload))
     elif isinstance(res.payload, PointCloud):
