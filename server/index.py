@@ -12,8 +12,9 @@ row"):
 * temporal: the stamps sorted once (numpy); an interval is two binary searches.
 * semantic: (category, label) -> sorted row array; instance uuid -> rows.
 
-A query (semantics in ``server.query``) picks the filter with the fewest candidates as the
-generator and tests the others on those candidates, vectorized; the exact geometric test
+A query (semantics in ``server.query``) lets one filter generate candidates (the non-spatial
+filter with the fewest, unless all have more than ``_SPATIAL_FIRST`` and an R-tree search is
+possible) and tests the others on those candidates, vectorized; the exact geometric test
 runs last, in result order and only as far as ``max_results`` needs.
 
 Data whose tf cannot be resolved at its stamp are listed in :attr:`ProjectIndex.missing_tf`;
@@ -45,6 +46,9 @@ KIND_CODE = {DataKind.IMAGE: layout.SUMMARY_KIND_IMAGE,
 KIND_OF_CODE = {v: k for k, v in KIND_CODE.items()}
 _TF_CHUNK = 131_072
 _EXACT_CHUNK = 4096
+# A non-spatial filter with at most this many candidates generates them; above it an
+# R-tree search does (then every other filter is a vectorized test on its candidates).
+_SPATIAL_FIRST = 20_000
 
 
 @dataclass(slots=True)
@@ -557,7 +561,8 @@ class ProjectIndex:
             return np.asarray(valid[c] & np.all(mins[c] <= hi, axis=1)
                               & np.all(maxs[c] >= lo, axis=1))
 
-        return _Filter(int(tree.count(b)), lambda: _rtree_ids(tree, b), test, cost=2)
+        # The estimate is unknown (an R-tree count costs about as much as the search).
+        return _Filter(-1, lambda: _rtree_ids(tree, b), test, cost=2)
 
     def _exact(self, rows: np.ndarray, q: Query) -> np.ndarray:
         """Mask of ``rows`` passing the exact polygon / sensor-polygon tests."""
@@ -583,7 +588,12 @@ class ProjectIndex:
             return np.zeros(0, dtype=np.int64)
         fl = self._filters(q)
         if fl:
-            gen = min(fl, key=lambda f: (f.estimate, f.cost))
+            plain = [f for f in fl if f.estimate >= 0]
+            spatial = [f for f in fl if f.estimate < 0]
+            if plain and (not spatial or min(f.estimate for f in plain) <= _SPATIAL_FIRST):
+                gen = min(plain, key=lambda f: f.estimate)
+            else:
+                gen = spatial[0]
             cands = np.asarray(gen.produce(), dtype=np.int64)
             for f in sorted((f for f in fl if f is not gen), key=lambda f: f.cost):
                 if cands.size == 0:

@@ -29,6 +29,7 @@ from hypothesis import strategies as st
 
 from recorder import layout
 from recorder.model import Label, ProjectInfo, Summary, TransformSeries
+from server import index as index_mod
 from server.errors import InvalidArgument, NotFound
 from server.index import Catalog, ProjectIndex
 from server.query import DataKind, LabelFilter, Polygon, Query, TimeInterval
@@ -412,7 +413,12 @@ def test_index_matches_the_oracle(scene: Scene, data: st.DataObject) -> None:
     assert [r.uuid for r in index.query(Query())] == sorted(d.uuid for d in scene.data)
     for _ in range(4):
         q = data.draw(queries(scene, index))
-        check_query(scene, index, q)
+        # both plans: a non-spatial filter generates candidates, or the R-tree always does
+        index_mod._SPATIAL_FIRST = data.draw(st.sampled_from([20_000, -1]))
+        try:
+            check_query(scene, index, q)
+        finally:
+            index_mod._SPATIAL_FIRST = 20_000
         if q.polygon is not None:  # the spatial filter alone, too
             alone = Query(polygon=q.polygon, fully_inside=q.fully_inside).validate()
             hits = check_query(scene, index, alone)
