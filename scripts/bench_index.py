@@ -6,7 +6,7 @@ driving a loop over a 2 km square for ~3 hours (dynamic odom -> base_link tf, st
 mounts, two cameras, one lidar, labels with a skewed vocabulary, some instances), indexes them
 with :meth:`ProjectIndex.build`, then times metadata-only queries of four kinds:
 
-* spatial:   a random non-convex polygon (~40 m across) on the robot's path, z in [-5, 5]
+* spatial:   a random non-convex polygon (~20 m across) on the robot's path, z in [-5, 5]
 * temporal:  two random 20 s intervals
 * semantic:  one label (category, name) drawn from the skewed vocabulary, max_results 0
 * combined:  a ~120 m polygon + a 30 min interval + any of two labels (drawn like the data)
@@ -212,7 +212,7 @@ def main() -> int:
 
     def make(kind: str) -> Query:
         if kind == "spatial":
-            return Query(polygon=star(rng, *on_path(), 20.0))
+            return Query(polygon=star(rng, *on_path(), 10.0))
         if kind == "temporal":
             return Query(intervals=(interval(20.0), interval(20.0)))
         if kind == "semantic":
