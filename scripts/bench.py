@@ -1,0 +1,217 @@
+#!/usr/bin/env python3
+"""One command for the paper's experiments, with the peers run side by side in one run.
+
+    python scripts/bench.py            # full run (~20 min on 2 cores), results/ + README
+    python scripts/bench.py --quick    # a smoke run of a few seconds (CI), into a temp folder
+    python scripts/bench.py --only fig4,handoff --out /tmp/r
+
+Experiments (methods in ``shared/docs/benchmarks-reference.md``):
+
+1. ``fig4``: write throughput per message size (:mod:`bench_fig4`);
+2. ``convert``: bag conversion, experiment A (:mod:`bench_convert`);
+3. ``live``: live recording over Zenoh, highest zero-drop rate (:mod:`bench_live`);
+4. ``server``: load + index rate and query latency (:mod:`bench_server`);
+5. ``handoff``: handoff MiB/s beside a socket copy (:mod:`bench_handoff`).
+
+Each experiment writes ``<name>.csv`` and ``<name>.md`` per table and ``<name>.png`` per plot
+(plots need matplotlib: ``pip install -e '.[bench]'``; without it they are skipped) into the
+results folder, plus ``machine.json`` and ``SUMMARY.md`` (all tables, the machine, the plots).
+``--readme`` replaces the ``## Benchmarks`` section at the end of README.md with SUMMARY.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+from bench_report import (  # noqa: E402
+    Plot,
+    Spread,
+    Table,
+    have_matplotlib,
+    machine_info,
+    machine_line,
+    markdown,
+    save_plot,
+    save_table,
+)
+
+RESULTS = HERE / "results"
+README = HERE.parent / "README.md"
+README_SECTION = "## Benchmarks"
+Outcome = tuple[list[Table], list[Any]]
+
+
+# ---------------------------------------------------------------- experiment 5 (small)
+def handoff(mib: int, repeats: int, workdir: Path | None, log: Callable[[str], None]) -> Outcome:
+    """Handoff over loopback beside a plain socket copy, interleaved; reuses bench_handoff."""
+    from bench_handoff import MIB, handoff_once, make_project, socket_copy
+
+    base = Path(tempfile.mkdtemp(prefix="bench_handoff_", dir=workdir))
+    chunk_mib = 4.0
+    try:
+        path = make_project(base, mib)
+        size = path.stat().st_size / MIB
+        sock: list[float] = []
+        hand: list[dict[str, float]] = []
+        for _ in range(repeats):
+            sock.append(socket_copy(path, base))
+            hand.append(handoff_once(path, base, int(chunk_mib * MIB)))
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+    s = Spread.of([size / x for x in sock])
+    h = Spread.of([size / x["total"] for x in hand])
+    st = Spread.of([size / x["stream"] for x in hand])
+    table = Table(
+        "handoff",
+        f"Handoff over loopback: {size:.0f} MiB project file, median of {repeats} interleaved "
+        f"runs, {chunk_mib:g} MiB chunks",
+        ["transfer", "MiB/s", "min", "max", "/ socket copy"],
+    )
+    table.add("plain socket copy (sendfile -> write + fsync)", s.median, s.lo, s.hi, 1.0)
+    table.add("sensorvault handoff end to end (sha256, stream, verify, place, index)",
+              h.median, h.lo, h.hi, h.median / s.median)
+    table.add("handoff, streaming part only", st.median, st.lo, st.hi, st.median / s.median)
+    parts = {k: Spread.of([x[k] for x in hand]).median for k in ("hash", "stream", "finish")}
+    table.notes.append(
+        f"handoff parts (median s): client sha256 {parts['hash']:.2f}, streaming "
+        f"{parts['stream']:.2f}, server finish {parts['finish']:.2f}")
+    ratio = h.median / s.median
+    table.notes.append(
+        f"target: handoff >= 0.5 x socket copy -> {ratio:.2f} x ({_met(ratio >= 0.5)})")
+    log(f"  handoff: socket copy {s.median:.0f} MiB/s, handoff {h.median:.0f} MiB/s")
+    return [table], []
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "MISSED"
+
+
+# ---------------------------------------------------------------- registry
+def experiments(quick: bool, workdir: Path | None) -> dict[str, Callable[[Callable[[str], None]],
+                                                                        Outcome]]:
+    import bench_convert
+    import bench_fig4
+
+    kib = bench_fig4.KIB
+    out: dict[str, Callable[[Callable[[str], None]], Outcome]] = {}
+    if quick:
+        out["fig4"] = lambda log: bench_fig4.run(
+            sizes=(10 * kib, 600 * kib), total=8 * bench_fig4.MIB, runs=2, workdir=workdir,
+            log=log)
+        out["convert"] = lambda log: bench_convert.run(seconds=2, repeats=1, workdir=workdir,
+                                                       log=log)
+        out["handoff"] = lambda log: handoff(16, 1, workdir, log)
+    else:
+        out["fig4"] = lambda log: bench_fig4.run(runs=10, workdir=workdir, log=log)
+        out["convert"] = lambda log: bench_convert.run(seconds=60, repeats=2, workdir=workdir,
+                                                       log=log)
+        out["handoff"] = lambda log: handoff(300, 3, workdir, log)
+    return out
+
+
+# ---------------------------------------------------------------- output
+def write_summary(folder: Path, done: dict[str, Outcome], info: dict[str, Any], quick: bool,
+                  seconds: float) -> Path:
+    when = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
+    lines = [
+        f"Latest {'quick ' if quick else ''}run: {when}, {seconds / 60:.1f} min, "
+        "`python scripts/bench.py`" + (" --quick" if quick else "") + ".",
+        "",
+        f"Machine: {machine_line(info)}. The machine is shared (other jobs ran beside the "
+        "benchmark), so absolute figures are noisy; compare writers within one table, "
+        "which ran interleaved in the same run.",
+        "",
+    ]
+    for _name, (tables, plots) in done.items():
+        for t in tables:
+            lines += [f"### {t.title}", "", markdown(t).rstrip(), ""]
+        for p in plots:
+            if isinstance(p, Plot) and (folder / f"{p.name}.png").exists():
+                rel = (folder / f"{p.name}.png").relative_to(HERE.parent) if folder.is_relative_to(
+                    HERE.parent) else folder / f"{p.name}.png"
+                lines += [f"![{p.title}]({rel})", ""]
+    path = folder / "SUMMARY.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def update_readme(summary: Path) -> None:
+    text = README.read_text()
+    body = summary.read_text()
+    section = (f"{README_SECTION}\n\nFigures from `scripts/bench.py` (tables and plots in "
+               f"`scripts/results/`; CSVs beside them).\n\n{body}")
+    idx = text.find("\n" + README_SECTION + "\n")
+    head = text if idx < 0 else text[: idx + 1]
+    README.write_text(head.rstrip("\n") + "\n\n" + section.rstrip("\n") + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smoke run of a few seconds (CI)")
+    ap.add_argument("--only", default="", help="comma-separated experiments to run")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="results folder (default: scripts/results, or a temp folder with "
+                         "--quick)")
+    ap.add_argument("--workdir", type=Path, default=None, help="scratch folder for outputs")
+    ap.add_argument("--readme", action="store_true",
+                    help="replace README's '## Benchmarks' section with the summary")
+    args = ap.parse_args(argv)
+    tmp_out = None
+    if args.out is None:
+        if args.quick:
+            tmp_out = Path(tempfile.mkdtemp(prefix="bench_quick_"))
+        out = tmp_out or RESULTS
+    else:
+        out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    todo = experiments(args.quick, args.workdir)
+    if args.only:
+        names = [n.strip() for n in args.only.split(",") if n.strip()]
+        unknown = [n for n in names if n not in todo]
+        if unknown:
+            ap.error(f"unknown experiment(s) {unknown}; choose from {sorted(todo)}")
+        todo = {n: todo[n] for n in names}
+    info = machine_info()
+    print(f"machine: {machine_line(info)}")
+    if not have_matplotlib():
+        print("matplotlib not installed: plots skipped (pip install -e '.[bench]')")
+    started = time.perf_counter()
+    done: dict[str, Outcome] = {}
+    for name, fn in todo.items():
+        t0 = time.perf_counter()
+        print(f"[{name}] ...", flush=True)
+        tables, plots = fn(lambda msg: print(msg, flush=True))
+        for t in tables:
+            save_table(t, out)
+            print(markdown(t))
+        for p in plots:
+            if isinstance(p, Plot):
+                save_plot(p, out)
+        done[name] = (tables, plots)
+        print(f"[{name}] {time.perf_counter() - t0:.1f} s", flush=True)
+    seconds = time.perf_counter() - started
+    info["load_average_after"] = os.getloadavg()[0]
+    (out / "machine.json").write_text(json.dumps(info, indent=2) + "\n")
+    summary = write_summary(out, done, info, args.quick, seconds)
+    print(f"results in {out} ({seconds:.1f} s)")
+    if args.readme:
+        update_readme(summary)
+        print(f"README section updated from {summary}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,289 @@
+"""Experiment 1, the paper's Fig. 4: write throughput per message size, writers side by side.
+
+Method (``shared/docs/benchmarks-reference.md``): ``total`` bytes per run (250 MiB), message k
+holds bytes [k*size, (k+1)*size) of a real recording (the test bags, concatenated, wrapping
+around), the last message cut to the remainder. Timed: only the write call of each message,
+summed (``write s``); beside it the whole run, open to close with fsync (``run s``). Runs are
+interleaved across writers (A B C A B C ...); each run writes a fresh file that is deleted
+afterwards. Messages (bytes / Image records) are built before the clock starts.
+
+Writers: plain ``write()`` of the bytes (the limit), Python mcap with Zstd (its default),
+uncompressed chunked, uncompressed unchunked, the rosbags rosbag2 writer (MCAP storage), and
+ours: :class:`recorder.h5writer.ProjectWriter` in its default mode writing Image messages.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+import uuid as uuid_mod
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from bench_report import Plot, Series, Spread, Table
+
+from recorder import layout
+from recorder.h5writer import ProjectWriter
+from recorder.model import Header, Image
+
+KIB = 1024
+MIB = 1024 * KIB
+GIB = 1024 * MIB
+SIZES = (10 * KIB, 100 * KIB, 200 * KIB, 600 * KIB, MIB, 4 * MIB, 6 * MIB, 10 * MIB)
+TOTAL = 250 * MIB
+TESTDATA = Path(__file__).resolve().parents[2] / "shared" / "testdata"
+T0 = 1_700_000_000 * 1_000_000_000
+
+Messages = list[bytes]
+# a writer: (folder, messages, images) -> (summed write seconds, whole-run seconds)
+Writer = Callable[[Path, Messages, list[Image]], tuple[float, float]]
+
+
+def recording_bytes(folder: Path = TESTDATA) -> np.ndarray:
+    """The bytes of the real test recordings, concatenated (sorted by name)."""
+    parts = [p.read_bytes() for p in sorted(folder.glob("*.bag"))]
+    if not parts:
+        raise SystemExit(f"no .bag files in {folder}")
+    return np.frombuffer(b"".join(parts), dtype=np.uint8)
+
+
+def slices(source: np.ndarray, size: int, total: int) -> Messages:
+    """Message k = source bytes [k*size, (k+1)*size) modulo len(source); last one cut."""
+    n = len(source)
+    out: Messages = []
+    pos = 0
+    while pos < total:
+        length = min(size, total - pos)
+        start = pos % n
+        idx = (start + np.arange(length)) % n if start + length > n else None
+        out.append(source[idx].tobytes() if idx is not None else source[start : start + length]
+                   .tobytes())
+        pos += length
+    return out
+
+
+def images_of(messages: Messages) -> list[Image]:
+    return [
+        Image(
+            uuid=str(uuid_mod.uuid4()),
+            header=Header(T0 + i * 1_000_000, "camera", i),
+            height=1,
+            width=len(m),
+            encoding="mono8",
+            is_bigendian=False,
+            step=len(m),
+            data=m,
+        )
+        for i, m in enumerate(messages)
+    ]
+
+
+def _fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# ---------------------------------------------------------------- writers
+def raw_write(folder: Path, msgs: Messages, _: list[Image]) -> tuple[float, float]:
+    clock = time.perf_counter
+    t_run = clock()
+    busy = 0.0
+    with open(folder / "raw.bin", "wb", buffering=0) as f:
+        for m in msgs:
+            t = clock()
+            f.write(m)
+            busy += clock() - t
+        os.fsync(f.fileno())
+    return busy, clock() - t_run
+
+
+def _mcap(compression: str, chunking: bool) -> Writer:
+    def run(folder: Path, msgs: Messages, _: list[Image]) -> tuple[float, float]:
+        from mcap.writer import CompressionType
+        from mcap.writer import Writer as McapWriter
+
+        clock = time.perf_counter
+        t_run = clock()
+        busy = 0.0
+        with open(folder / "out.mcap", "wb") as f:
+            w = McapWriter(
+                f, compression=CompressionType[compression], use_chunking=chunking
+            )
+            w.start(profile="ros1", library="bench")
+            schema = w.register_schema("sensor_msgs/Image", "ros1msg", b"uint8[] data")
+            channel = w.register_channel("/camera/image_raw", "ros1", schema)
+            for i, m in enumerate(msgs):
+                stamp = T0 + i * 1_000_000
+                t = clock()
+                w.add_message(channel, stamp, m, stamp, i)
+                busy += clock() - t
+            w.finish()
+            f.flush()
+            os.fsync(f.fileno())
+        return busy, clock() - t_run
+
+    return run
+
+
+def rosbags_mcap(folder: Path, msgs: Messages, _: list[Image]) -> tuple[float, float]:
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    clock = time.perf_counter
+    t_run = clock()
+    busy = 0.0
+    out = folder / "bag2"
+    w = Writer2(out, version=9, storage_plugin=StoragePlugin.MCAP)
+    w.open()
+    conn = w.add_connection("/camera/image_raw", "sensor_msgs/msg/Image", typestore=store)
+    for i, m in enumerate(msgs):
+        stamp = T0 + i * 1_000_000
+        t = clock()
+        w.write(conn, stamp, m)
+        busy += clock() - t
+    w.close()
+    for p in out.iterdir():
+        _fsync_path(p)
+    return busy, clock() - t_run
+
+
+def ours(folder: Path, _: Messages, images: list[Image]) -> tuple[float, float]:
+    clock = time.perf_counter
+    t_run = clock()
+    pid = str(uuid_mod.uuid4())
+    w = ProjectWriter(folder / layout.file_name(pid), project_uuid=pid, name="bench",
+                      frame_id="map")
+    busy = 0.0
+    for img in images:
+        t = clock()
+        w.write_image(img)
+        busy += clock() - t
+    w.close()  # summary tables + fsync
+    return busy, clock() - t_run
+
+
+WRITERS: dict[str, Writer] = {
+    "write()": raw_write,
+    "mcap zstd": _mcap("ZSTD", True),
+    "mcap chunked": _mcap("NONE", True),
+    "mcap unchunked": _mcap("NONE", False),
+    "rosbags mcap": rosbags_mcap,
+    "ours": ours,
+}
+
+
+def size_label(size: int) -> str:
+    return f"{size // MIB} MiB" if size >= MIB else f"{size // KIB} KiB"
+
+
+def run(
+    sizes: tuple[int, ...] = SIZES,
+    total: int = TOTAL,
+    runs: int = 10,
+    workdir: Path | None = None,
+    log: Callable[[str], None] = print,
+) -> tuple[list[Table], list[Plot]]:
+    source = recording_bytes()
+    base = Path(tempfile.mkdtemp(prefix="bench_fig4_", dir=workdir))
+    write_s: dict[tuple[int, str], list[float]] = {}
+    run_s: dict[tuple[int, str], list[float]] = {}
+    try:
+        for size in sizes:
+            msgs = slices(source, size, total)
+            images = images_of(msgs)
+            for r in range(runs):
+                for name, writer in WRITERS.items():
+                    folder = base / f"{r}_{len(write_s)}"
+                    folder.mkdir()
+                    try:
+                        busy, whole = writer(folder, msgs, images)
+                    finally:
+                        shutil.rmtree(folder, ignore_errors=True)
+                    write_s.setdefault((size, name), []).append(busy)
+                    run_s.setdefault((size, name), []).append(whole)
+            med = {n: Spread.of([total / s / GIB for s in write_s[(size, n)]]).median
+                   for n in WRITERS}
+            log(f"  fig4 {size_label(size):>7}: " + "  ".join(
+                f"{n} {v:.2f}" for n, v in med.items()) + " GiB/s")
+            del msgs, images
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+    return _tables(sizes, total, runs, write_s, run_s)
+
+
+def _tables(
+    sizes: tuple[int, ...],
+    total: int,
+    runs: int,
+    write_s: dict[tuple[int, str], list[float]],
+    run_s: dict[tuple[int, str], list[float]],
+) -> tuple[list[Table], list[Plot]]:
+    detail = Table(
+        "fig4_write_throughput",
+        f"Write throughput (Fig. 4): {total / MIB:.0f} MiB per run, {runs} interleaved runs, "
+        "GiB/s of the summed write calls (median, IQR) and of the whole run (open to close, "
+        "fsync included)",
+        ["size", "writer", "write GiB/s", "p25", "p75", "min", "max", "run GiB/s",
+         "write s", "run s"],
+    )
+    ratios = Table(
+        "fig4_targets",
+        "Fig. 4 targets: ours vs the peers, ratio of median write throughput in one run",
+        ["size", "ours GiB/s", "/ mcap chunked (>= 1)", "/ write() (>= 0.9 from 600 KiB)",
+         "/ mcap zstd (>= 3)", "met"],
+    )
+    series: dict[str, Series] = {n: Series(n, [], [], [], []) for n in WRITERS}
+    for size in sizes:
+        gib: dict[str, float] = {}
+        for name in WRITERS:
+            w = write_s[(size, name)]
+            sp = Spread.of([total / s / GIB for s in w])
+            rs = Spread.of(run_s[(size, name)])
+            ws = Spread.of(w)
+            detail.add(size_label(size), name, sp.median, sp.p25, sp.p75, sp.lo, sp.hi,
+                       total / rs.median / GIB, ws.median, rs.median)
+            gib[name] = sp.median
+            s = series[name]
+            s.x.append(size / KIB)
+            s.y.append(sp.median)
+            assert s.lo is not None and s.hi is not None
+            s.lo.append(sp.p25)
+            s.hi.append(sp.p75)
+        o = gib["ours"]
+        r_chunk, r_raw, r_zstd = o / gib["mcap chunked"], o / gib["write()"], o / gib["mcap zstd"]
+        ok = r_chunk >= 1 and r_zstd >= 3 and (size < 600 * KIB or r_raw >= 0.9)
+        ratios.add(size_label(size), o, r_chunk, r_raw, r_zstd, "yes" if ok else "no")
+    plot = Plot(
+        "fig4_write_throughput",
+        f"Write throughput, {total / MIB:.0f} MiB per run (median, IQR; {runs} runs)",
+        "message size",
+        "GiB/s (summed write calls)",
+        list(series.values()),
+        xticks=[(s / KIB, size_label(s)) for s in sizes],
+    )
+    run_series = []
+    for name in WRITERS:
+        rs_y = [total / Spread.of(run_s[(size, name)]).median / GIB for size in sizes]
+        run_series.append(Series(name, [s / KIB for s in sizes], rs_y))
+    plot_run = Plot(
+        "fig4_whole_run",
+        f"Whole-run throughput, open to close with fsync ({total / MIB:.0f} MiB, median)",
+        "message size",
+        "GiB/s (whole run)",
+        run_series,
+        xticks=[(s / KIB, size_label(s)) for s in sizes],
+    )
+    return [detail, ratios], [plot, plot_run]
+
+
+def describe() -> dict[str, Any]:
+    return {"writers": list(WRITERS), "sizes": [size_label(s) for s in SIZES]}
