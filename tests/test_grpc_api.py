@@ -652,3 +652,52 @@ def test_listen_address_validation() -> None:
     with pytest.raises(UsageError, match="HOST:PORT"):
         app.parse_listen("9090")
     assert app.parse_listen("127.0.0.1:0") == ("127.0.0.1", 0)
+
+
+def test_concurrent_label_writes_and_reads(tmp_path: Path) -> None:
+    scene = write_scene(tmp_path, "busy")
+    targets = [*scene.images, *scene.clouds]
+
+    async def body(ch: grpc.aio.Channel, srv: app.RunningServer) -> tuple[Any, ...]:
+        labels = labels_pb2_grpc.LabelServiceStub(ch)
+        stub = query_pb2_grpc.QueryServiceStub(ch)
+
+        async def write(i: int, uid: str) -> labels_pb2.AddLabelsResponse:
+            return await labels.AddLabels(labels_pb2.AddLabelsRequest(
+                data_uuid=uid, category="batch", labels=[labels_pb2.NewLabel(name=f"n{i}")]))
+
+        async def read() -> int:
+            return len(await collect(stub.Query(query_pb2.Query(with_data=True))))
+
+        outcome = await asyncio.gather(*(write(i, u) for i, u in enumerate(targets)),
+                                       *(read() for _ in range(4)))
+        after = await collect(stub.Query(query_pb2.Query(
+            labels=[query_pb2.LabelFilter(category="batch", name=f"n{i}")
+                    for i in range(len(targets))])))
+        return outcome, after
+
+    outcome, after = with_server(tmp_path, body)
+    writes, reads = outcome[: len(targets)], outcome[len(targets):]
+    assert [w.data_uuid for w in writes] == targets
+    assert reads == [len(scene.all_data)] * 4
+    assert sorted(r.uuid for r in after) == sorted(targets)
+    vault, _ = Vault.open(tmp_path)
+    assert vault.projects()[0].categories["batch"] == sorted(f"n{i}" for i in range(len(targets)))
+
+
+def test_cancelled_stream_leaves_the_server_serving(scenes: tuple[Path, Scene, Scene]) -> None:
+    folder, a, b = scenes
+
+    async def body(ch: grpc.aio.Channel, srv: app.RunningServer) -> tuple[Any, ...]:
+        stub = query_pb2_grpc.QueryServiceStub(ch)
+        call = stub.Query(query_pb2.Query(with_data=True, sort_by_time=True))
+        first = await call.read()
+        call.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await call.read()
+        again = await collect(stub.Query(query_pb2.Query()))
+        return first, again
+
+    first, again = with_server(folder, body)
+    assert first.uuid
+    assert len(again) == len(a.all_data) + len(b.all_data)
