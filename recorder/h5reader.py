@@ -370,6 +370,24 @@ class ProjectReader:
         )
 
     # ------------------------------------------------------------ validation (recover)
+    def sound(self, top: str, name: str) -> str | None:
+        """None when the object headers of ``/<top>/<name>`` and of its members parse
+        completely (every attribute read, every member opened), else why not.
+
+        A group that fails here has damaged metadata (a writer killed in the middle of a
+        metadata flush): keeping it reachable would trip up other tools.
+        """
+        with H5_LOCK:
+            try:
+                obj = self._f[top][name]
+                _touch(obj)
+                if isinstance(obj, h5py.Group):
+                    for member in obj.values():
+                        _touch(member)
+            except (OSError, RuntimeError, KeyError, ValueError, TypeError) as err:
+                return f"/{top}/{name}: damaged object header: {err}"
+            return None
+
     def verify(self, top: str, name: str, valid_size: int | None = None) -> str | None:
         """None when ``/<top>/<name>`` reads completely, else why not.
 
@@ -530,6 +548,14 @@ class ProjectReader:
                 _table(ci_rows, L.SUMMARY_INTRINSICS_DTYPE),
                 _table(lab_rows, L.SUMMARY_LABEL_DTYPE),
             )
+
+
+def _touch(obj: h5py.HLObject) -> None:
+    """Parse an object's whole header: every attribute, and a dataset's type/space/layout."""
+    for key in obj.attrs:
+        obj.attrs[key]
+    if isinstance(obj, h5py.Dataset):
+        _ = (obj.shape, obj.dtype, obj.id.get_create_plist().get_layout())
 
 
 def _dataset_problem(ds: h5py.Dataset, valid_size: int | None) -> str | None:

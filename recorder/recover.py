@@ -172,10 +172,11 @@ def recover(path: str | os.PathLike[str]) -> RecoverResult:
 
     valid_size = size if truncated else None
     bad: list[str] = []
+    damaged: set[str] = set()
     tf_rows: dict[str, int] = {}
     try:
         with ProjectReader(p) as r:
-            _check_groups(r, valid_size, bad, tf_rows)
+            _check_groups(r, valid_size, bad, damaged, tf_rows)
             tables = r.scan_tables(skip=set(bad))
     except LayoutError as err:
         raise RecoverError(f"cannot recover: {err}") from err
@@ -188,7 +189,7 @@ def recover(path: str | os.PathLike[str]) -> RecoverResult:
         except OSError as err:
             raise RecoverError(f"{p}: cannot open for writing: {err}") from err
         try:
-            _apply(f, bad, tf_rows, tables, result)
+            _apply(f, bad, damaged, tf_rows, tables, result)
         except (OSError, ValueError, KeyError, RuntimeError) as err:
             raise RecoverError(f"{p}: repair failed: {err}") from err
         finally:
@@ -217,27 +218,30 @@ def recover(path: str | os.PathLike[str]) -> RecoverResult:
 
 
 def _check_groups(
-    r: ProjectReader, valid_size: int | None, bad: list[str], tf_rows: dict[str, int]
+    r: ProjectReader,
+    valid_size: int | None,
+    bad: list[str],
+    damaged: set[str],
+    tf_rows: dict[str, int],
 ) -> None:
-    for top, uuids in (
-        (L.GROUP_IMAGES, r.image_uuids()),
-        (L.GROUP_POINTCLOUDS, r.pointcloud_uuids()),
-        (L.GROUP_INTRINSICS, r.intrinsics_uuids()),
-    ):
-        for uid in uuids:
-            if r.verify(top, uid, valid_size) is not None:
-                bad.append(f"/{top}/{uid}")
-    for top in _TF_TOPS:
+    """Fill ``bad`` with every group that does not read, ``damaged`` with those among them
+    whose object headers do not even parse, ``tf_rows`` with the readable rows per tf group."""
+    for top in (*_DATA_TOPS, *_TF_TOPS):
         for name in r.group_names(top):
-            if r.verify(top, name, valid_size) is not None:
-                bad.append(f"/{top}/{name}")
-                continue
-            tf_rows[f"/{top}/{name}"] = r.tf_valid_rows(top, name, valid_size)
+            path = f"/{top}/{name}"
+            if r.sound(top, name) is not None:
+                bad.append(path)
+                damaged.add(path)
+            elif r.verify(top, name, valid_size) is not None:
+                bad.append(path)
+            elif top in _TF_TOPS:
+                tf_rows[path] = r.tf_valid_rows(top, name, valid_size)
 
 
 def _apply(
     f: h5py.File,
     bad: list[str],
+    damaged: set[str],
     tf_rows: dict[str, int],
     tables: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     result: RecoverResult,
@@ -247,8 +251,10 @@ def _apply(
         top, name = path.strip("/").split("/", 1)
         by_top.setdefault(top, set()).add(name)
     for top, names in by_top.items():
+        broken = {n for n in names if f"/{top}/{n}" in damaged}
         try:
-            for name in sorted(names):
+            # readable headers, lost data / missing attributes: set aside under quarantine
+            for name in sorted(names - broken):
                 target_parent = f.require_group(f"{L.GROUP_QUARANTINE}/{top}")
                 target, n = name, 1
                 while target in target_parent:
@@ -256,11 +262,12 @@ def _apply(
                     n += 1
                 f.move(f"/{top}/{name}", f"/{L.GROUP_QUARANTINE}/{top}/{target}")
         except (OSError, ValueError, KeyError, RuntimeError):
-            # libhdf5 cannot move a link to an object whose header is damaged: rebuild the
-            # parent group from the readable members instead.
-            left = set(f[top]) & names
-            if _rebuild_without(f, top, names):
-                result.dropped.extend(f"/{top}/{n}" for n in sorted(left))
+            broken = set(names)  # a move failed: treat the rest as damaged
+        left = set(f[top]) & broken
+        # damaged headers: libhdf5 cannot move or delete a link without touching its
+        # object's header, so rebuild the parent group from the readable members.
+        if left and _rebuild_without(f, top, left):
+            result.dropped.extend(f"/{top}/{n}" for n in sorted(left))
     for path, rows in tf_rows.items():
         g = f[path]
         old = int(g.attrs.get(L.ATTR_TF_SIZE, 0))
