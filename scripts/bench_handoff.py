@@ -10,7 +10,9 @@ then, ``--repeat`` times each:
   with crc32; the server hashes, fsyncs, verifies the project, places it and indexes it);
 * socket copy: a separate receiver process writes what arrives on a loopback TCP socket to a
   file in a temp folder, fsyncs and acknowledges with one byte; the sender uses
-  ``socket.sendfile``.
+  ``socket.sendfile``;
+* gRPC floor: the same bytes client-streamed in the same chunks to a grpc.aio servicer (a
+  separate process) that only counts them -- what Python gRPC itself costs.
 
 Prints MiB/s for both (median of the runs) and the handoff's parts (client hash, streaming
 and server-side finish).
@@ -65,6 +67,30 @@ conn.close()
 """
 
 
+GRPC_SINK = r"""
+import asyncio
+import grpc
+from server.api.v1 import handoff_pb2, handoff_pb2_grpc
+
+class Sink(handoff_pb2_grpc.HandoffServiceServicer):
+    async def Upload(self, requests, context):
+        n = 0
+        async for chunk in requests:
+            n += len(chunk.data)
+        return handoff_pb2.UploadResponse(received_bytes=n)
+
+async def main():
+    opts = [("grpc.max_receive_message_length", 64 << 20)]
+    server = grpc.aio.server(options=opts)
+    handoff_pb2_grpc.add_HandoffServiceServicer_to_server(Sink(), server)
+    print(server.add_insecure_port("127.0.0.1:0"), flush=True)
+    await server.start()
+    await server.wait_for_termination()
+
+asyncio.run(main())
+"""
+
+
 def make_project(folder: Path, mib: int) -> Path:
     project_uuid = str(uuid_mod.uuid4())
     path = folder / layout.file_name(project_uuid)
@@ -109,6 +135,40 @@ def socket_copy(path: Path, workdir: Path) -> float:
     finally:
         proc.wait(timeout=30)
         out.unlink(missing_ok=True)
+
+
+def grpc_floor(path: Path, chunk: int) -> float:
+    """Seconds to client-stream ``path`` to a servicer that discards it (separate process)."""
+    import grpc
+
+    from server.api.v1 import handoff_pb2, handoff_pb2_grpc
+
+    proc = subprocess.Popen([sys.executable, "-c", GRPC_SINK], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        port = int(proc.stdout.readline())
+
+        async def go() -> float:
+            opts = [("grpc.max_send_message_length", chunk + (1 << 20))]
+            async with grpc.aio.insecure_channel(f"127.0.0.1:{port}", options=opts) as ch:
+                stub = handoff_pb2_grpc.HandoffServiceStub(ch)
+                started = time.perf_counter()
+                call = stub.Upload()
+                with open(path, "rb") as f:
+                    offset = 0
+                    while data := f.read(chunk):
+                        await call.write(handoff_pb2.UploadChunk(offset=offset, data=data))
+                        offset += len(data)
+                await call.done_writing()
+                resp = await call
+                if resp.received_bytes != path.stat().st_size:
+                    raise RuntimeError("gRPC floor: bytes lost")
+                return time.perf_counter() - started
+
+        return asyncio.run(go())
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
 
 
 def handoff_once(path: Path, workdir: Path, chunk: int) -> dict[str, float]:
@@ -156,9 +216,10 @@ def main() -> int:
         path = make_project(work, args.mib)
         size = path.stat().st_size
         print(f"file: {size / MIB:.1f} MiB project written in {time.perf_counter() - t0:.1f} s")
-        sock, hand = [], []
+        sock, hand, floor = [], [], []
         for _ in range(args.repeat):
             sock.append(socket_copy(path, work))
+            floor.append(grpc_floor(path, int(args.chunk_mib * MIB)))
             hand.append(handoff_once(path, work, int(args.chunk_mib * MIB)))
         mib = size / MIB
         s_med = statistics.median(sock)
@@ -167,6 +228,11 @@ def main() -> int:
         print(
             f"plain socket copy (sendfile -> recv_into+write+fsync): median {s_med:.3f} s "
             f"= {mib / s_med:.0f} MiB/s   runs {[round(mib / s) for s in sock]}"
+        )
+        f_med = statistics.median(floor)
+        print(
+            f"gRPC floor (client-streaming the bytes to a servicer that drops them): median "
+            f"{f_med:.3f} s = {mib / f_med:.0f} MiB/s   runs {[round(mib / s) for s in floor]}"
         )
         print(
             f"handoff end to end (sha256 + stream + verify/place/index): median {h_med:.3f} s "
