@@ -8,7 +8,8 @@ row"):
   height and ``max_viewing_distance``; a cloud's bounding box corners), transformed with the
   tf at its stamp (batched per frame, :meth:`server.tf.TfTree.rt_at`). An ``rtree`` R-tree
   over the extents' axis-aligned boxes, bulk loaded from arrays, gives candidates; the exact
-  tests of ``server.geometry`` decide. A second R-tree holds the sensor origins.
+  tests of ``server.geometry`` decide. A second R-tree holds the sensor origins (built on
+  the first sensor-polygon query).
 * temporal: the stamps sorted once (numpy); an interval is two binary searches.
 * semantic: (category, label) -> sorted row array; instance uuid -> rows.
 
@@ -180,7 +181,7 @@ class ProjectIndex:
         self._name_names: list[str] = []
         self._extra_labels: dict[int, list[Label]] = {}
         self._rt = _rtree(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
-        self._rt_sensor = self._rt
+        self._rt_sensor: rtree_index.Index | None = None
 
     # ------------------------------------------------------------ build
     @classmethod
@@ -229,9 +230,14 @@ class ProjectIndex:
         self._build_labels(summary.labels)
         ext_rows = np.flatnonzero(self.has_extent)
         self._rt = _rtree(ext_rows, self.aabb[ext_rows, :3], self.aabb[ext_rows, 3:])
-        tf_rows = np.flatnonzero(self.has_tf)
-        self._rt_sensor = _rtree(tf_rows, self.sensor[tf_rows], self.sensor[tf_rows])
+        self._rt_sensor = None  # built on the first sensor-polygon query (rarely needed)
         return self
+
+    def _sensor_tree(self) -> rtree_index.Index:
+        if self._rt_sensor is None:
+            tf_rows = np.flatnonzero(self.has_tf)
+            self._rt_sensor = _rtree(tf_rows, self.sensor[tf_rows], self.sensor[tf_rows])
+        return self._rt_sensor
 
     def _build_extents(self, summary: Summary, is_img: np.ndarray, img_src: np.ndarray,
                        pc_src: np.ndarray) -> None:
@@ -548,7 +554,7 @@ class ProjectIndex:
                                        self.aabb[:, :3], self.aabb[:, 3:], self.has_extent))
         if q.sensor_polygon is not None:
             b = geometry.prism_of(q.sensor_polygon).bounds
-            fl.append(self._box_filter(self._rt_sensor, b, self.sensor, self.sensor,
+            fl.append(self._box_filter(self._sensor_tree(), b, self.sensor, self.sensor,
                                        self.has_tf))
         return fl
 
