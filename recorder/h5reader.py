@@ -382,8 +382,8 @@ class ProjectReader:
                 obj = self._f[top][name]
                 _touch(obj)
                 if isinstance(obj, h5py.Group):
-                    for member in obj.values():
-                        _touch(member)
+                    for key in obj:
+                        _touch(obj[key])  # raises when the member does not open
             except (OSError, RuntimeError, KeyError, ValueError, TypeError) as err:
                 return f"/{top}/{name}: damaged object header: {err}"
             return None

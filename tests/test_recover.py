@@ -21,7 +21,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from h5py import h5f
+from h5py import h5f, h5o
 
 from recorder.cli import main as cli_main
 from recorder.errors import LayoutError, RecoverError
@@ -250,6 +250,33 @@ def test_unreadable_groups_are_set_aside_and_the_rest_kept(tmp_path: Path) -> No
         for uid in names[2:]:
             r.read_image(uid)
         assert len(r.index_tables().images) == 4
+
+
+def test_groups_with_damaged_headers_are_dropped_and_tools_still_read_the_file(
+    tmp_path: Path,
+) -> None:
+    """What a kill in the middle of a metadata flush can leave: headers that do not parse."""
+    path = new_file(tmp_path)
+    subprocess.run(writer_cmd(tmp_path, path, 1024, 6, 1, "all"), check=True, timeout=120)
+    with h5py.File(path, "r") as f:
+        names = sorted(f["images"])
+        group_addr = h5o.get_info(f["images"][names[1]].id).addr
+        dataset_addr = h5o.get_info(f["images"][names[3]]["rawdata"].id).addr
+    with open(path, "r+b") as fh:
+        for addr in (group_addr, dataset_addr):
+            fh.seek(addr)
+            fh.write(b"\xff" * 16)
+    result = recover(path)
+    assert result.dropped == [f"/images/{names[1]}", f"/images/{names[3]}"]
+    assert result.quarantined == []
+    assert (result.images, result.pointclouds, result.transforms) == (4, 6, 6)
+    h5tools_ok(path)
+    with ProjectReader(path) as r:
+        assert r.image_uuids() == [n for i, n in enumerate(names) if i not in (1, 3)]
+        for uid in r.image_uuids():
+            assert len(r.read_image(uid).data) == 1024
+        assert len(r.index_tables().images) == 4
+    assert not recover(path).needed_repair
 
 
 def test_open_for_write_flags_of_a_v3_superblock_are_cleared(tmp_path: Path) -> None:
