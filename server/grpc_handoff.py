@@ -8,6 +8,7 @@ worker threads, so the event loop keeps serving queries during an upload.
 from __future__ import annotations
 
 import asyncio
+import logging
 from collections.abc import AsyncIterator, Callable
 
 import grpc
@@ -23,6 +24,8 @@ from server.handoff import (
     UploadSession,
 )
 from server.vault import Vault
+
+log = logging.getLogger("sensorvault.server.handoff")
 
 SERVICE_NAME = handoff_pb2.DESCRIPTOR.services_by_name["HandoffService"].full_name
 
@@ -116,6 +119,8 @@ def handoff_services(
 
     def hook(server: grpc.aio.Server, vault: Vault) -> list[str]:
         service = HandoffService(vault.data_dir, vault, max_upload_bytes=max_upload_bytes)
+        for name in service.remove_stale():
+            log.info("removed abandoned partial upload %s", name)
         return [add_handoff_servicer(server, service)]
 
     return hook

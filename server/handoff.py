@@ -37,6 +37,7 @@ import os
 import re
 import shutil
 import threading
+import time
 import zlib
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -60,6 +61,7 @@ DEFAULT_MAX_UPLOAD_BYTES = 64 * GIB
 INCOMING_DIR = ".incoming"
 PART_SUFFIX = ".part"
 DONE_SUFFIX = ".done"
+DEFAULT_STALE_SECONDS = 30 * 24 * 3600  # partial uploads untouched this long are removed
 
 _SHA256_RE = re.compile(r"[0-9a-f]{64}")
 # sha256 updates of received chunks run here, beside the crc32 check and the file write
@@ -269,6 +271,21 @@ class IncomingStorage:
         _fsync_dir(self.incoming)
         return True
 
+    def remove_stale_parts(self, max_age_s: float, now: float) -> list[str]:
+        """Removes partial uploads not written to for ``max_age_s``; returns their names."""
+        removed: list[str] = []
+        try:
+            entries = list(self.incoming.iterdir())
+        except FileNotFoundError:
+            return removed
+        for entry in entries:
+            if not entry.name.endswith(PART_SUFFIX) or not entry.is_file():
+                continue
+            if now - entry.stat().st_mtime >= max_age_s:
+                entry.unlink(missing_ok=True)
+                removed.append(entry.name)
+        return sorted(removed)
+
     def mark_done(self, sha256: str, project_uuid: str) -> None:
         path = self.done_path(sha256)
         tmp = path.with_name(path.name + ".tmp")
@@ -323,6 +340,10 @@ class HandoffService:
         self._slots_lock = threading.Lock()
         self._place_lock = threading.Lock()
         self._rejections: dict[tuple[str, int], Exception] = {}
+
+    def remove_stale(self, max_age_s: float = DEFAULT_STALE_SECONDS) -> list[str]:
+        """Drops abandoned partial uploads (none is in a session: call before serving)."""
+        return self.storage.remove_stale_parts(max_age_s, time.time())
 
     def _slot(self, sha256: str, size: int) -> _Slot:
         with self._slots_lock:

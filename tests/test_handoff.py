@@ -890,3 +890,17 @@ def test_client_waits_for_a_server_that_is_not_up_yet(recording: Path, data: Pat
             await srv.stop()
 
     run(main)
+
+
+def test_abandoned_partial_uploads_are_removed_fresh_ones_kept(data: Path) -> None:
+    storage = IncomingStorage(data)
+    storage.incoming.mkdir()
+    old = storage.part_path("a" * 64, 10)
+    new = storage.part_path("b" * 64, 10)
+    keep = storage.incoming / "notes.txt"
+    for p in (old, new, keep):
+        p.write_bytes(b"x")
+    os.utime(old, (1_000_000, 1_000_000))
+    os.utime(keep, (1_000_000, 1_000_000))
+    assert storage.remove_stale_parts(3600, time.time()) == [old.name]
+    assert not old.exists() and new.exists() and keep.exists()
