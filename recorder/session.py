@@ -217,6 +217,7 @@ class RecordingSession:
         display_factory: Callable[[RecordingSession], Display] | None = None,
         install_signal_handlers: bool = True,
         clock: Callable[[], float] = time.monotonic,
+        on_flush: Callable[[dict[str, object]], None] | None = None,
     ) -> None:
         if config.out is None:
             raise UsageError("no output directory given (--out)")
@@ -227,6 +228,7 @@ class RecordingSession:
         self._display_factory = display_factory
         self._install_signals = install_signal_handlers
         self._clock = clock
+        self._on_flush = on_flush
         self.stats = RecorderStats()
         self.queue: ByteQueue[Envelope] = ByteQueue(config.queue_size)
         # Zenoh and bag sources subscribe to / read only the selected topics themselves.
@@ -398,6 +400,7 @@ class RecordingSession:
                         tick()  # write images held too long (a camera that went quiet)
                     if self._writer is not None:
                         self._writer.flush()
+                        self._report_flush()
                     next_flush = now + flush_every
             self._router.close()  # releases held records into the current file
         except BaseException as err:
@@ -408,6 +411,22 @@ class RecordingSession:
                 self._close_part()
             except BaseException as err:
                 self._fail(_as_writer_error(err), "writer")
+
+    def _report_flush(self) -> None:
+        """Tell ``on_flush`` what the current file durably holds (evidence for crash tests:
+        after a kill, ``sensorvault recover`` keeps at least ``messages`` of ``path``)."""
+        writer, fp = self._writer, self._current
+        if self._on_flush is None or writer is None or fp is None:
+            return
+        with contextlib.suppress(Exception):  # a status line must never stop the writer
+            self._on_flush(
+                {
+                    "path": str(fp.path),
+                    "part": fp.part,
+                    "messages": int(getattr(writer, "messages_written", 0)),
+                    "bytes": int(getattr(writer, "bytes_written", 0)),
+                }
+            )
 
     def _abandon_queue(self) -> None:
         """After a writer failure: refuse new messages, count what was queued as dropped."""

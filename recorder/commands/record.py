@@ -119,7 +119,8 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         "--progress",
         action="store_true",
         default=None,
-        help="print a status line every few seconds when stderr is not a terminal",
+        help="print a status line every few seconds when stderr is not a terminal, and a "
+        "'flushed N msgs' line after each flush",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON result on stdout")
 
@@ -187,6 +188,18 @@ def report(result: dict[str, Any], *, as_json: bool) -> None:
     )
 
 
+def flush_line(info: dict[str, Any]) -> str:
+    """The ``--progress`` line printed after each flush: what the file durably holds."""
+    return (
+        f"flushed {info['messages']} msgs ({info['bytes']} B) "
+        f"part {info['part']} to {info['path']}"
+    )
+
+
+def print_flush(info: dict[str, Any]) -> None:
+    print(flush_line(info), file=sys.stderr, flush=True)
+
+
 def run_session(
     config: RecordConfig,
     sources: list[Source],
@@ -196,7 +209,10 @@ def run_session(
     total: Callable[[], int | None] | None = None,
 ) -> int:
     session = RecordingSession(
-        config, sources, display_factory=make_display_factory(config, title=title, total=total)
+        config,
+        sources,
+        display_factory=make_display_factory(config, title=title, total=total),
+        on_flush=print_flush if config.progress else None,
     )
     result = session.run_sync()
     report(result, as_json=as_json)
