@@ -122,7 +122,7 @@ class ProjectReader:
             raise LayoutError(
                 f"{self._path}: missing required attribute {name} on {obj.name}"
             ) from None
-        except OSError as err:
+        except (OSError, RuntimeError) as err:
             raise LayoutError(
                 f"{self._path}: unreadable attribute {name} on {obj.name}: {err}"
             ) from err
@@ -150,7 +150,7 @@ class ProjectReader:
             g = self._f[top][uid]
         except KeyError:
             raise LayoutError(f"{self._path}: no {what} {uid}") from None
-        except OSError as err:
+        except (OSError, RuntimeError, ValueError) as err:
             raise LayoutError(f"{self._path}: unreadable {what} {uid}: {err}") from err
         if not isinstance(g, h5py.Group):
             raise LayoutError(f"{self._path}: /{top}/{uid} is not a group")
@@ -183,7 +183,7 @@ class ProjectReader:
             raise LayoutError(f"{self._path}: missing dataset {name} in {g.name}") from None
         try:
             return np.asarray(ds[()], dtype=np.uint8).reshape(-1)
-        except OSError as err:
+        except (OSError, RuntimeError) as err:
             raise LayoutError(f"{self._path}: unreadable dataset {ds.name}: {err}") from err
 
     # ------------------------------------------------------------ project
@@ -354,7 +354,7 @@ class ProjectReader:
             rot = np.asarray(g[L.DATASET_TF_ROTATION][()], dtype=np.float64).reshape(-1, 4)
         except KeyError as err:
             raise LayoutError(f"{self._path}: missing tf dataset in {g.name}: {err}") from err
-        except OSError as err:
+        except (OSError, RuntimeError) as err:
             raise LayoutError(f"{self._path}: unreadable tf dataset in {g.name}: {err}") from err
         n = min(len(t), len(tr), len(rot))
         n = min(n, int(self._opt(g, L.ATTR_TF_SIZE, n)))
@@ -433,13 +433,18 @@ class ProjectReader:
     # ------------------------------------------------------------ index tables
     def index_tables(self) -> Summary:
         """The server's index input: from the summary group if present, else by scanning."""
-        info = self.info()
-        transforms = self.transforms()
-        with H5_LOCK:
-            tables = self._summary_tables() if self.has_summary() else None
-            from_summary = tables is not None
-            if tables is None:
-                tables = self.scan_tables()
+        try:
+            info = self.info()
+            transforms = self.transforms()
+            with H5_LOCK:
+                tables = self._summary_tables() if self.has_summary() else None
+                from_summary = tables is not None
+                if tables is None:
+                    tables = self.scan_tables()
+        except (OSError, RuntimeError, KeyError, ValueError, TypeError) as err:
+            raise LayoutError(
+                f"{self._path}: damaged project file ({err}); try `sensorvault recover`"
+            ) from err
         images, pcs, cis, labels = tables
         return Summary(
             info=info,
@@ -462,7 +467,7 @@ class ProjectReader:
         ):
             try:
                 raw = np.asarray(grp[name][()])
-            except (OSError, KeyError):
+            except (OSError, KeyError, RuntimeError):
                 return None
             table = _normalize_table(raw, dtype)
             if table is None:
@@ -580,7 +585,7 @@ def _dataset_problem(ds: h5py.Dataset, valid_size: int | None) -> str | None:
             ds[:1], ds[-1:]  # a read probe at both ends
         else:
             ds[()]
-    except OSError as err:
+    except (OSError, RuntimeError) as err:
         return f"{ds.name}: raw data do not read: {err}"
     return None
 
