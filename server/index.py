@@ -83,8 +83,15 @@ class IndexStats:
 def _factorize(values: np.ndarray | Sequence[object]) -> tuple[np.ndarray, list[str]]:
     """Integer codes and the sorted distinct values of an array of strings (or bytes)."""
     arr = np.asarray(values)
-    if arr.dtype == object:
-        arr = arr.astype(str) if arr.size else np.zeros(0, dtype=str)
+    if arr.dtype == object:  # a dict pass is much faster than sorting Python strings
+        table: dict[object, int] = {}
+        codes = np.fromiter((table.setdefault(v, len(table)) for v in arr.tolist()),
+                            dtype=np.int64, count=arr.size)
+        distinct = [str(k.decode() if isinstance(k, bytes) else k) for k in table]
+        order = np.argsort(np.asarray(distinct, dtype=str)) if distinct else np.zeros(0, int)
+        remap = np.empty(len(distinct), dtype=np.int64)
+        remap[order] = np.arange(len(distinct))
+        return (remap[codes] if codes.size else codes), [distinct[i] for i in order]
     uniq, inv = np.unique(arr, return_inverse=True)
     names = [u.decode() if isinstance(u, bytes) else str(u) for u in uniq.tolist()]
     return inv.reshape(-1).astype(np.int64), names
@@ -251,16 +258,16 @@ class ProjectIndex:
         self.intr_names = []
         if ni:
             iu = np.asarray(img["intrinsics_uuid"], dtype=layout.UUID_DTYPE)[img_src]
-            icodes, inames = _factorize(iu)
-            self.intr_names = inames
-            self.intr_code[is_img] = np.where(iu == b"", -1, icodes)
             if len(intr):
                 tu = np.asarray(intr["uuid"], dtype=layout.UUID_DTYPE)
+                self.intr_names = [u.decode() for u in tu.tolist()]
                 tord = np.argsort(tu)
                 pos = np.searchsorted(tu[tord], iu)
                 pos = np.clip(pos, 0, len(tu) - 1)
                 found = tu[tord][pos] == iu
                 irow = tord[pos]
+                # an image referring to intrinsics the file does not hold gets no reference
+                self.intr_code[is_img] = np.where(found, irow, -1)
                 w = np.asarray(img["width"], dtype=np.float64)[img_src]
                 h = np.asarray(img["height"], dtype=np.float64)[img_src]
                 w = np.where(w > 0, w, np.asarray(intr["width"], np.float64)[irow])
@@ -275,11 +282,17 @@ class ProjectIndex:
                     good &= np.abs(np.linalg.det(k.reshape(-1, 3, 3))) > 0
                 sel = np.flatnonzero(good)
                 if sel.size:
-                    combo = np.column_stack([irow[sel], w[sel], h[sel], dist[sel]])
-                    uniq, inv = np.unique(combo, axis=0, return_inverse=True)
+                    # one pyramid per distinct (intrinsics, width, height); dist follows irow
+                    iw, ih = w[sel].astype(np.int64), h[sel].astype(np.int64)
+                    if iw.max() < (1 << 21) and ih.max() < (1 << 21) and len(intr) < (1 << 21):
+                        key = (irow[sel] << 42) | (iw << 21) | ih
+                        _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+                    else:
+                        _, first, inv = np.unique(np.column_stack([irow[sel], iw, ih]), axis=0,
+                                                  return_index=True, return_inverse=True)
+                    u = sel[first]
                     kk = np.asarray(intr["intrinsic_matrix"], np.float64).reshape(-1, 9)
-                    pyr = geometry.view_pyramids(kk[uniq[:, 0].astype(np.int64)], uniq[:, 1],
-                                                 uniq[:, 2], uniq[:, 3])
+                    pyr = geometry.view_pyramids(kk[irow[u]], w[u], h[u], dist[u])
                     local_pyr[sel] = pyr[inv.reshape(-1)]
                     img_ok[sel] = np.all(np.isfinite(local_pyr[sel]), axis=(1, 2))
         npc = pc_src.size
