@@ -556,3 +556,23 @@ def test_images_without_intrinsics_have_no_extent_but_a_sensor_position() -> Non
     assert uid not in {r.uuid for r in index.query(Query(polygon=big))}
     assert uid in {r.uuid for r in index.query(Query(sensor_polygon=big))}
     assert uid in {r.uuid for r in index.query(Query(kind=DataKind.IMAGE))}
+
+
+def test_image_referring_to_absent_intrinsics_has_no_extent() -> None:
+    summary = _fixed_scene().summary()
+    intr = np.zeros(1, dtype=layout.SUMMARY_INTRINSICS_DTYPE)
+    known = str(uuid_mod.UUID(int=4242))
+    intr[0] = (known.encode(), "cam", 480, 640, [500.0, 0, 320, 0, 500, 240, 0, 0, 1], 5.0)
+    images = np.zeros(2, dtype=layout.SUMMARY_IMAGE_DTYPE)
+    good, bad = str(uuid_mod.UUID(int=81)), str(uuid_mod.UUID(int=82))
+    images[0] = (good.encode(), 0, 150 * MS, "lidar", known.encode(), 0, 0, "jpeg")  # size 0
+    images[1] = (bad.encode(), 0, 150 * MS, "lidar", str(uuid_mod.UUID(int=1)).encode(), 480,
+                 640, "rgb8")
+    summary.images, summary.intrinsics = images, intr
+    index = ProjectIndex.build(summary)
+    assert index.no_extent == [bad]
+    rec = index.get(good)
+    assert rec is not None and rec.intrinsics_uuid == known and rec.extent is not None
+    assert np.isclose(rec.extent[:, 2].max() - rec.extent[:, 2].min(), 5.0)  # far plane
+    bad_rec = index.get(bad)
+    assert bad_rec is not None and bad_rec.intrinsics_uuid == "" and bad_rec.extent is None
