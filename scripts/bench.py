@@ -104,6 +104,8 @@ def experiments(quick: bool, workdir: Path | None) -> dict[str, Callable[[Callab
                                                                         Outcome]]:
     import bench_convert
     import bench_fig4
+    import bench_live
+    import bench_server
 
     kib = bench_fig4.KIB
     out: dict[str, Callable[[Callable[[str], None]], Outcome]] = {}
@@ -113,49 +115,57 @@ def experiments(quick: bool, workdir: Path | None) -> dict[str, Callable[[Callab
             log=log)
         out["convert"] = lambda log: bench_convert.run(seconds=2, repeats=1, workdir=workdir,
                                                        log=log)
+        out["server"] = lambda log: bench_server.run(
+            sizes=(300,), repeats=1, n_queries=10, grpc_queries=3, workdir=workdir, log=log)
         out["handoff"] = lambda log: handoff(16, 1, workdir, log)
+        out["live"] = lambda log: bench_live.run(multiples=(1,), seconds=1, workdir=workdir,
+                                                 log=log)
     else:
         out["fig4"] = lambda log: bench_fig4.run(runs=10, workdir=workdir, log=log)
         out["convert"] = lambda log: bench_convert.run(seconds=60, repeats=2, workdir=workdir,
                                                        log=log)
+        out["server"] = lambda log: bench_server.run(workdir=workdir, log=log)
         out["handoff"] = lambda log: handoff(300, 3, workdir, log)
+        out["live"] = lambda log: bench_live.run(multiples=(1, 5, 10, 15), seconds=30,
+                                                 workdir=workdir, log=log)
     return out
 
 
 # ---------------------------------------------------------------- output
-def write_summary(folder: Path, done: dict[str, Outcome], info: dict[str, Any], quick: bool,
-                  seconds: float) -> Path:
+def summary_text(folder: Path, done: dict[str, Outcome], info: dict[str, Any], quick: bool,
+                 seconds: float, link_prefix: str = "") -> str:
+    """All tables and plots of a run as markdown; plot links are ``link_prefix + name.png``."""
     when = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     lines = [
         f"Latest {'quick ' if quick else ''}run: {when}, {seconds / 60:.1f} min, "
-        "`python scripts/bench.py`" + (" --quick" if quick else "") + ".",
+        "`python scripts/bench.py" + (" --quick" if quick else "") + "`.",
         "",
         f"Machine: {machine_line(info)}. The machine is shared (other jobs ran beside the "
-        "benchmark), so absolute figures are noisy; compare writers within one table, "
-        "which ran interleaved in the same run.",
+        "benchmark), so absolute figures are noisy; compare rows within one table, which ran "
+        "interleaved in the same run.",
         "",
     ]
-    for _name, (tables, plots) in done.items():
+    for tables, plots in done.values():
         for t in tables:
             lines += [f"### {t.title}", "", markdown(t).rstrip(), ""]
         for p in plots:
             if isinstance(p, Plot) and (folder / f"{p.name}.png").exists():
-                rel = (folder / f"{p.name}.png").relative_to(HERE.parent) if folder.is_relative_to(
-                    HERE.parent) else folder / f"{p.name}.png"
-                lines += [f"![{p.title}]({rel})", ""]
-    path = folder / "SUMMARY.md"
-    path.write_text("\n".join(lines))
-    return path
+                lines += [f"![{p.title}]({link_prefix}{p.name}.png)", ""]
+    return "\n".join(lines)
 
 
-def update_readme(summary: Path) -> None:
-    text = README.read_text()
-    body = summary.read_text()
-    section = (f"{README_SECTION}\n\nFigures from `scripts/bench.py` (tables and plots in "
-               f"`scripts/results/`; CSVs beside them).\n\n{body}")
-    idx = text.find("\n" + README_SECTION + "\n")
-    head = text if idx < 0 else text[: idx + 1]
-    README.write_text(head.rstrip("\n") + "\n\n" + section.rstrip("\n") + "\n")
+def update_readme(body: str, readme: Path = README) -> None:
+    """Replace the ``## Benchmarks`` section (up to the next ``## `` heading) or append it."""
+    text = readme.read_text()
+    section = (f"{README_SECTION}\n\nFigures from `scripts/bench.py` (tables, CSVs and plots in "
+               f"`scripts/results/`; methods in the script's docstrings).\n\n{body.rstrip()}\n")
+    start = text.find("\n" + README_SECTION + "\n")
+    if start < 0:
+        readme.write_text(text.rstrip("\n") + "\n\n" + section)
+        return
+    end = text.find("\n## ", start + 1)
+    tail = "" if end < 0 else "\n" + text[end + 1 :]
+    readme.write_text(text[: start + 1] + section + tail)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -205,11 +215,15 @@ def main(argv: list[str] | None = None) -> int:
     seconds = time.perf_counter() - started
     info["load_average_after"] = os.getloadavg()[0]
     (out / "machine.json").write_text(json.dumps(info, indent=2) + "\n")
-    summary = write_summary(out, done, info, args.quick, seconds)
+    (out / "SUMMARY.md").write_text(summary_text(out, done, info, args.quick, seconds))
     print(f"results in {out} ({seconds:.1f} s)")
     if args.readme:
-        update_readme(summary)
-        print(f"README section updated from {summary}")
+        try:
+            prefix = out.resolve().relative_to(README.parent).as_posix() + "/"
+        except ValueError:
+            prefix = out.resolve().as_posix() + "/"
+        update_readme(summary_text(out, done, info, args.quick, seconds, prefix))
+        print(f"README section '{README_SECTION}' updated")
     return 0
 
 

@@ -1,0 +1,253 @@
+"""Experiment 3: live recording over Zenoh on loopback, highest rate with zero drops.
+
+For rising multiples of the Lero load (3 cameras x 15 Hz x 640x480 rgb8 = ~40 MiB/s, plus
+CameraInfo and /tf at 50 Hz), ``sensorvault simulate`` publishes for ``seconds`` on
+``tcp/127.0.0.1:<port>`` into one sink, started first and stopped (SIGINT) after the
+publisher is done:
+
+* ``ours``: ``sensorvault record --source zenoh`` (HDF5 project file);
+* ``mcap sink``: a minimal MCAP recorder defined here (``python scripts/bench_live.py
+  --mcap-sink ...``), built on the same subscription (:class:`recorder.zenoh_source.
+  ZenohSource`) and the same 512 MiB byte-bounded ingest queue, with one writer thread writing
+  the raw CDR messages with Python mcap, chunked and uncompressed (its fastest indexed mode).
+  A baseline for this benchmark, not a product feature.
+
+A rate passes when every published message was received and stored (no drop in the queue,
+no sequence gap upstream). Each sink climbs the ladder until its first failure. The offered
+rate is checked too: ``publish MiB/s`` is what the simulator achieved (on 2 cores the
+publisher competes with the sink for CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from bench_report import Table
+
+MIB = 1 << 20
+LERO_MIB_S = 3 * 15 * 640 * 480 * 3 / MIB
+
+
+def ladder(multiple: float) -> tuple[int, float, int, int]:
+    """(cameras, Hz, width, height) for ``multiple`` x the Lero image load."""
+    if multiple <= 2:
+        return 3, 15.0 * multiple, 640, 480
+    return 3, 15.0 * multiple / 4, 1280, 960  # 4 x the pixels of 640x480
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# ---------------------------------------------------------------- the MCAP sink process
+@dataclass(slots=True)
+class _Item:
+    topic: str
+    msgtype: str
+    payload: bytes
+    log_ns: int
+    nbytes: int
+
+
+def mcap_sink_main(connect: str, out: Path) -> int:
+    """Record every topic into ``out`` until SIGINT/SIGTERM; print counters as JSON."""
+    from mcap.writer import CompressionType
+    from mcap.writer import Writer as McapWriter
+
+    from recorder.byte_queue import ByteQueue
+    from recorder.envelope import Envelope
+    from recorder.zenoh_session import ZenohConfig
+    from recorder.zenoh_source import ZenohSource
+
+    queue: ByteQueue[_Item] = ByteQueue()
+    stop = threading.Event()
+
+    class Ingest:
+        def offer(self, env: Envelope) -> bool:
+            payload = env.payload
+            assert isinstance(payload, bytes | bytearray | memoryview)
+            data = bytes(payload)
+            return queue.try_put(_Item(env.topic, env.msgtype, data, env.recv_ns, len(data)))
+
+        async def put(self, env: Envelope) -> bool:  # the file-source path; unused here
+            return self.offer(env)
+
+    written = 0
+    nbytes = 0
+
+    def writer() -> None:
+        nonlocal written, nbytes
+        with open(out, "wb") as f:
+            w = McapWriter(f, compression=CompressionType.NONE)
+            w.start(profile="ros2", library="bench mcap sink")
+            channels: dict[str, int] = {}
+            while True:
+                item = queue.get(timeout=0.2)
+                if item is None:
+                    if queue.drained():
+                        break
+                    continue
+                ch = channels.get(item.topic)
+                if ch is None:
+                    sid = w.register_schema(item.msgtype, "ros2msg", b"")
+                    ch = channels[item.topic] = w.register_channel(item.topic, "cdr", sid)
+                w.add_message(ch, item.log_ns, item.payload, item.log_ns)
+                written += 1
+                nbytes += item.nbytes
+            w.finish()
+            f.flush()
+            os.fsync(f.fileno())
+
+    source = ZenohSource(ZenohConfig.of(connect=[connect]))
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    thread = threading.Thread(target=writer)
+    thread.start()
+    source.start(Ingest())
+    print(json.dumps({"ready": True}), flush=True)
+    stop.wait()
+    source.stop()
+    queue.close()
+    thread.join()
+    source.close()
+    topics = {t: {"received": c.received, "dropped": c.dropped, "missed": c.missed}
+              for t, c in source.counters.items()}
+    print(json.dumps({"written": written, "bytes": nbytes, "topics": topics,
+                      "queue_high_water_bytes": queue.high_water}), flush=True)
+    return 0
+
+
+# ---------------------------------------------------------------- one rate, one sink
+def _start_sink(sink: str, endpoint: str, out: Path) -> subprocess.Popen[str]:
+    if sink == "ours":
+        cmd = ["sensorvault", "record", "--source", "zenoh", "--connect", endpoint, "--out",
+               str(out), "--json", "--duration", "3600"]
+    else:
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--mcap-sink", "--connect",
+               endpoint, "--out", str(out / "sink.mcap")]
+        out.mkdir(parents=True, exist_ok=True)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def run_rate(sink: str, multiple: float, seconds: float, base: Path) -> dict[str, Any]:
+    cams, hz, width, height = ladder(multiple)
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    out = base / f"{sink}_{multiple:g}"
+    sim = subprocess.Popen(
+        ["sensorvault", "simulate", "--listen", endpoint, "--cameras", str(cams), "--rate",
+         str(hz), "--width", str(width), "--height", str(height), "--no-lidar",
+         "--no-detections", "--duration", str(seconds), "--wait-subscribers", "15",
+         "--linger", "1.0", "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.3)
+    proc = _start_sink(sink, endpoint, out)
+    try:
+        sim_out, sim_err = sim.communicate(timeout=seconds + 120)
+        if sim.returncode != 0:
+            raise SystemExit(f"simulate failed: {sim_err.strip()[-400:]}")
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        rec_out, rec_err = proc.communicate(timeout=300)
+    finally:
+        for p in (sim, proc):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        shutil.rmtree(out, ignore_errors=True)
+    published = json.loads(sim_out)
+    lines = [ln for ln in rec_out.splitlines() if ln.strip().startswith("{")]
+    if not lines:
+        raise SystemExit(f"{sink} printed no result: {rec_err.strip()[-400:]}")
+    rec = json.loads(lines[-1])
+    pub_topics = {t: v["messages"] for t, v in published["topics"].items()}
+    got = {t: v.get("received", 0) for t, v in rec["topics"].items()}
+    dropped = sum(v.get("dropped", 0) + v.get("missed", 0) for v in rec["topics"].values())
+    lost = sum(max(0, n - got.get(t, 0)) for t, n in pub_topics.items())
+    if sink == "ours":
+        stored_ok = rec.get("dropped", 0) == 0 and rec.get("bad", 0) == 0
+    else:
+        stored_ok = rec["written"] == sum(got.values())
+    image_mib = cams * hz * width * height * 3 / MIB
+    return {
+        "sink": sink,
+        "multiple": multiple,
+        "config": f"{cams} x {hz:g} Hz x {width}x{height}",
+        "offered_mib_s": image_mib,
+        "published_mib_s": published["bytes"] / MIB / max(published["elapsed_s"], 1e-9),
+        "max_late_s": published.get("max_late_s", float("nan")),
+        "published": sum(pub_topics.values()),
+        "lost": lost + dropped,
+        "queue_peak_mib": rec.get("queue_high_water_bytes", 0) / MIB,
+        "ok": lost == 0 and dropped == 0 and stored_ok,
+    }
+
+
+def run(
+    multiples: tuple[float, ...] = (1, 2, 5, 8, 10, 15),
+    seconds: float = 30.0,
+    workdir: Path | None = None,
+    log: Callable[[str], None] = print,
+) -> tuple[list[Table], list[object]]:
+    base = Path(tempfile.mkdtemp(prefix="bench_live_", dir=workdir))
+    table = Table(
+        "live_recording",
+        f"Live recording over Zenoh (loopback, {seconds:g} s per rate): Lero load = 3 x 15 Hz "
+        f"x 640x480 rgb8 = {LERO_MIB_S:.0f} MiB/s of images (+ CameraInfo, /tf 50 Hz)",
+        ["sink", "x Lero", "cameras x rate x resolution", "offered MiB/s", "published MiB/s",
+         "publisher max late s", "messages", "lost", "queue peak MiB", "zero drops"],
+    )
+    best: dict[str, float] = {}
+    try:
+        for sink in ("ours", "mcap sink"):
+            best[sink] = 0.0
+            for m in multiples:
+                r = run_rate(sink, m, seconds, base)
+                table.add(sink, m, r["config"], r["offered_mib_s"], r["published_mib_s"],
+                          r["max_late_s"], r["published"], r["lost"], r["queue_peak_mib"],
+                          "yes" if r["ok"] else "no")
+                log(f"  live {sink} {m:g} x: published {r['published_mib_s']:.0f} MiB/s, "
+                    f"lost {r['lost']}")
+                if not r["ok"]:
+                    break
+                best[sink] = m
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+    ours, other = best["ours"], best["mcap sink"]
+    table.notes.append(
+        f"highest zero-drop rate: ours {ours:g} x Lero ({ours * LERO_MIB_S:.0f} MiB/s), MCAP sink "
+        f"{other:g} x ({other * LERO_MIB_S:.0f} MiB/s)")
+    table.notes.append(
+        f"targets: ours >= 5 x Lero ({'met' if ours >= 5 else 'MISSED'}; aim 10 x: "
+        f"{'met' if ours >= 10 else 'not reached'}); ours >= MCAP sink "
+        f"({'met' if ours >= other else 'MISSED'})")
+    return [table], []
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description="the minimal MCAP sink of bench_live")
+    ap.add_argument("--mcap-sink", action="store_true", required=True)
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    return mcap_sink_main(args.connect, args.out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
