@@ -22,6 +22,8 @@ import h5py
 import numpy as np
 import pytest
 from h5py import h5f, h5o
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from recorder.cli import main as cli_main
 from recorder.errors import LayoutError, RecoverError
@@ -356,6 +358,42 @@ def test_a_file_still_being_written_is_not_touched(tmp_path: Path) -> None:
             proc.stdout.close()
     assert recover(path).needed_repair
     h5tools_ok(path)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    eof=st.integers(min_value=0, max_value=2**63 - 1),
+    root=st.integers(min_value=0, max_value=2**63 - 1),
+    flags=st.integers(min_value=0, max_value=255),
+    version=st.sampled_from([2, 3]),
+    userblock=st.sampled_from([0, 512, 1024]),
+)
+def test_clearing_flags_keeps_a_valid_checksum(
+    eof: int, root: int, flags: int, version: int, userblock: int
+) -> None:
+    body = (
+        b"\x89HDF\r\n\x1a\n"
+        + bytes([version, 8, 8, flags])
+        + (0).to_bytes(8, "little")  # base address
+        + (2**64 - 1).to_bytes(8, "little")  # no superblock extension
+        + eof.to_bytes(8, "little")
+        + root.to_bytes(8, "little")
+    )
+    head = b"\0" * userblock + body + lookup3(body).to_bytes(4, "little") + b"\0" * 64
+    sb = parse_superblock(head)
+    assert sb is not None
+    assert (sb.offset, sb.version, sb.status_flags, sb.eof_address) == (
+        userblock,
+        version,
+        flags,
+        eof,
+    )
+    assert checksum_ok(head, sb)
+    cleared = with_flags_cleared(head, sb)
+    patched = head[:userblock] + cleared + head[userblock + len(cleared) :]
+    again = parse_superblock(patched)
+    assert again is not None and again.status_flags == 0 and checksum_ok(patched, again)
+    assert again.eof_address == eof
 
 
 # ---------------------------------------------------------------- clean files, bad input
