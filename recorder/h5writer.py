@@ -15,8 +15,11 @@ So after ``kill -9`` the file opens and holds exactly what the last :meth:`Proje
 wrote. A flush itself is not atomic: a kill during the few milliseconds libhdf5 spends writing
 metadata can leave the newest group(s) pointing beyond the superblock's end-of-file (seen in
 2 of 150 random kills with a flush after every message); ``sensorvault recover`` drops such
-groups and keeps every message of the completed flushes. Per-message groups, datasets and attributes go through h5py's low-level API
-(``h5g``/``h5d``/``h5a``), about three times faster than the high-level one.
+groups and keeps every message of the completed flushes.
+
+Per-message groups, datasets and attributes go through h5py's low-level API
+(``h5g``/``h5d``/``h5a``), about twice as fast as the high-level one
+(``scripts/bench_writer.py``).
 
 Disk full: before each payload write the writer checks the free space and the process file
 size limit against the payload plus a reserve for the metadata and summary tables. When it
