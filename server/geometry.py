@@ -438,13 +438,19 @@ def _intersect(p: np.ndarray, pr: Prism, kind: str | None) -> np.ndarray:
         bverts = np.zeros((6, 3))
         bverts[:3, :2], bverts[3:, :2] = tri, tri
         bverts[:3, 2], bverts[3:, 2] = pr.z0, pr.z1
+        # stage 1: the prism's own face normals (shared by all solids, cheapest)
+        pa = p[idx] @ b_normals.T  # (m, P, 4)
+        pb = bverts @ b_normals.T  # (6, 4)
+        sep = (pa.max(axis=1) < pb.min(axis=0)) | (pb.max(axis=0) < pa.min(axis=1))
+        idx = idx[~np.any(sep, axis=1)]
+        if idx.size == 0:
+            continue
+        # stage 2: the solid's face normals and the edge cross products
         for chunk in np.array_split(idx, max(1, idx.size // 4096)):
             e = edges[chunk]
             cross = np.cross(e[:, :, None, :], b_edges[None, None, :, :]).reshape(
                 chunk.size, -1, 3)
-            axes = np.concatenate(
-                [normals[chunk], np.broadcast_to(b_normals, (chunk.size, 4, 3)), cross], axis=1
-            )
+            axes = np.concatenate([normals[chunk], cross], axis=1)
             pa = np.matmul(p[chunk], axes.transpose(0, 2, 1))  # (m, P, K)
             pb = np.matmul(bverts, axes.transpose(0, 2, 1))  # (m, 6, K)
             sep = (pa.max(axis=1) < pb.min(axis=1)) | (pb.max(axis=1) < pa.min(axis=1))
