@@ -298,3 +298,55 @@ def stamp_to_ns(seconds: int, nanos: int) -> int:
 def ns_to_stamp(ns: int) -> tuple[int, int]:
     sec, nsec = divmod(int(ns), 1_000_000_000)
     return sec, nsec
+
+
+# ---------------------------------------------------------------- packed small images
+# The recorder's optional small-message layout (``ProjectWriter(pack_below=N)``, record/import
+# ``--pack-below``). SEEREP's one-group-per-message layout costs libhdf5 ~150-400 us per
+# message (group + dataset + 10 attributes), far more than writing a 10 KiB payload. Images
+# without labels whose payload is smaller than N bytes are therefore buffered and written many
+# at a time into one packed store; larger images keep SEEREP's layout::
+#
+#     /sensorvault/packed/images/blob_000000  uint8[n], contiguous: one block of payloads,
+#     /sensorvault/packed/images/blob_000001  back to back (~PACKED_BLOCK_BYTES each) ...
+#     /sensorvault/packed/images/index        PACKED_IMAGE_DTYPE[m], chunked, extendible: one
+#                                             row per image (its header and image fields, and
+#                                             where its payload lies: block, offset, nbytes)
+#
+# Packed images appear in the summary image table like any other, so the server indexes them
+# unchanged; ``recorder.h5reader.ProjectReader`` reads both layouts (``read_image`` by uuid,
+# ``scan_tables`` without a summary). SEEREP itself does not see packed images. Rows and
+# payload reach the file at each flush (and whenever PACKED_BLOCK_BYTES are pending), in the
+# same crash-safe way as everything else: after a crash the file holds the last flush.
+GROUP_PACKED: Final = "sensorvault/packed"
+PACKED_IMAGES: Final = "sensorvault/packed/images"
+PACKED_BLOB_PREFIX: Final = "blob_"
+PACKED_INDEX: Final = "index"
+PACKED_INDEX_CHUNK: Final = 1024  # rows per chunk of ``index``
+PACKED_BLOCK_BYTES: Final = 8 << 20  # pending payload bytes that trigger a block write
+DEFAULT_PACK_BELOW: Final = 0  # off: every image gets its SEEREP group
+
+PACKED_IMAGE_DTYPE: Final = np.dtype(
+    [
+        ("uuid", UUID_DTYPE),
+        ("block", np.uint32),  # payload in dataset packed_blob_name(block)
+        ("offset", np.uint64),  # byte offset inside that block
+        ("nbytes", np.uint64),
+        ("stamp_seconds", np.int64),
+        ("stamp_nanos", np.int32),
+        ("frame_id", STR_DTYPE),
+        ("header_seq", np.uint32),
+        ("height", np.uint32),
+        ("width", np.uint32),
+        ("step", np.uint32),
+        ("encoding", STR_DTYPE),
+        ("is_bigendian", np.bool_),
+        ("camera_intrinsics_uuid", STR_DTYPE),
+        ("format", STR_DTYPE),
+    ]
+)
+
+
+def packed_blob_name(block: int) -> str:
+    """Name of packed payload block ``block`` inside a packed store group."""
+    return f"{PACKED_BLOB_PREFIX}{int(block):06d}"
