@@ -31,6 +31,7 @@ The module does no gRPC; its only file operations live in :class:`IncomingStorag
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -52,6 +53,7 @@ from server.errors import (
     InvalidArgument,
     LoadFailed,
     ResourceExhausted,
+    ServerError,
 )
 
 MIB = 1 << 20
@@ -68,6 +70,7 @@ _SHA256_RE = re.compile(r"[0-9a-f]{64}")
 # (hashlib and zlib release the GIL on large buffers).
 _HASH_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sensorvault-sha256")
 _HASH_BLOCK = 8 * MIB
+_DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
 class UploadCorrupted(LoadFailed):
@@ -502,6 +505,18 @@ class UploadSession:
                 hashing.result()
                 self._reject()
                 raise
+            except OSError as err:
+                hashing.result()
+                self._reject()  # a partial that cannot grow only takes space: discard it
+                if err.errno in _DISK_FULL_ERRNOS:
+                    raise ResourceExhausted(
+                        f"disk full on the server while receiving {self.header.name} "
+                        f"({err.strerror}); upload discarded"
+                    ) from err
+                raise ServerError(
+                    f"cannot write {self.header.name} on the server ({err.strerror}); "
+                    "upload discarded"
+                ) from err
             hashing.result()
             self.offset = end
 

@@ -402,3 +402,336 @@ def _recover_and_count(path: Path, problems: list[str]) -> int:
     if not h5dump_ok(path):
         problems.append(f"h5dump {path.name} failed")
     return kept
+
+
+# ---------------------------------------------------------------- server helpers
+def served_projects(address: str) -> dict[str, int]:
+    """uuid -> image count of every project a server lists."""
+    from server.client import Client
+
+    with Client(address, timeout=30) as c:
+        return {p.uuid: int(p.image_count) for p in c.projects()}
+
+
+def served_payloads(address: str, project: str) -> dict[str, str]:
+    """data uuid -> sha256 of the payload, for every datum of ``project`` (with_data query)."""
+    from server.client import Client
+    from server.query import Query
+
+    with Client(address, timeout=60) as c:
+        out = {}
+        for r in c.query(Query(projects=(project,), with_data=True)):
+            blob = r.image.data if r.HasField("image") else r.pointcloud.data
+            out[r.uuid] = hashlib.sha256(blob).hexdigest()
+    return out
+
+
+def file_payloads(path: Path) -> dict[str, str]:
+    from recorder.h5reader import ProjectReader
+
+    with ProjectReader(path) as r:
+        return {
+            u: hashlib.sha256(np.asarray(r.read_image(u, True).data).tobytes()).hexdigest()
+            for u in r.image_uuids()
+        }
+
+
+def file_labels(path: Path, category: str) -> dict[str, list[str]]:
+    """data uuid -> label names of ``category`` in the file."""
+    from recorder.h5reader import ProjectReader
+
+    cat = layout.label_category_name(category)
+    out: dict[str, list[str]] = {}
+    with ProjectReader(path) as r:
+        for u in r.image_uuids():
+            img = r.read_image(u, False)
+            out[u] = [lb.name for lb in img.labels if lb.category == cat]
+    return out
+
+
+def _restart(procs: Procs, old: Proc, data: Path, port: int) -> tuple[Proc, str]:
+    old.kill9()
+    procs.all.remove(old)
+    wait_port_free(port)
+    proc, address, _ = serve(procs, data, port=port)
+    return proc, address
+
+
+# ---------------------------------------------------------------- case 3: server killed
+def server_kill_handoff(work: Path, kills: int, seed: int) -> Outcome:
+    """``kill -9`` of the server at ``kills`` seeded moments of one handoff; it is restarted
+    each time and the client resumes; the project must arrive whole and be served."""
+    import asyncio
+
+    from server.handoff_client import Backoff, HandoffClient
+
+    rng = random.Random(seed)
+    robot, data = work / "robot", work / "data"
+    robot.mkdir(parents=True, exist_ok=True)
+    data.mkdir(parents=True, exist_ok=True)
+    rec = write_project(robot, images=30, width=320, height=240, seed=seed)
+    size = rec.stat().st_size
+    chunk = 64 * 1024
+    n_chunks = size // chunk
+    at = sorted(rng.sample(range(2, n_chunks - 2), kills))
+    port = free_port()
+    with Procs() as procs:
+        state = {"proc": serve(procs, data, port=port)[0], "sent": 0}
+        address = f"{LOOPBACK}:{port}"
+
+        async def hook(offset: int, index: int) -> None:
+            state["sent"] += 1
+            if at and state["sent"] >= at[0]:
+                at.pop(0)
+                state["proc"], _ = await asyncio.to_thread(
+                    _restart, procs, state["proc"], data, port
+                )
+
+        async def main() -> Any:
+            client = HandoffClient(
+                address, chunk_size=chunk, backoff=Backoff(initial=0.05, factor=2.0, cap=0.5)
+            )
+            return await client.handoff(rec, chunk_hook=hook)
+
+        out = asyncio.run(main())
+        resumed = [a.offset for a in out.attempts[1:]]
+        sent = sum(a.sent for a in out.attempts)
+        _restart(procs, state["proc"], data, port)  # and once more: still served
+        served = served_projects(address)
+        payloads = served_payloads(address, out.project_uuid)
+    same = (data / rec.name).read_bytes() == rec.read_bytes()
+    ok = same and served.get(out.project_uuid) == 30 and payloads == file_payloads(rec)
+    leftovers = list((data / ".incoming").glob("*.part"))
+    return Outcome(
+        "server kill -9 during handoff",
+        "kill -9 + restart of the server mid-upload",
+        kills,
+        f"{len(out.attempts)} attempts, resumed at {resumed}, {sent} of {size} B sent, "
+        f"file identical {same}, served {ok}, partials left {len(leftovers)}",
+        0 if ok and not leftovers else 1,
+        {"attempts": len(out.attempts), "resumed": resumed, "sent": sent, "size": size},
+    )
+
+
+def server_kill_labels(work: Path, kills: int, seed: int, per_request: int = 3) -> Outcome:
+    """``kill -9`` of the server while a client adds labels in a loop; after a restart the
+    mission's payloads are unchanged and each AddLabels request is all there or not at all
+    (and every acknowledged one is there)."""
+    from server.client import Client
+
+    rng = random.Random(seed)
+    data = work / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    path = write_project(data, images=12, seed=seed + 1)
+    before = file_payloads(path)
+    uuids = sorted(before)
+    port = free_port()
+    acked: set[int] = set()
+    sent: dict[int, str] = {}  # request number -> data uuid
+    torn = missing = 0
+    with Procs() as procs:
+        proc, address, _ = serve(procs, data, port=port)
+        req = 0
+        for _ in range(kills):
+            stop = threading.Event()
+
+            def writer(start: int, address: str, stop: threading.Event) -> None:
+                j = start
+                with Client(address, timeout=10) as c:
+                    while not stop.is_set():
+                        u = uuids[j % len(uuids)]
+                        sent[j] = u
+                        names = [f"r{j}-{k}" for k in range(per_request)]
+                        try:
+                            c.add_labels(u, "review", names)
+                        except Exception:
+                            return  # the server died under us
+                        acked.add(j)
+                        j += 1
+
+            t = threading.Thread(target=writer, args=(req, address, stop), daemon=True)
+            t.start()
+            time.sleep(rng.uniform(0.3, 1.5))
+            proc.kill9()
+            stop.set()
+            t.join(30)
+            req = max(sent) + 1
+            proc, address = _restart(procs, proc, data, port)
+        served = served_projects(address)
+        payloads = served_payloads(address, path.stem)
+    labels = file_labels(path, "review")
+    for j, u in sent.items():
+        have = sum(f"r{j}-{k}" in labels[u] for k in range(per_request))
+        if have not in (0, per_request):
+            torn += 1
+        if j in acked and have != per_request:
+            missing += 1
+    intact = file_payloads(path) == before and payloads == before and path.stem in served
+    lost = torn + missing + (0 if intact else 1)
+    return Outcome(
+        "server kill -9 during label writes",
+        f"kill -9 while AddLabels ({per_request} labels each) runs in a loop",
+        kills,
+        f"{len(sent)} requests ({len(acked)} acknowledged): torn {torn}, acknowledged but "
+        f"missing {missing}; payloads intact and served {intact}",
+        lost,
+        {"requests": len(sent), "acked": len(acked), "torn": torn, "missing": missing},
+    )
+
+
+def server_kill_load(work: Path, kills: int, seed: int, projects: int = 6) -> Outcome:
+    """``kill -9`` of the server at seeded moments while it starts and loads its folder; a
+    restart loads every project and no file changed."""
+    rng = random.Random(seed)
+    data = work / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    for k in range(projects):
+        write_project(data, images=20, seed=seed * 100 + k)
+    before = folder_state(data)
+    port = free_port()
+    loaded_ok = 0
+    with Procs() as procs:
+        t0 = time.monotonic()
+        proc, _, _ = serve(procs, data, port=port)
+        ready_s = time.monotonic() - t0
+        proc.kill9()
+        procs.all.remove(proc)
+        for _ in range(kills):
+            wait_port_free(port)
+            p = procs.start(
+                cli("serve", "--data", data, "--listen", f"{LOOPBACK}:{port}", "--json-ready")
+            )
+            time.sleep(rng.uniform(0.0, ready_s))
+            p.kill9()
+            procs.all.remove(p)
+            wait_port_free(port)
+            proc, _, ready = serve(procs, data, port=port)
+            loaded_ok += int(ready["projects"] == projects and not ready["skipped"])
+            proc.kill9()
+            procs.all.remove(proc)
+    after = folder_state(data)
+    unchanged = {k: v for k, v in before.items() if after.get(k) == v}
+    return Outcome(
+        "server kill -9 during load",
+        f"kill -9 at a seeded moment of startup/load ({projects} projects), then restart",
+        kills,
+        f"{loaded_ok}/{kills} restarts loaded all {projects} projects; "
+        f"{len(unchanged)}/{len(before)} files unchanged",
+        (kills - loaded_ok) + (len(before) - len(unchanged)),
+    )
+
+
+# ---------------------------------------------------------------- case 2: disk full
+def disk_full_recording(work: Path, limit: int = 2_000_000) -> Outcome:
+    """A live Zenoh recording whose file hits RLIMIT_FSIZE (a full disk): one clear error
+    line, non-zero exit, the file closed (or recoverable) with every flushed message."""
+    endpoint = f"tcp/{LOOPBACK}:{free_port()}"
+    out = work / "rec"
+    problems: list[str] = []
+    with Procs() as procs:
+        sim = procs.start(
+            cli("simulate", "--listen", endpoint, *SIM_FLAGS, "--duration", "100000")
+        )
+        rec = procs.start(
+            cli("record", "--source", "zenoh", "--connect", endpoint, "--all", "--out", out,
+                "--flush-interval", "0.2", "--progress", "--json"),
+            preexec_fn=limit_file_size(limit),
+        )  # fmt: skip
+        try:
+            rec.popen.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            problems.append("recorder did not stop at the file size limit")
+        procs.stop(rec)
+        procs.stop(sim)
+    err_lines = [s for s in rec.err.lines if not s.startswith("[") and not FLUSH_RE.search(s)]
+    flushed = _flushes(rec.err.lines)
+    if rec.popen.returncode in (0, None):
+        problems.append(f"exit code {rec.popen.returncode}")
+    if len(err_lines) != 1 or "disk full" not in err_lines[0] or "Traceback" in rec.err.lines:
+        problems.append(f"error lines: {err_lines[-3:]}")
+    files = sorted(out.glob("*.h5"))
+    kept = lost = 0
+    closed = 0
+    from recorder.h5reader import ProjectReader
+
+    for f in files:
+        try:
+            with ProjectReader(f) as r:
+                closed += int(r.info().closed_cleanly)
+        except Exception as err:
+            problems.append(f"{f.name} unreadable before recover: {err}")
+        n = _recover_and_count(f, problems)
+        kept += n
+        lost += max(0, flushed.get(str(f), 0) - n)
+    if not files:
+        problems.append("no file left")
+    return Outcome(
+        "disk full while recording (RLIMIT_FSIZE)",
+        f"live Zenoh recording into a {limit} B file size limit",
+        1,
+        f"exit {rec.popen.returncode}, error {err_lines[-1:] }, {len(files)} file(s), "
+        f"{closed} closed cleanly, {kept} msgs kept >= {sum(flushed.values())} flushed; "
+        f"problems {problems}",
+        lost + len(problems),
+        {"problems": problems},
+    )
+
+
+def disk_full_handoff(work: Path, limit: int = 3_000_000) -> Outcome:
+    """A server under RLIMIT_FSIZE receives a project larger than it can write: a clear
+    RESOURCE_EXHAUSTED error, the partial upload discarded, the earlier project untouched
+    and still served; a file that fits is then still accepted."""
+    import asyncio
+
+    import grpc
+
+    from server.handoff_client import HandoffClient, HandoffFailed
+
+    robot, data = work / "robot", work / "data"
+    robot.mkdir(parents=True, exist_ok=True)
+    data.mkdir(parents=True, exist_ok=True)
+    earlier = write_project(data, images=8, seed=41)
+    big = write_project(robot, images=40, width=160, height=120, seed=42)  # ~2.3 MB
+    small = write_project(robot, images=3, seed=43)
+    assert big.stat().st_size > limit // 2
+    before = folder_state(data)
+    before_payloads = file_payloads(earlier)
+    problems: list[str] = []
+    attempts = 0
+    with Procs() as procs:
+        # The limit counts per file: two uploads of `big` side by side do not fit in it.
+        proc, address, _ = serve(procs, data, preexec_fn=limit_file_size(big.stat().st_size // 2))
+        for _ in range(2):
+            attempts += 1
+            try:
+                asyncio.run(HandoffClient(address, chunk_size=256 * 1024).handoff(big))
+                problems.append("an upload beyond the disk was accepted")
+            except HandoffFailed as err:
+                if err.code is not grpc.StatusCode.RESOURCE_EXHAUSTED or "disk" not in str(err):
+                    problems.append(f"unclear error: {err.code} {err}")
+        parts = list((data / ".incoming").glob("*.part"))
+        if parts:
+            problems.append(f"partial uploads kept: {[p.name for p in parts]}")
+        served = served_projects(address)
+        if served != {earlier.stem: 8}:
+            problems.append(f"served {served}")
+        if served_payloads(address, earlier.stem) != before_payloads:
+            problems.append("earlier project's payloads changed")
+        asyncio.run(HandoffClient(address).handoff(small))
+        if set(served_projects(address)) != {earlier.stem, small.stem}:
+            problems.append("a file that fits was not accepted afterwards")
+        alive = proc.popen.poll() is None
+        if not alive:
+            problems.append("server died")
+    after = folder_state(data)
+    if any(after.get(k) != v for k, v in before.items()):
+        problems.append("earlier files changed")
+    return Outcome(
+        "disk full while receiving a handoff (RLIMIT_FSIZE)",
+        "upload of a project larger than the server can write",
+        attempts,
+        f"earlier project intact and served, partial discarded, next upload accepted; "
+        f"problems {problems}",
+        len(problems),
+        {"problems": problems},
+    )
