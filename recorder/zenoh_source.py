@@ -6,6 +6,19 @@ attachment's sequence number only feeds a counter of messages lost upstream (``m
 blocks and never raises; a refused offer is counted as dropped. Decoding happens later, in
 the ingest pipeline. ``ingest.offer`` is therefore called from a non-asyncio thread and must
 be thread-safe.
+
+Start and end of a mission (nothing is lost silently):
+
+* **ready**: :meth:`run` calls ``on_ready(info)`` once the subscribers are declared and, when
+  the source connects to endpoints, a peer or router is connected (so the declarations are on
+  their way to the publishers). ``sensorvault record --json-ready`` prints that as a JSON line;
+  a publisher that waits for matching subscribers (``simulate --wait-subscribers``) then loses
+  nothing at the start.
+* **drain**: when ``stop`` is set, the subscribers stay declared until samples already in
+  flight were delivered -- until no peer is connected any more (a publisher's session that
+  closed has delivered everything: zenoh drains its transmit pipeline on close and the link
+  is read in order), or the callbacks were quiet for ``drain_quiet_s``, at most
+  ``drain_max_s``.
 """
 
 from __future__ import annotations
@@ -14,7 +27,7 @@ import asyncio
 import contextlib
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -35,6 +48,9 @@ from recorder.rmw_zenoh import (
 from recorder.zenoh_session import ZenohConfig, open_session
 
 _KEY_CACHE_LIMIT = 4096
+DRAIN_QUIET_S = 0.25  # stop draining once no sample arrived for this long
+DRAIN_MAX_S = 1.0  # ... and after this long at most (a robot still publishing)
+_POLL_S = 0.01
 
 
 class Ingest(Protocol):
@@ -64,6 +80,9 @@ class ZenohSource:
         session_or_config: zenoh.Session | ZenohConfig | zenoh.Config,
         domain: int = 0,
         topics: Sequence[str] | None = None,
+        on_ready: Callable[[dict[str, Any]], None] | None = None,
+        drain_quiet_s: float = DRAIN_QUIET_S,
+        drain_max_s: float = DRAIN_MAX_S,
     ) -> None:
         if domain < 0:
             raise UsageError(f"domain id must be >= 0, got {domain}")
@@ -80,6 +99,14 @@ class ZenohSource:
             self._session = None
             self._owns_session = True
             self._config = session_or_config
+        # Ready only once connected when we dial out (a listener may wait for ever for peers).
+        self.needs_peer = isinstance(session_or_config, ZenohConfig) and bool(
+            session_or_config.connect
+        )
+        self.on_ready = on_ready
+        self.drain_quiet_s = drain_quiet_s
+        self.drain_max_s = drain_max_s
+        self._last_sample = 0.0  # time.monotonic() of the last sample callback
         self._lock = threading.Lock()
         self._keys: dict[str, tuple[str, str] | None] = {}
         self._last_seq: dict[tuple[str, bytes | None], int] = {}
@@ -135,11 +162,56 @@ class ZenohSource:
                 self._session.close()
             self._session = None
 
+    def peers(self) -> list[str]:
+        """Zenoh ids of the peers and routers this session is connected to right now."""
+        info = self.session.info
+        return [str(z) for z in (*info.peers_zid(), *info.routers_zid())]
+
+    def ready_info(self) -> dict[str, Any]:
+        return {
+            "ready": True,
+            "source": self.name,
+            "zid": str(self.session.zid()),
+            "domain": self.domain,
+            "subscriptions": self.key_expressions(),
+            "peers": self.peers(),
+        }
+
+    def drain(self, stop_waiting: threading.Event | None = None) -> float:
+        """Block until the samples in flight were delivered (see the module doc); seconds spent.
+
+        Call while still subscribed, after the publishers stopped or were told to.
+        """
+        t0 = time.monotonic()
+        while True:
+            now = time.monotonic()
+            quiet = now - max(self._last_sample, t0)
+            if now - t0 >= self.drain_max_s or quiet >= self.drain_quiet_s:
+                break
+            if quiet >= 2 * _POLL_S and not self.peers():
+                break
+            if stop_waiting is not None and stop_waiting.is_set():
+                break
+            time.sleep(_POLL_S)
+        return time.monotonic() - t0
+
     async def run(self, ingest: Ingest, stop: asyncio.Event) -> None:
-        """Receive until ``stop`` is set, then undeclare everything (also on failure)."""
+        """Receive until ``stop`` is set, drain, then undeclare everything (also on failure).
+
+        Calls ``on_ready`` (if given) once subscribed and, when dialing out, connected.
+        """
         try:
             self.start(ingest)
+            if self.needs_peer:
+                while not self.peers():
+                    with contextlib.suppress(asyncio.TimeoutError):
+                        await asyncio.wait_for(stop.wait(), _POLL_S * 5)
+                    if stop.is_set():
+                        break
+            if self.on_ready is not None and not stop.is_set():
+                self.on_ready(self.ready_info())
             await stop.wait()
+            await asyncio.to_thread(self.drain)
         finally:
             self.close()
 
@@ -165,6 +237,7 @@ class ZenohSource:
         try:
             if not self._active or sample.kind != zenoh.SampleKind.PUT:
                 return
+            self._last_sample = time.monotonic()
             found = self._lookup(str(sample.key_expr))
             if found is None:
                 with self._lock:

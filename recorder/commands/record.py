@@ -196,6 +196,11 @@ def flush_line(info: dict[str, Any]) -> str:
     )
 
 
+def print_ready(info: dict[str, Any]) -> None:
+    """``--json-ready``: the source is subscribed; messages matched from now on are recorded."""
+    print(json.dumps(info, sort_keys=True), flush=True)
+
+
 def print_flush(info: dict[str, Any]) -> None:
     print(flush_line(info), file=sys.stderr, flush=True)
 
@@ -226,6 +231,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_common_arguments(parser)
     parser.add_argument("--all", action="store_true", help="record every topic (the default)")
+    parser.add_argument(
+        "--json-ready",
+        action="store_true",
+        help="print one JSON line on stdout once subscribed (and, with --connect, connected "
+        "to a peer), before the result; zenoh source only",
+    )
     parser.add_argument(
         "--duration", type=_positive_float, metavar="S", help="stop after S seconds"
     )
@@ -302,8 +313,14 @@ def run(args: argparse.Namespace) -> int:
     config.out = Path(config.out) if config.out is not None else None
     from recorder.session import build_sources
 
+    if args.json_ready and config.source != "zenoh":
+        raise UsageError("--json-ready needs --source zenoh")
     try:
         sources = build_sources(config)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    if args.json_ready:
+        for src in sources:
+            if hasattr(src, "on_ready"):
+                src.on_ready = print_ready
     return run_session(config, sources, as_json=args.json, title=f"record ({config.source})")
