@@ -1,9 +1,9 @@
 """HDF5 I/O of the packed small-image store (``recorder.layout``, packed small images).
 
-Writer side: :func:`append_block` stores one :class:`recorder.packing.PackedBlock` (a
-contiguous payload dataset and the rows appended to the index table). Reader side:
-:class:`PackedImages` loads the index once and returns rows and payloads by uuid. Call
-everything under :data:`recorder.h5lock.H5_LOCK`.
+Writer side: :func:`append_block` stores one :class:`recorder.packing.PackedBlock` (its new
+strings, a contiguous payload dataset, its index rows). Reader side: :class:`PackedImages`
+loads the index and strings once and returns rows and payloads by uuid. Call everything under
+:data:`recorder.h5lock.H5_LOCK`.
 """
 
 from __future__ import annotations
@@ -14,34 +14,44 @@ from h5py import h5d, h5p, h5s, h5t
 
 from recorder import layout as L
 from recorder.errors import LayoutError
-from recorder.packing import PackedBlock
+from recorder.packing import PackedBlock, summary_rows
 
 _DCPL = h5p.create(h5p.DATASET_CREATE)
 _DCPL.set_obj_track_times(False)
 
 
+def _extendible(grp: h5py.Group, name: str, dtype: np.dtype) -> h5py.Dataset:
+    if name in grp:
+        return grp[name]
+    return grp.create_dataset(
+        name, shape=(0,), maxshape=(None,), chunks=(L.PACKED_INDEX_CHUNK,), dtype=dtype
+    )
+
+
+def _append(ds: h5py.Dataset, values: np.ndarray) -> None:
+    n0 = ds.shape[0]
+    ds.resize((n0 + len(values),))
+    ds[n0:] = values
+
+
 def append_block(f: h5py.File, block: PackedBlock) -> None:
-    """Write the block's payload as one contiguous dataset and append its index rows."""
+    """Write the block's new strings, its payload (one contiguous dataset) and its rows."""
     grp = f.require_group(L.PACKED_IMAGES)
-    name = L.packed_blob_name(block.block).encode()
+    strings = _extendible(grp, L.PACKED_STRINGS, L.STR_DTYPE)
+    if strings.shape[0] != block.first_code:
+        raise LayoutError(
+            f"{f.filename}: packed strings hold {strings.shape[0]} entries, block "
+            f"{block.block} continues at {block.first_code}"
+        )
+    if block.new_strings:
+        _append(strings, np.array(block.new_strings, dtype=L.STR_DTYPE))
     data = np.ascontiguousarray(block.payload, dtype=np.uint8).reshape(-1)
     space = h5s.create_simple((data.size,))
-    dset = h5d.create(grp.id, name, h5t.STD_U8LE, space, dcpl=_DCPL)
+    dset = h5d.create(grp.id, L.packed_blob_name(block.block).encode(), h5t.STD_U8LE, space,
+                      dcpl=_DCPL)
     if data.size:
         dset.write(h5s.ALL, h5s.ALL, data)
-    if L.PACKED_INDEX in grp:
-        index = grp[L.PACKED_INDEX]
-    else:
-        index = grp.create_dataset(
-            L.PACKED_INDEX,
-            shape=(0,),
-            maxshape=(None,),
-            chunks=(L.PACKED_INDEX_CHUNK,),
-            dtype=L.PACKED_IMAGE_DTYPE,
-        )
-    n0 = index.shape[0]
-    index.resize((n0 + len(block.rows),))
-    index[n0:] = block.rows
+    _append(_extendible(grp, L.PACKED_INDEX, L.PACKED_IMAGE_DTYPE), block.rows)
 
 
 def _text(value: object) -> str:
@@ -54,17 +64,26 @@ class PackedImages:
     def __init__(self, f: h5py.File) -> None:
         self._f = f
         self.rows = np.empty(0, dtype=L.PACKED_IMAGE_DTYPE)
+        self.strings: list[str] = []
         self._pos: dict[str, int] = {}
-        if L.PACKED_IMAGES not in f or L.PACKED_INDEX not in f[L.PACKED_IMAGES]:
+        if L.PACKED_IMAGES not in f:
+            return
+        grp = f[L.PACKED_IMAGES]
+        if L.PACKED_INDEX not in grp:
             return
         try:
-            raw = np.asarray(f[L.PACKED_IMAGES][L.PACKED_INDEX][()])
-        except (OSError, RuntimeError, KeyError) as err:
+            raw = np.asarray(grp[L.PACKED_INDEX][()])
+            strings = grp[L.PACKED_STRINGS][()] if L.PACKED_STRINGS in grp else []
+        except (OSError, RuntimeError, KeyError, ValueError) as err:
             raise LayoutError(f"{f.filename}: unreadable packed image index: {err}") from err
         if raw.dtype.names != L.PACKED_IMAGE_DTYPE.names:
             raise LayoutError(f"{f.filename}: packed image index has fields {raw.dtype.names}")
+        self.strings = [_text(s) for s in np.asarray(strings, dtype=object).reshape(-1)]
+        for name in L.PACKED_STRING_FIELDS:
+            if raw.size and int(raw[name].max()) >= len(self.strings):
+                raise LayoutError(f"{f.filename}: packed image index refers to a missing string")
         self.rows = raw
-        self._pos = {_text(u): i for i, u in enumerate(raw["uuid"].tolist())}
+        self._pos = {u.decode("ascii", "replace"): i for i, u in enumerate(raw["uuid"].tolist())}
 
     def __len__(self) -> int:
         return len(self._pos)
@@ -77,6 +96,14 @@ class PackedImages:
 
     def row(self, uuid: str) -> np.void:
         return self.rows[self._pos[uuid]]
+
+    def text(self, row: np.void, field: str) -> str:
+        """A string field (``layout.PACKED_STRING_FIELDS``) of an index row."""
+        return self.strings[int(row[field])]
+
+    def summary_rows(self) -> np.ndarray:
+        """Every packed image as summary image table rows."""
+        return summary_rows(self.rows, self.strings)
 
     def payload(self, uuid: str) -> np.ndarray:
         row = self.row(uuid)
@@ -93,7 +120,3 @@ class PackedImages:
             raise LayoutError(f"{self._f.filename}: packed block {name} missing") from None
         except (OSError, RuntimeError) as err:
             raise LayoutError(f"{self._f.filename}: unreadable packed block {name}: {err}") from err
-
-    @staticmethod
-    def text(value: object) -> str:
-        return _text(value)

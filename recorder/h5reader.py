@@ -22,6 +22,7 @@ from h5py import h5d
 from recorder import layout as L
 from recorder.errors import LayoutError
 from recorder.h5lock import H5_LOCK
+from recorder.h5packed import PackedImages
 from recorder.h5writer import KIND_IMAGE, KIND_POINTCLOUD, label_rows, read_category
 from recorder.model import (
     CameraIntrinsics,
@@ -238,7 +239,51 @@ class ProjectReader:
         return self._uuids(top)
 
     def image_uuids(self) -> list[str]:
+        """Images with a SEEREP group (see :meth:`packed_image_uuids` for the others)."""
         return self._uuids(L.GROUP_IMAGES)
+
+    def _packed_images(self) -> PackedImages:
+        """The packed small-image store, loaded once (call locked)."""
+        packed: PackedImages | None = getattr(self, "_packed", None)
+        if packed is None:
+            packed = self._packed = PackedImages(self._f)
+        return packed
+
+    def packed_image_uuids(self) -> list[str]:
+        """Images in the packed small-image store (``layout``, packed small images)."""
+        with H5_LOCK:
+            return self._packed_images().uuids()
+
+    def _packed_uuid(self, uuid: str) -> str | None:
+        """``uuid`` canonical when it is a packed image without a group, else None."""
+        try:
+            uid = L.canonical_uuid(uuid)
+        except ValueError:
+            return None
+        if L.GROUP_IMAGES in self._f and uid in self._f[L.GROUP_IMAGES]:
+            return None
+        return uid if uid in self._packed_images() else None
+
+    def _read_packed_image(self, uid: str, with_data: bool) -> Image:
+        packed = self._packed_images()
+        row = packed.row(uid)
+        return Image(
+            uuid=uid,
+            header=Header(
+                stamp_ns=L.stamp_to_ns(int(row["stamp_seconds"]), int(row["stamp_nanos"])),
+                frame_id=L.normalize_frame(packed.text(row, "frame_id")),
+                seq=int(row["header_seq"]),
+            ),
+            height=int(row["height"]),
+            width=int(row["width"]),
+            encoding=packed.text(row, "encoding"),
+            is_bigendian=bool(row["is_bigendian"]),
+            step=int(row["step"]),
+            data=packed.payload(uid) if with_data else _EMPTY_U8,
+            camera_intrinsics_uuid=packed.text(row, "camera_intrinsics_uuid"),
+            compressed_format=packed.text(row, "format"),
+            labels=[],
+        )
 
     def pointcloud_uuids(self) -> list[str]:
         return self._uuids(L.GROUP_POINTCLOUDS)
@@ -249,6 +294,9 @@ class ProjectReader:
     # ------------------------------------------------------------ records
     def read_image(self, uuid: str, with_data: bool = True) -> Image:
         with H5_LOCK:
+            packed = self._packed_uuid(uuid)
+            if packed is not None:
+                return self._read_packed_image(packed, with_data)
             g = self._group(L.GROUP_IMAGES, uuid, "image")
             header = self._header(g)
             data = self._data(g, L.DATASET_RAWDATA) if with_data else _EMPTY_U8
@@ -547,8 +595,13 @@ class ProjectReader:
                         ),
                     )
                 )
+            images = _table(img_rows, L.SUMMARY_IMAGE_DTYPE)
+            packed = self._packed_images().summary_rows()
+            if packed.size:  # packed images have no groups (and no labels)
+                keep = [f"/{L.PACKED_IMAGES}/{u.decode()}" not in skip for u in packed["uuid"]]
+                images = np.concatenate([images, packed[np.asarray(keep, dtype=bool)]])
             return (
-                _table(img_rows, L.SUMMARY_IMAGE_DTYPE),
+                images,
                 _table(pc_rows, L.SUMMARY_POINTCLOUD_DTYPE),
                 _table(ci_rows, L.SUMMARY_INTRINSICS_DTYPE),
                 _table(lab_rows, L.SUMMARY_LABEL_DTYPE),

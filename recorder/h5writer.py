@@ -51,19 +51,26 @@ from h5py import h5a, h5d, h5f, h5g, h5p, h5s, h5t
 from recorder import layout as L
 from recorder.errors import DiskFullError, LayoutError, WriterError
 from recorder.h5lock import H5_LOCK
+from recorder.h5packed import append_block
 from recorder.model import CameraIntrinsics, Image, Label, PointCloud, Transform
+from recorder.packing import PackBuffer, should_pack, summary_rows
 from recorder.superblock import clear_status_flags, read_superblock
 
 _T = TypeVar("_T")
 
 KIND_IMAGE: Final = "image"
 KIND_POINTCLOUD: Final = "pointcloud"
+_KIND_PACKED_IMAGE: Final = "packed image"  # an image in the packed small-image store
 _KIND_GROUP: Final = {KIND_IMAGE: L.GROUP_IMAGES, KIND_POINTCLOUD: L.GROUP_POINTCLOUDS}
 _KIND_CODE: Final = {KIND_IMAGE: L.SUMMARY_KIND_IMAGE, KIND_POINTCLOUD: L.SUMMARY_KIND_POINTCLOUD}
 
 DEFAULT_DISK_RESERVE: Final = 1 << 20  # bytes kept free for metadata + summary at close
 _META_PER_MESSAGE: Final = 4096  # generous estimate of unflushed metadata per message
 _SUMMARY_PER_ROW: Final = 512
+# free space / file size are measured again once this many payload bytes were accepted since
+# the last measurement (our own writes in between are accounted for exactly; a refusal is
+# always decided on a fresh measurement)
+_SPACE_RECHECK_BYTES: Final = 256 * 1024
 _TF_ROW_BYTES: Final = 9 * 8
 _DISK_FULL_ERRNOS: Final = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 _ERRNO_RE: Final = re.compile(r"errno = (\d+)")
@@ -400,8 +407,15 @@ class ProjectWriter:
         mission: str = "",
         part: int = 0,
         disk_reserve: int | None = DEFAULT_DISK_RESERVE,
+        pack_below: int = L.DEFAULT_PACK_BELOW,
     ) -> None:
+        """``pack_below``: images without labels whose payload is smaller than this many
+        bytes go to the packed small-image store (``recorder.layout``); 0 = off."""
         self._path = Path(path)
+        self._pack_below = max(0, int(pack_below))
+        self._pack = PackBuffer()
+        self._packed_rows: list[np.ndarray] = []  # index rows of the blocks written
+        self._packed_count = 0
         try:
             self._project_uuid = L.canonical_uuid(project_uuid)
         except ValueError as err:
@@ -421,6 +435,7 @@ class ProjectWriter:
         self._tf: dict[tuple[str, str, bool], _TfSeries] = {}
         self._tf_taken: dict[bool, set[str]] = {False: set(), True: set()}
         self._devnull_fd: int | None = None
+        self._space: tuple[int, int, int, int] | None = None  # size, free, limit, at _bytes
         if self._path.exists():
             raise WriterError(f"{self._path}: file exists; the writer never overwrites a file")
         with H5_LOCK:
@@ -504,8 +519,17 @@ class ProjectWriter:
             nbytes
             + self._disk_reserve
             + _META_PER_MESSAGE * (self._since_flush + 1)
-            + _SUMMARY_PER_ROW * (len(self._image_rows) + len(self._pc_rows) + len(self._tf))
+            + _SUMMARY_PER_ROW
+            * (len(self._image_rows) + self._packed_count + len(self._pc_rows) + len(self._tf))
+            + self._pack.pending_bytes  # packed images not yet in the file
         )
+        if self._space is not None:  # fast path: the last measurement still leaves room
+            size0, free0, limit0, at = self._space
+            since = self._bytes - at
+            if since + nbytes < _SPACE_RECHECK_BYTES:
+                over = limit0 != resource.RLIM_INFINITY and size0 + since + need > limit0
+                if not over and need <= free0 - since:
+                    return
         try:
             size = os.fstat(self._fd).st_size
             limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
@@ -513,6 +537,7 @@ class ProjectWriter:
         except OSError:
             return
         free = st.f_bavail * st.f_frsize
+        self._space = (size, free, limit, self._bytes)
         too_big = limit != resource.RLIM_INFINITY and size + need > limit
         if too_big or need > free:
             self._full = True
@@ -618,13 +643,50 @@ class ProjectWriter:
 
     def write_image(self, img: Image) -> None:
         data = _as_u8(img.data)
+        packed = should_pack(int(data.size), self._pack_below, bool(img.labels))
         with H5_LOCK:
             self._ensure_open()
             self._check_space(data.size)
-            self._guard("image", lambda: self._write_image(img, data))
+            if packed:
+                self._guard("image", lambda: self._pack_image(img, data))
+            else:
+                self._guard("image", lambda: self._write_image(img, data))
             self._messages += 1
             self._since_flush += 1
             self._bytes += int(data.size)
+
+    def _pack_image(self, img: Image, data: np.ndarray) -> None:
+        """Buffer a small image for the packed store; a full block is written at once."""
+        uid = L.canonical_uuid(img.uuid)
+        if uid in self._kinds:
+            raise WriterError(f"{self._path}: uuid {uid} already written ({self._kinds[uid]})")
+        h = img.header
+        sec, nsec = L.ns_to_stamp(h.stamp_ns)
+        self._pack.add(
+            uid.encode(),
+            data,
+            sec,
+            nsec,
+            int(h.seq),
+            int(img.height),
+            int(img.width),
+            int(img.step),
+            bool(img.is_bigendian),
+            L.normalize_frame(h.frame_id),
+            img.encoding,
+            img.camera_intrinsics_uuid,
+            img.compressed_format,
+        )
+        self._kinds[uid] = _KIND_PACKED_IMAGE
+        self._packed_count += 1
+        if self._pack.pending_bytes >= L.PACKED_BLOCK_BYTES:
+            self._write_pending_packed()
+
+    def _write_pending_packed(self) -> None:
+        block = self._pack.take()
+        if block is not None:
+            append_block(self._f, block)
+            self._packed_rows.append(block.rows)
 
     def _write_image(self, img: Image, data: np.ndarray) -> None:
         uid = L.canonical_uuid(img.uuid)
@@ -782,6 +844,12 @@ class ProjectWriter:
         with H5_LOCK:
             self._ensure_open()
             uid = L.canonical_uuid(data_uuid)
+            if self._kinds.get(uid) == _KIND_PACKED_IMAGE:
+                raise WriterError(
+                    f"{self._path}: image {uid} is in the packed small-image store, which has "
+                    f"no label datasets; write it with its labels (never packed) or without "
+                    f"pack_below"
+                )
             if self._kinds.get(uid) != kind:
                 raise WriterError(f"{self._path}: no {kind} {uid} in this file")
             self._guard("labels", lambda: self._add_labels_locked(uid, kind, labels))
@@ -814,6 +882,7 @@ class ProjectWriter:
             self._guard("flush", self._flush_locked)
 
     def _flush_locked(self) -> None:
+        self._write_pending_packed()
         self._write_pending_tf()
         os.fsync(self._fd)  # raw data first
         self._f.flush()
@@ -828,6 +897,7 @@ class ProjectWriter:
             self._guard("summary at close", lambda: self._close_locked(stats))
 
     def _close_locked(self, stats: dict[str, Any] | None) -> None:
+        self._write_pending_packed()
         self._write_pending_tf()
         summary = self._f.require_group(L.GROUP_SUMMARY)
         for name, rows, dtype in (
@@ -836,7 +906,11 @@ class ProjectWriter:
             (L.SUMMARY_INTRINSICS, self._ci_rows, L.SUMMARY_INTRINSICS_DTYPE),
             (L.SUMMARY_LABELS, self._label_rows, L.SUMMARY_LABEL_DTYPE),
         ):
-            write_summary_table(summary, name, rows_to_table(rows, dtype))
+            table = rows_to_table(rows, dtype)
+            if name == L.SUMMARY_IMAGES and self._packed_rows:
+                packed = summary_rows(np.concatenate(self._packed_rows), self._pack.strings)
+                table = np.concatenate([table, packed])
+            write_summary_table(summary, name, table)
         attrs = self._f.attrs
         attrs.create(L.ATTR_STATS, json.dumps(stats or {}, sort_keys=True), dtype=L.STR_DTYPE)
         attrs.create(L.ATTR_CLOSED_NS, time.time_ns(), dtype=np.int64)

@@ -228,8 +228,13 @@ def file_name(project_uuid: str) -> str:
     return f"{canonical_uuid(project_uuid)}{FILE_SUFFIX}"
 
 
+_CANONICAL_UUID = re.compile(r"[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}")
+
+
 def canonical_uuid(value: str) -> str:
     """Canonical lowercase 8-4-4-4-12 form; raises ValueError for anything else."""
+    if isinstance(value, str) and _CANONICAL_UUID.fullmatch(value):
+        return value  # already canonical (the writer's hot path): skip parsing
     return str(uuid_mod.UUID(value))
 
 
@@ -312,6 +317,7 @@ def ns_to_stamp(ns: int) -> tuple[int, int]:
 #     /sensorvault/packed/images/index        PACKED_IMAGE_DTYPE[m], chunked, extendible: one
 #                                             row per image (its header and image fields, and
 #                                             where its payload lies: block, offset, nbytes)
+#     /sensorvault/packed/images/strings      str[k], chunked, extendible: the index's strings
 #
 # Packed images appear in the summary image table like any other, so the server indexes them
 # unchanged; ``recorder.h5reader.ProjectReader`` reads both layouts (``read_image`` by uuid,
@@ -322,10 +328,15 @@ GROUP_PACKED: Final = "sensorvault/packed"
 PACKED_IMAGES: Final = "sensorvault/packed/images"
 PACKED_BLOB_PREFIX: Final = "blob_"
 PACKED_INDEX: Final = "index"
-PACKED_INDEX_CHUNK: Final = 1024  # rows per chunk of ``index``
+PACKED_INDEX_CHUNK: Final = 1024  # rows per chunk of ``index`` (and of ``strings``)
 PACKED_BLOCK_BYTES: Final = 8 << 20  # pending payload bytes that trigger a block write
 DEFAULT_PACK_BELOW: Final = 0  # off: every image gets its SEEREP group
 
+# Strings of the index (frame ids, encodings, intrinsics uuids, formats) are stored once each
+# in the ``strings`` dataset (variable-length UTF-8, extendible); the index holds their
+# positions there (codes). Writing a row of numbers is several times cheaper than converting
+# variable-length strings per row.
+PACKED_STRINGS: Final = "strings"
 PACKED_IMAGE_DTYPE: Final = np.dtype(
     [
         ("uuid", UUID_DTYPE),
@@ -334,17 +345,18 @@ PACKED_IMAGE_DTYPE: Final = np.dtype(
         ("nbytes", np.uint64),
         ("stamp_seconds", np.int64),
         ("stamp_nanos", np.int32),
-        ("frame_id", STR_DTYPE),
         ("header_seq", np.uint32),
         ("height", np.uint32),
         ("width", np.uint32),
         ("step", np.uint32),
-        ("encoding", STR_DTYPE),
         ("is_bigendian", np.bool_),
-        ("camera_intrinsics_uuid", STR_DTYPE),
-        ("format", STR_DTYPE),
+        ("frame_id", np.uint32),  # codes: positions in the ``strings`` dataset
+        ("encoding", np.uint32),
+        ("camera_intrinsics_uuid", np.uint32),
+        ("format", np.uint32),
     ]
 )
+PACKED_STRING_FIELDS: Final = ("frame_id", "encoding", "camera_intrinsics_uuid", "format")
 
 
 def packed_blob_name(block: int) -> str:

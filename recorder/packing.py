@@ -1,14 +1,16 @@
 """Buffering of small images for the packed layout (pure; no h5py, no files).
 
-:class:`PackBuffer` collects payloads back to back in one growing bytearray together with
-their index rows (``layout.PACKED_IMAGE_DTYPE``); :meth:`PackBuffer.take` hands out one block
--- the rows as a table and the bytes -- for the writer to store as one dataset
-(``layout.packed_blob_name(block)``) in one operation. See ``recorder.layout`` (packed small
-images).
+:class:`PackBuffer` collects payloads back to back in one buffer together with their index
+rows (``layout.PACKED_IMAGE_DTYPE``; strings as codes into a string table that only grows);
+:meth:`PackBuffer.take` hands out one :class:`PackedBlock` -- the rows, the bytes and the
+strings first used in it -- for the writer to store in one operation
+(``layout.packed_blob_name(block)``). :func:`summary_rows` turns index rows into summary image
+table rows. See ``recorder.layout`` (packed small images).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,6 +24,8 @@ class PackedBlock:
     block: int  # block number: the payload is stored as layout.packed_blob_name(block)
     rows: np.ndarray  # PACKED_IMAGE_DTYPE, one row per image, offsets inside this block
     payload: np.ndarray  # uint8, the payloads back to back
+    first_code: int  # code of new_strings[0]
+    new_strings: tuple[str, ...]  # strings first used by this block, in code order
 
 
 def should_pack(nbytes: int, pack_below: int, has_labels: bool) -> bool:
@@ -32,12 +36,19 @@ def should_pack(nbytes: int, pack_below: int, has_labels: bool) -> bool:
 class PackBuffer:
     """Pending packed images: payload bytes and index rows, appended in arrival order."""
 
-    def __init__(self, next_block: int = 0, capacity: int = L.PACKED_BLOCK_BYTES) -> None:
-        self._block = int(next_block)
+    def __init__(self, capacity: int = L.PACKED_BLOCK_BYTES) -> None:
+        self._block = 0
         self._capacity = max(1, int(capacity))
-        self._buf = np.empty(self._capacity, dtype=np.uint8)  # filled up to self._n
+        # two buffers used in turn: a block's payload (a view of one) stays valid until the
+        # block after it is taken; reusing them spares the page faults of fresh memory
+        self._bufs = [np.empty(self._capacity, dtype=np.uint8) for _ in range(2)]
+        self._turn = 0
+        self._buf = self._bufs[0]  # filled up to self._n
         self._n = 0
         self._rows: list[tuple[Any, ...]] = []
+        self._codes: dict[str, int] = {}
+        self.strings: list[str] = []  # code -> string, for every block so far
+        self._written_strings = 0  # strings already handed out in a block
 
     @property
     def pending_bytes(self) -> int:
@@ -47,63 +58,97 @@ class PackBuffer:
     def pending_rows(self) -> int:
         return len(self._rows)
 
-    @property
-    def next_block(self) -> int:
-        return self._block
+    def code(self, text: str) -> int:
+        code = self._codes.get(text)
+        if code is None:
+            code = self._codes[text] = len(self.strings)
+            self.strings.append(text)
+        return code
 
     def add(
         self,
-        uuid: str,
+        uuid: bytes,
         payload: bytes | memoryview | np.ndarray,
-        *,
         stamp_seconds: int,
         stamp_nanos: int,
-        frame_id: str,
         seq: int,
         height: int,
         width: int,
         step: int,
-        encoding: str,
         is_bigendian: bool,
+        frame_id: str,
+        encoding: str,
         camera_intrinsics_uuid: str,
         compressed_format: str,
     ) -> None:
+        """Buffer one image (``uuid``: the canonical uuid as ASCII bytes)."""
         data = payload if isinstance(payload, np.ndarray) else np.frombuffer(payload, np.uint8)
         start, size = self._n, int(data.size)
         if start + size > self._buf.size:  # grow by doubling (one copy of what is pending)
             grown = np.empty(max(2 * self._buf.size, start + size), dtype=np.uint8)
             grown[:start] = self._buf[:start]
-            self._buf = grown
+            self._buf = self._bufs[self._turn] = grown
         self._buf[start : start + size] = data.reshape(-1)
         self._n = start + size
+        codes = self._codes
         self._rows.append(
             (
-                uuid.encode(),
+                uuid,
                 self._block,
                 start,
                 size,
-                int(stamp_seconds),
-                int(stamp_nanos),
-                frame_id,
-                int(seq) & 0xFFFFFFFF,
-                int(height),
-                int(width),
-                int(step),
-                encoding,
-                bool(is_bigendian),
-                camera_intrinsics_uuid,
-                compressed_format,
+                stamp_seconds,
+                stamp_nanos,
+                seq & 0xFFFFFFFF,
+                height,
+                width,
+                step,
+                is_bigendian,
+                codes[frame_id] if frame_id in codes else self.code(frame_id),
+                codes[encoding] if encoding in codes else self.code(encoding),
+                codes[camera_intrinsics_uuid]
+                if camera_intrinsics_uuid in codes
+                else self.code(camera_intrinsics_uuid),
+                codes[compressed_format]
+                if compressed_format in codes
+                else self.code(compressed_format),
             )
         )
 
     def take(self) -> PackedBlock | None:
-        """Everything pending as one block (None when empty); the buffer starts over."""
+        """Everything pending as one block (None when empty); the buffer starts over.
+
+        The block's payload is a view that stays valid until the next block is taken: write
+        it before that."""
         if not self._rows:
             return None
         rows = np.array(self._rows, dtype=L.PACKED_IMAGE_DTYPE)
-        block = PackedBlock(self._block, rows, self._buf[: self._n])
+        first = self._written_strings
+        block = PackedBlock(
+            self._block, rows, self._buf[: self._n], first, tuple(self.strings[first:])
+        )
+        self._written_strings = len(self.strings)
         self._block += 1
-        self._buf = np.empty(self._capacity, dtype=np.uint8)  # the block keeps the old one
+        self._turn ^= 1
+        self._buf = self._bufs[self._turn]
         self._n = 0
         self._rows = []
         return block
+
+
+def summary_rows(rows: np.ndarray, strings: Sequence[str]) -> np.ndarray:
+    """Summary image table rows (``layout.SUMMARY_IMAGE_DTYPE``) of packed index rows."""
+    table = np.zeros(len(rows), dtype=L.SUMMARY_IMAGE_DTYPE)
+    if not len(rows):
+        return table
+    text = np.asarray(list(strings) or [""], dtype=object)
+    table["uuid"] = rows["uuid"]
+    table["stamp_seconds"] = rows["stamp_seconds"]
+    table["stamp_nanos"] = rows["stamp_nanos"]
+    table["frame_id"] = text[rows["frame_id"]]
+    intr = [s.encode("ascii", "replace")[:36] for s in text[rows["camera_intrinsics_uuid"]]]
+    table["intrinsics_uuid"] = np.asarray(intr, dtype=L.UUID_DTYPE)
+    table["height"] = rows["height"]
+    table["width"] = rows["width"]
+    table["encoding"] = text[rows["encoding"]]
+    return table

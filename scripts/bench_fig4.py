@@ -9,7 +9,10 @@ afterwards. Messages (bytes / Image records) are built before the clock starts.
 
 Writers: plain ``write()`` of the bytes (the limit), Python mcap with Zstd (its default),
 uncompressed chunked, uncompressed unchunked, the rosbags rosbag2 writer (MCAP storage), and
-ours: :class:`recorder.h5writer.ProjectWriter` in its default mode writing Image messages.
+ours: :class:`recorder.h5writer.ProjectWriter` writing Image messages, in its default mode
+(SEEREP's group per message) and with ``pack_below=1 MiB`` (``ours packed``: images below 1 MiB
+buffered into the packed small-image store, ``recorder.layout``; 1 MiB and up keep their
+group).
 """
 
 from __future__ import annotations
@@ -156,19 +159,25 @@ def rosbags_mcap(folder: Path, msgs: Messages, _: list[Image]) -> tuple[float, f
     return busy, clock() - t_run
 
 
-def ours(folder: Path, _: Messages, images: list[Image]) -> tuple[float, float]:
-    clock = time.perf_counter
-    t_run = clock()
-    pid = str(uuid_mod.uuid4())
-    w = ProjectWriter(folder / layout.file_name(pid), project_uuid=pid, name="bench",
-                      frame_id="map")
-    busy = 0.0
-    for img in images:
-        t = clock()
-        w.write_image(img)
-        busy += clock() - t
-    w.close()  # summary tables + fsync
-    return busy, clock() - t_run
+PACK_BELOW = MIB  # the packed variant: images below 1 MiB go to the packed store
+
+
+def _ours(pack_below: int) -> Writer:
+    def run(folder: Path, _: Messages, images: list[Image]) -> tuple[float, float]:
+        clock = time.perf_counter
+        t_run = clock()
+        pid = str(uuid_mod.uuid4())
+        w = ProjectWriter(folder / layout.file_name(pid), project_uuid=pid, name="bench",
+                          frame_id="map", pack_below=pack_below)
+        busy = 0.0
+        for img in images:
+            t = clock()
+            w.write_image(img)
+            busy += clock() - t
+        w.close()  # pending packed block, summary tables, fsync
+        return busy, clock() - t_run
+
+    return run
 
 
 WRITERS: dict[str, Writer] = {
@@ -177,7 +186,8 @@ WRITERS: dict[str, Writer] = {
     "mcap chunked": _mcap("NONE", True),
     "mcap unchunked": _mcap("NONE", False),
     "rosbags mcap": rosbags_mcap,
-    "ours": ours,
+    "ours": _ours(0),
+    "ours packed": _ours(PACK_BELOW),
 }
 
 
@@ -238,8 +248,8 @@ def _tables(
     ratios = Table(
         "fig4_targets",
         "Fig. 4 targets: ours vs the peers, ratio of median write throughput in one run",
-        ["size", "ours GiB/s", "/ mcap chunked (>= 1)", "/ write() (>= 0.9 from 600 KiB)",
-         "/ mcap zstd (>= 3)", "met"],
+        ["size", "writer", "GiB/s", "/ mcap chunked (>= 1)",
+         "/ write() (>= 0.9 from 600 KiB)", "/ mcap zstd (>= 3)", "met"],
     )
     series: dict[str, Series] = {n: Series(n, [], [], [], []) for n in WRITERS}
     for size in sizes:
@@ -258,10 +268,12 @@ def _tables(
             assert s.lo is not None and s.hi is not None
             s.lo.append(sp.p25)
             s.hi.append(sp.p75)
-        o = gib["ours"]
-        r_chunk, r_raw, r_zstd = o / gib["mcap chunked"], o / gib["write()"], o / gib["mcap zstd"]
-        ok = r_chunk >= 1 and r_zstd >= 3 and (size < 600 * KIB or r_raw >= 0.9)
-        ratios.add(size_label(size), o, r_chunk, r_raw, r_zstd, "yes" if ok else "no")
+        for name in ("ours", "ours packed"):
+            o = gib[name]
+            r_chunk, r_raw = o / gib["mcap chunked"], o / gib["write()"]
+            r_zstd = o / gib["mcap zstd"]
+            ok = r_chunk >= 1 and r_zstd >= 3 and (size < 600 * KIB or r_raw >= 0.9)
+            ratios.add(size_label(size), name, o, r_chunk, r_raw, r_zstd, "yes" if ok else "no")
     plot = Plot(
         "fig4_write_throughput",
         f"Write throughput, {total / MIB:.0f} MiB per run (median, IQR; {runs} runs)",

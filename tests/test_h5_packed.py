@@ -1,0 +1,230 @@
+"""The packed small-image layout: buffer rules (pure), writer -> reader -> server loader."""
+
+from __future__ import annotations
+
+import subprocess
+import uuid as uuid_mod
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from recorder import layout as L
+from recorder.errors import WriterError
+from recorder.h5lock import H5_LOCK
+from recorder.h5reader import ProjectReader
+from recorder.h5writer import KIND_IMAGE, ProjectWriter
+from recorder.model import Header, Image, Label
+from recorder.packing import PackBuffer, should_pack, summary_rows
+
+NS = 1_000_000_000
+T0 = 1_700_000_000 * NS
+
+
+def _add(buf: PackBuffer, uid: str, payload: bytes | np.ndarray, seq: int = 0,
+         frame: str = "cam") -> None:
+    n = len(payload)
+    buf.add(uid.encode(), payload, 1, 2, seq, 1, n, n, False, frame, "mono8", "", "")
+
+
+# ---------------------------------------------------------------- pure
+def test_should_pack_only_small_unlabelled_images_when_enabled() -> None:
+    assert should_pack(100, 1000, False)
+    assert not should_pack(1000, 1000, False)  # the threshold itself goes to a group
+    assert not should_pack(100, 1000, True)  # labels live in the data group
+    assert not should_pack(100, 0, False)  # off
+
+
+def test_pack_buffer_offsets_blocks_and_string_codes() -> None:
+    buf = PackBuffer(capacity=4)  # grows past its capacity
+    assert buf.take() is None
+    _add(buf, "a", b"xyz")
+    _add(buf, "b", np.frombuffer(b"hello", np.uint8), seq=2**32 + 5)
+    assert (buf.pending_rows, buf.pending_bytes) == (2, 8)
+    block = buf.take()
+    assert block is not None and block.block == 0
+    assert block.payload.tobytes() == b"xyzhello"
+    assert block.rows["offset"].tolist() == [0, 3] and block.rows["nbytes"].tolist() == [3, 5]
+    assert block.rows["uuid"].tolist() == [b"a", b"b"] and block.rows["header_seq"][1] == 5
+    assert block.first_code == 0 and block.new_strings == ("cam", "mono8", "")
+    assert block.rows["frame_id"].tolist() == [0, 0] and block.rows["format"].tolist() == [2, 2]
+    _add(buf, "c", b"!", frame="lidar")
+    _add(buf, "d", b"?")
+    second = buf.take()
+    assert second is not None and second.block == 1 and second.rows["offset"].tolist() == [0, 1]
+    assert second.first_code == 3 and second.new_strings == ("lidar",)
+    assert second.rows["frame_id"].tolist() == [3, 0]
+    assert block.payload.tobytes() == b"xyzhello"  # valid until the next block is taken
+    table = summary_rows(np.concatenate([block.rows, second.rows]), buf.strings)
+    assert table["frame_id"].tolist() == ["cam", "cam", "lidar", "cam"]
+    assert table["uuid"].tolist() == [b"a", b"b", b"c", b"d"]
+    assert table["encoding"].tolist() == ["mono8"] * 4 and table["width"].tolist() == [3, 5, 1, 1]
+
+
+# ---------------------------------------------------------------- file round trip
+def _image(i: int, size: int, labels: list[Label] | None = None) -> Image:
+    rng = np.random.default_rng(i)
+    return Image(
+        uuid=str(uuid_mod.uuid4()),
+        header=Header(T0 + i * NS // 10, "/camera", i),
+        height=1,
+        width=size,
+        encoding="mono8",
+        is_bigendian=False,
+        step=size,
+        data=rng.integers(0, 256, size, dtype=np.uint8),
+        camera_intrinsics_uuid=str(uuid_mod.UUID(int=7)),
+        compressed_format="png" if i % 3 == 0 else "",
+        labels=labels or [],
+    )
+
+
+def _write(path: Path, images: list[Image], pack_below: int, flush_every: int = 0) -> str:
+    pid = str(uuid_mod.uuid4())
+    with ProjectWriter(path / L.file_name(pid), project_uuid=pid, name="p", frame_id="map",
+                       pack_below=pack_below) as w:
+        for i, img in enumerate(images, 1):
+            w.write_image(img)
+            if flush_every and i % flush_every == 0:
+                w.flush()
+    return pid
+
+
+def _same(a: Image, b: Image) -> None:
+    assert (a.uuid, a.header, a.height, a.width, a.encoding, a.step, a.is_bigendian) == (
+        b.uuid, b.header, b.height, b.width, b.encoding, b.step, b.is_bigendian)
+    assert a.camera_intrinsics_uuid == b.camera_intrinsics_uuid
+    assert a.compressed_format == b.compressed_format
+    assert np.asarray(a.data).tobytes() == np.asarray(b.data).tobytes()
+
+
+def _normalized(img: Image) -> Image:
+    return Image(img.uuid, Header(img.header.stamp_ns, "camera", img.header.seq), img.height,
+                 img.width, img.encoding, img.is_bigendian, img.step, img.data,
+                 img.camera_intrinsics_uuid, img.compressed_format, img.labels)
+
+
+def test_small_images_are_packed_large_ones_keep_their_group(tmp_path: Path) -> None:
+    small = [_image(i, 100 + i) for i in range(30)]
+    large = [_image(100 + i, 5000) for i in range(3)]
+    labelled = _image(200, 50, [Label("objects", "car")])
+    images = small[:10] + large[:1] + small[10:] + large[1:] + [labelled]
+    pid = _write(tmp_path, images, pack_below=1000, flush_every=7)
+    path = tmp_path / L.file_name(pid)
+    with ProjectReader(path) as r:
+        assert r.image_uuids() == sorted([i.uuid for i in large] + [labelled.uuid])
+        assert r.packed_image_uuids() == sorted(i.uuid for i in small)
+        for img in images:
+            _same(r.read_image(img.uuid), _normalized(img))
+        assert [lb.name for lb in r.read_image(labelled.uuid).labels] == ["car"]
+        meta = r.read_image(small[0].uuid, with_data=False)
+        assert meta.header.stamp_ns == small[0].header.stamp_ns and np.asarray(meta.data).size == 0
+        summary = r.index_tables()
+        assert summary.from_summary_tables
+        assert sorted(u.decode() for u in summary.images["uuid"]) == sorted(i.uuid for i in images)
+    with H5_LOCK, h5py.File(path, "r") as f:
+        blocks = [n for n in f[L.PACKED_IMAGES] if n.startswith(L.PACKED_BLOB_PREFIX)]
+        assert len(blocks) >= 4  # one block per flush that had packed images pending
+
+
+def test_reader_scans_packed_images_without_summary(tmp_path: Path) -> None:
+    images = [_image(i, 64) for i in range(12)] + [_image(50, 4096)]
+    pid = _write(tmp_path, images, pack_below=1024)
+    path = tmp_path / L.file_name(pid)
+    with ProjectReader(path) as r:
+        with_summary = r.index_tables().images
+    with H5_LOCK, h5py.File(path, "r+") as f:
+        del f[L.GROUP_SUMMARY]
+    with ProjectReader(path) as r:
+        scanned = r.index_tables()
+    assert not scanned.from_summary_tables
+    key = lambda t: sorted(t.tolist())  # noqa: E731
+    assert key(scanned.images) == key(with_summary)
+
+
+def test_many_small_images_span_several_blocks(tmp_path: Path) -> None:
+    size = 200_000
+    n = L.PACKED_BLOCK_BYTES // size * 2 + 3
+    images = [_image(i, size) for i in range(n)]
+    pid = _write(tmp_path, images, pack_below=size + 1)
+    with ProjectReader(tmp_path / L.file_name(pid)) as r:
+        assert len(r.packed_image_uuids()) == n
+        for img in (images[0], images[n // 2], images[-1]):
+            _same(r.read_image(img.uuid), _normalized(img))
+    with H5_LOCK, h5py.File(tmp_path / L.file_name(pid), "r") as f:
+        assert len([k for k in f[L.PACKED_IMAGES] if k.startswith(L.PACKED_BLOB_PREFIX)]) >= 3
+
+
+def test_labels_for_a_packed_image_are_refused_without_change(tmp_path: Path) -> None:
+    pid = str(uuid_mod.uuid4())
+    img = _image(1, 10)
+    with ProjectWriter(tmp_path / L.file_name(pid), project_uuid=pid, name="p", frame_id="map",
+                       pack_below=100) as w:
+        w.write_image(img)
+        with pytest.raises(WriterError, match="packed"):
+            w.add_labels(img.uuid, KIND_IMAGE, [Label("objects", "car")])
+        with pytest.raises(WriterError, match="already written"):
+            w.write_image(img)
+    with ProjectReader(tmp_path / L.file_name(pid)) as r:
+        assert r.read_image(img.uuid).labels == []
+        assert len(r.index_tables().labels) == 0
+
+
+def test_server_loads_and_serves_packed_images(tmp_path: Path) -> None:
+    from server.loader import load_directory
+    from server.query import Query, TimeInterval
+
+    images = [_image(i, 32) for i in range(20)] + [_image(40, 3000)]
+    _write(tmp_path, images, pack_below=1000)
+    report = load_directory(tmp_path)
+    [project] = report.projects
+    assert project.image_count == 21
+    window = Query(intervals=(TimeInterval(T0, T0 + 5 * NS // 10),)).validate()
+    got = sorted(rec.uuid for rec in project.index.query(window))
+    assert got == sorted(i.uuid for i in images[:6])
+
+
+def test_libhdf5_110_reads_the_packed_store(tmp_path: Path) -> None:
+    pid = _write(tmp_path, [_image(i, 16) for i in range(5)], pack_below=100)
+    out = subprocess.run(["h5dump", "-d", f"/{L.PACKED_IMAGES}/{L.PACKED_INDEX}", "-d",
+                          f"/{L.PACKED_IMAGES}/{L.PACKED_STRINGS}",
+                          str(tmp_path / L.file_name(pid))], capture_output=True, text=True,
+                         check=False)
+    assert out.returncode == 0, out.stderr
+    assert "camera_intrinsics_uuid" in out.stdout and '"mono8"' in out.stdout
+
+
+def test_disk_space_is_never_overcommitted_between_measurements(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The writer re-measures free space only every few hundred KiB, but accounts for its own
+    writes (and its pending packed images) in between: a device with 3 MiB beyond the reserve
+    gets less than that."""
+    import os
+    from types import SimpleNamespace
+
+    from recorder.errors import DiskFullError
+
+    pid = str(uuid_mod.uuid4())
+    path = tmp_path / L.file_name(pid)
+    calls = []
+    budget = (1 << 20) + (3 << 20)  # the default reserve + 3 MiB
+
+    def fake_statvfs(where: object) -> object:  # the device fills as the file grows
+        calls.append(where)
+        return SimpleNamespace(f_frsize=1, f_bavail=budget - path.stat().st_size)
+
+    accepted = 0
+    with ProjectWriter(path, project_uuid=pid, name="p", frame_id="map",
+                       pack_below=1 << 20) as w:
+        monkeypatch.setattr(os, "statvfs", fake_statvfs)
+        with pytest.raises(DiskFullError):
+            for i in range(1000):
+                w.write_image(_image(i, 10_000))
+                accepted += 10_000
+        monkeypatch.undo()
+    assert 0 < accepted < 3 << 20
+    assert len(calls) < accepted // 10_000  # not measured for every message
+    with ProjectReader(path) as r:
+        assert len(r.packed_image_uuids()) == accepted // 10_000
