@@ -311,18 +311,19 @@ def test_record_zenoh_from_a_simulated_robot(tmp_path: Path) -> None:
     endpoint = loopback_endpoint()
     out = tmp_path / "out"
     recorder = subprocess.Popen(
-        cli("record", "--source", "zenoh", "--listen", endpoint, "--all", "--out", out, "--json"),
+        cli(
+            "record", "--source", "zenoh", "--listen", endpoint, "--all", "--out", out,
+            "--json", "--json-ready",
+        ),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-    )
+    )  # fmt: skip
     simulator = None
     try:
-        # the recorder subscribes right after creating its file; start the robot after that
-        deadline = time.monotonic() + 30
-        while not list(out.glob("*.h5")) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.5)
+        assert recorder.stdout is not None
+        ready = json.loads(recorder.stdout.readline())  # printed once subscribed
+        assert ready["ready"] is True and ready["subscriptions"] == ["0/**"]
         simulator = subprocess.run(
             cli(
                 "simulate",
@@ -341,7 +342,7 @@ def test_record_zenoh_from_a_simulated_robot(tmp_path: Path) -> None:
                 "--wait-subscribers",
                 "20",
                 "--linger",
-                "1.0",
+                "0",
                 "--json",
             ),
             capture_output=True,
