@@ -25,7 +25,6 @@ import selectors
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -64,7 +63,6 @@ CONFIG = RobotConfig(
     lidar_points=256,
     detections=True,
     tf_rate_hz=50.0,
-    tf_static_period_s=1.0,
     path="circle",
     start_ns=START,
 )
@@ -72,7 +70,7 @@ ROBOT = SyntheticRobot(CONFIG)
 SIM_FLAGS = [
     "--cameras", "3", "--rate", "5", "--width", "64", "--height", "48", "--encoding", "bgr8",
     "--lidar", "--lidar-rate", "5", "--lidar-points", "256", "--detections",
-    "--tf-rate", "50", "--tf-static-period", "1", "--path", "circle",
+    "--tf-rate", "50", "--path", "circle",
     "--start-ns", str(START), "--duration", str(DURATION_S),
 ]
 Key = tuple[str, int]  # (frame_id, stamp_ns)
@@ -144,18 +142,15 @@ def pipeline(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pipeline]:
     try:
         recorder = _start(
             "record", "--source", "zenoh", "--listen", endpoint, "--all", "--out", robot_dir,
-            "--json",
+            "--json", "--json-ready",
         )
         procs.append(recorder)
         server = _start("serve", "--data", server_dir, "--listen", "127.0.0.1:0",
                         "--json-ready")
         procs.append(server)
-        deadline = time.monotonic() + 30
-        while not list(robot_dir.glob("*.h5")) and time.monotonic() < deadline:
-            assert recorder.poll() is None, recorder.communicate()[1]
-            time.sleep(0.05)
+        assert _json_line(recorder)["ready"] is True  # subscribed
         sim = _run("simulate", "--connect", endpoint, *SIM_FLAGS, "--wait-subscribers", "20",
-                   "--linger", "1.0", "--json", timeout=90)
+                   "--linger", "0", "--json", timeout=90)
         published = json.loads(sim.stdout)["topics"]
         out, err = _stop(recorder, signal.SIGINT)
         assert recorder.returncode == 0, err
