@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import secrets
+import selectors
 import shutil
 import socket
 import struct
@@ -180,6 +181,23 @@ def _read_json_line(proc: subprocess.Popen[str], what: str, log: Path) -> dict[s
         raise DemoError(f"{what} printed {line.strip()[:200]!r}, not JSON") from err
 
 
+def _wait_ready(
+    rec: subprocess.Popen[str], sim: subprocess.Popen[str], log: Path, timeout_s: float = 60.0
+) -> None:
+    """Wait for record's ``--json-ready`` line; DemoError when either child died or it is late."""
+    assert rec.stdout is not None
+    deadline = time.monotonic() + timeout_s
+    with selectors.DefaultSelector() as sel:
+        sel.register(rec.stdout, selectors.EVENT_READ)
+        while not sel.select(0.2):
+            if sim.poll() is not None:
+                raise DemoError(f"simulate exited ({sim.returncode}) before record was ready")
+            if time.monotonic() > deadline:
+                raise DemoError(f"record not ready after {timeout_s:g} s: {_tail(log)}")
+    if not _read_json_line(rec, "record", log).get("ready"):
+        raise DemoError("record printed something else than its ready line")
+
+
 def step(n: int, text: str) -> None:
     print(f"[{n}/{STEPS}] {text}", flush=True)
 
@@ -230,22 +248,22 @@ def _demo(work: Path, duration: float, children: Children) -> None:
             "simulate",
             [
                 "simulate", "--listen", endpoint, "--cameras", "3", "--lidar", "--detections",
-                "--duration", f"{duration:g}", "--wait-subscribers", "20",
-                "--tf-static-period", "1", "--json",
+                "--duration", f"{duration:g}", "--wait-subscribers", "20", "--json",
             ],
             stderr=sim_log,
             env=env,
         )  # fmt: skip
-        time.sleep(0.5)
         rec = children.start(
             "record",
             [
                 "record", "--source", "zenoh", "--connect", endpoint, "--out", str(robot_dir),
-                "--duration", f"{duration + 60:g}", "--json",
+                "--duration", f"{duration + 60:g}", "--json", "--json-ready",
             ],
             stderr=rec_log,
             env=env,
         )  # fmt: skip
+        # subscribed and connected; simulate waits for the subscriptions to match
+        _wait_ready(rec, sim, logs / "record.log")
         try:
             sim_report = _read_json_line(sim, "simulate", logs / "simulate.log")
             sim.wait(duration + 60)
@@ -254,8 +272,7 @@ def _demo(work: Path, duration: float, children: Children) -> None:
         children.procs.pop("simulate", None)
         if rec.poll() is not None:
             raise DemoError(f"record exited early ({rec.returncode}): {_tail(logs / 'record.log')}")
-        time.sleep(0.5)  # the last messages in flight
-        rec.terminate()  # SIGTERM: the recorder closes its file cleanly
+        rec.terminate()  # SIGTERM: the recorder drains what is in flight, closes its file
         rec_report = _read_json_line(rec, "record", logs / "record.log")
         children.stop("record")
     print(
@@ -263,13 +280,18 @@ def _demo(work: Path, duration: float, children: Children) -> None:
         f"{sim_report.get('bytes', 0) / MIB:.1f} MiB",
         flush=True,
     )
+    published = sim_report.get("messages", 0)
+    received = rec_report.get("totals", {}).get("received", 0)
+    if received != published:
+        raise DemoError(f"record received {received} of {published} published messages")
     files = [Path(f["path"]) for f in rec_report.get("files", []) if f.get("messages", 0) > 0]
     if not files:
         raise DemoError(f"record wrote nothing: {_tail(logs / 'record.log')}")
     rec_bytes = int(rec_report.get("totals", {}).get("bytes", 0))
     step(
         2,
-        f"record: {rec_report.get('messages', 0)} messages, {rec_bytes / MIB:.1f} MiB in "
+        f"record: {received} of {published} messages received "
+        f"({rec_report.get('messages', 0)} written), {rec_bytes / MIB:.1f} MiB in "
         f"{rec_report.get('duration_s', 0):.2f} s = {rec_report.get('mib_per_s', 0):.1f} MiB/s "
         f"recorded ({rec_report.get('dropped', 0)} dropped) -> "
         + ", ".join(f"{p.name} ({p.stat().st_size / MIB:.1f} MiB)" for p in files),
