@@ -75,7 +75,13 @@ def _as_buffer(data: memoryview | bytes | bytearray) -> bytes | bytearray:
 
 
 def is_matched(publisher: Any) -> bool:
-    """zenoh's ``matching_status`` is a MatchingStatus object (always truthy); read .matching."""
+    """Whether a remote subscriber's declaration reached this publisher's session.
+
+    zenoh's ``matching_status`` is a MatchingStatus object, always truthy: read ``.matching``.
+    (Testing the object itself made ``--wait-subscribers`` return at once and lose the first
+    ~0.5 s of every topic.) Once true, puts are routed to that subscriber; with RELIABLE and
+    BLOCK none is dropped, and closing the session flushes what is still queued.
+    """
     status = publisher.matching_status
     return bool(getattr(status, "matching", status))
 

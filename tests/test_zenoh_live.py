@@ -398,3 +398,22 @@ def test_wait_subscribers_with_a_recorder_of_one_topic() -> None:
     robot = SyntheticRobot(SIM_CONFIG)
     for k, env in enumerate(ingest.items):
         assert _decode(env).data.tobytes() == robot.image_data(1, k).tobytes()
+
+
+def test_is_matched_follows_the_remote_subscriber() -> None:
+    """The start-of-mission bug: MatchingStatus is always truthy; is_matched reads .matching."""
+    ep = loopback_endpoint()
+    pub_session = _publisher_session(ep)
+    sub_session = open_session(peer_config(connect=[ep]))
+    try:
+        pub = pub_session.declare_publisher(rz.topic_key(0, "/tf", "tf2_msgs/msg/TFMessage", None))
+        assert bool(pub.matching_status) is True  # the object, whatever the state
+        assert not is_matched(pub)
+        sub = sub_session.declare_subscriber("0/**", lambda sample: None)
+        assert wait_until(lambda: is_matched(pub), 20.0)
+        sub.undeclare()
+        assert wait_until(lambda: not is_matched(pub), 20.0)
+        pub.undeclare()
+    finally:
+        sub_session.close()
+        pub_session.close()

@@ -60,7 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=0.5,
         metavar="S",
-        help="keep the session open S seconds after the last message (default 0.5)",
+        help="keep the session open S seconds after the last message (default 0.5; not needed "
+        "for delivery: closing the session flushes what is queued)",
     )
     robot = parser.add_argument_group("robot")
     robot.add_argument("--cameras", type=int, default=3)
