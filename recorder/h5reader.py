@@ -662,7 +662,10 @@ def _normalize_table(raw: np.ndarray, dtype: np.dtype) -> np.ndarray | None:
         ftype = dtype.fields[name][0] if dtype.fields else None
         col = raw[name]
         if ftype is not None and ftype.kind == "O":
-            out[name] = [_decode(v) for v in col]
+            seen: dict[object, str] = {}  # summary strings repeat a lot: decode each once
+            out[name] = [
+                seen[v] if v in seen else seen.setdefault(v, _decode(v)) for v in col.tolist()
+            ]
         else:
             out[name] = col
     return out
