@@ -176,6 +176,12 @@ def run(
             f"faster than rosbags-convert: {conv / imp:.2f} x "
             f"({'met' if imp < conv else 'MISSED'})")
         table.notes.append("paper: 26.43 s for a 4 min mission (+11 %), C++ on 8 cores")
+        table.notes.append(
+            "where import time goes (py-spy, 10 s bag): ~0.7 s process start and imports, "
+            "then rosbags reading the bag (Python read + copy per message) ~30 %, the HDF5 "
+            "rawdata writes ~30 %, per-message groups/attributes and CDR handling the rest; "
+            "cp copies in the kernel at page-cache speed, which a Python pipeline that reads, "
+            "decodes and writes every message cannot approach")
         return [table], []
     finally:
         shutil.rmtree(base, ignore_errors=True)

@@ -274,6 +274,19 @@ def _tables(
             r_zstd = o / gib["mcap zstd"]
             ok = r_chunk >= 1 and r_zstd >= 3 and (size < 600 * KIB or r_raw >= 0.9)
             ratios.add(size_label(size), name, o, r_chunk, r_raw, r_zstd, "yes" if ok else "no")
+    ratios.notes += [
+        "ours (default) = SEEREP's layout, one group per message: group + `rawdata` dataset + "
+        "10 attributes cost h5py/libhdf5 ~150-400 us per message (profiled: ~15-22 us per "
+        "attribute, ~30 us per group, ~60 us per dataset), so small messages lose to MCAP",
+        "ours packed = `ProjectWriter(pack_below=1 MiB)`: images below 1 MiB are buffered into "
+        "8 MiB blocks (`sensorvault/packed/images`, recorder/layout.py); what remains per "
+        "message is ~10-15 us of Python (uuid check, free-space bookkeeping, index row), "
+        "about what Python mcap spends; 1 MiB and up keep SEEREP's groups",
+        "write() is a page-cache memcpy here (~2-3.5 GiB/s); HDF5 adds a dataset per message "
+        "(groups) or a second copy into the block buffer (packed), so >= 0.9 x write() is "
+        "out of reach for both; closing it would need payloads written straight from the "
+        "message buffers (e.g. pwritev of many payloads into a preallocated dataset)",
+    ]
     plot = Plot(
         "fig4_write_throughput",
         f"Write throughput, {total / MIB:.0f} MiB per run (median, IQR; {runs} runs)",

@@ -227,6 +227,11 @@ def run(
         best = max(r[3] for r in load.rows if r[2] == "yes")
         load.notes.append(f"target >= 200,000 data/s with summary tables: best {best:,.0f} "
                           f"({'met' if best >= 200_000 else 'MISSED'})")
+        load.notes.append(
+            "where load time goes (cProfile, 200k data): reading the summary tables' "
+            "variable-length strings (h5py, then decoding) ~40 %, ProjectIndex.build ~40 % "
+            "(string factorization, per-datum extents, rtree bulk load); a group scan reads "
+            "every group's attributes (~ms per datum), which is why summary tables exist")
 
         # query latency at the largest size
         qgen = Queries(summary, duration, seed=2)
