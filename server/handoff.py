@@ -169,12 +169,11 @@ Verifier = Callable[[Path], object]
 
 
 def verify_project(path: Path) -> object:
-    """Opens ``path`` as a project in the layout and reads its index tables (raises if not)."""
-    from recorder.h5lock import H5_LOCK
-    from recorder.h5reader import ProjectReader
+    """Opens ``path`` as a project in the layout, reads every data group and its index tables
+    (raises if any of it does not read; see :mod:`server.upload_check`)."""
+    from server.upload_check import check_upload
 
-    with H5_LOCK, ProjectReader(path) as reader:
-        return reader.index_tables()
+    return check_upload(path)
 
 
 @dataclass(frozen=True, slots=True)

@@ -735,3 +735,408 @@ def disk_full_handoff(work: Path, limit: int = 3_000_000) -> Outcome:
         len(problems),
         {"problems": problems},
     )
+
+
+# ---------------------------------------------------------------- case 4: bad input
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+BAD_UPLOAD_KINDS = (
+    "random bytes",
+    "hdf5 signature + random",
+    "truncated project",
+    "valid hdf5, no project attributes",
+    "images is a dataset",
+    "stamp_seconds of wrong dtype",
+    "frame_id of wrong dtype",
+    "huge attribute",
+    "group named like a path",
+    "intrinsics without their matrix",
+    "summary names missing groups",
+    "image rawdata of wrong dtype",
+)
+
+
+def bad_upload(good: Path, kind: str, rng: random.Random, dst: Path) -> Path:
+    """A file of the given bad kind (see BAD_UPLOAD_KINDS), derived from ``good``."""
+    blob = good.read_bytes()
+    if kind == "random bytes":
+        dst.write_bytes(rng.randbytes(rng.randint(1, 200_000)))
+        return dst
+    if kind == "hdf5 signature + random":
+        dst.write_bytes(HDF5_SIGNATURE + rng.randbytes(rng.randint(0, 200_000)))
+        return dst
+    if kind == "truncated project":
+        dst.write_bytes(blob[: rng.randint(1, len(blob) - 1)])
+        return dst
+    if kind == "valid hdf5, no project attributes":
+        with h5py.File(dst, "w") as f:
+            f["images"] = np.arange(rng.randint(1, 100))
+        return dst
+    dst.write_bytes(blob)
+    with h5py.File(dst, "r+") as f:
+        images = f[layout.GROUP_IMAGES]
+        names = sorted(images)
+        victim = images[rng.choice(names)]
+        if kind == "images is a dataset":
+            del f[layout.GROUP_IMAGES]
+            f[layout.GROUP_IMAGES] = np.zeros(10)
+        elif kind == "stamp_seconds of wrong dtype":
+            del victim.attrs[layout.ATTR_STAMP_SECONDS]
+            victim.attrs[layout.ATTR_STAMP_SECONDS] = rng.choice(
+                ["yesterday", np.float64(1.5e300), np.arange(3), np.nan]
+            )
+        elif kind == "frame_id of wrong dtype":
+            del victim.attrs[layout.ATTR_FRAME_ID]
+            victim.attrs[layout.ATTR_FRAME_ID] = rng.choice([np.arange(4), 7.5, np.int64(3)])
+        elif kind == "huge attribute":
+            f.attrs[layout.ATTR_PROJECT_NAME] = "x" * rng.randint(1 << 20, 8 << 20)
+        elif kind == "group named like a path":
+            g = images.create_group("..")
+            g.create_group("etc").create_group("passwd")
+            images.move(names[0], f"..{chr(92)}..{chr(92)}etc")
+        elif kind == "intrinsics without their matrix":
+            for g in f[layout.GROUP_INTRINSICS].values():
+                del g.attrs[layout.ATTR_INTRINSIC_MATRIX]
+        elif kind == "summary names missing groups":
+            for name in names[: max(1, len(names) // 2)]:
+                del images[name]
+        elif kind == "image rawdata of wrong dtype":
+            del victim[layout.DATASET_RAWDATA]
+            victim[layout.DATASET_RAWDATA] = np.full((3, 3), 0.5, np.float64)
+        else:
+            raise ValueError(kind)
+    return dst
+
+
+def bad_uploads(address: str, data: Path, work: Path, n: int, seed: int) -> Outcome:
+    """``n`` bad files (every kind in turn, seeded variations) handed off: each must end with
+    a clear error code, leave no partial upload, serve nothing new and change no file."""
+    import asyncio
+
+    import grpc
+
+    from server.handoff_client import Backoff, HandoffClient, HandoffFailed
+
+    rng = random.Random(seed)
+    work.mkdir(parents=True, exist_ok=True)
+    good = write_project(work, images=5, seed=seed)
+    before_files = folder_state(data)
+    before_served = served_projects(address)
+    clear = {
+        grpc.StatusCode.INVALID_ARGUMENT,
+        grpc.StatusCode.DATA_LOSS,
+        grpc.StatusCode.RESOURCE_EXHAUSTED,
+        grpc.StatusCode.FAILED_PRECONDITION,
+    }
+    accepted: list[str] = []
+    unclear: list[str] = []
+    codes: dict[str, int] = {}
+    for i in range(n):
+        kind = BAD_UPLOAD_KINDS[i % len(BAD_UPLOAD_KINDS)]
+        dst = work / layout.file_name(str(uuid_mod.UUID(int=rng.getrandbits(122))))
+        bad_upload(good, kind, rng, dst)
+        client = HandoffClient(address, chunk_size=64 * 1024, backoff=Backoff(0.05, 2.0, 0.2))
+        try:
+            asyncio.run(client.handoff(dst, max_attempts=3))
+            accepted.append(kind)
+        except HandoffFailed as err:
+            name = err.code.name if err.code is not None else "NONE"
+            codes[name] = codes.get(name, 0) + 1
+            if err.code not in clear:
+                unclear.append(f"{kind}: {name} {err}")
+        dst.unlink()
+    parts = list((data / ".incoming").glob("*.part"))
+    changed = folder_state(data) != before_files
+    served_changed = served_projects(address) != before_served
+    lost = len(accepted) + len(unclear) + len(parts) + int(changed) + int(served_changed)
+    return Outcome(
+        "bad HDF5 uploads",
+        f"{len(BAD_UPLOAD_KINDS)} kinds (random, truncated, wrong layout/dtypes, huge "
+        "attribute, path-like group) via handoff",
+        n,
+        f"codes {codes}; accepted {sorted(set(accepted))}; unclear {unclear[:3]}; partials "
+        f"left {len(parts)}; files changed {changed}; served changed {served_changed}",
+        lost,
+        {"accepted": accepted, "unclear": unclear, "codes": codes},
+    )
+
+
+INT64 = (-(1 << 63), -1, 0, 1, (1 << 63) - 1)
+FLOATS = (0.0, -1.0, 1e308, -1e308, float("inf"), float("-inf"), float("nan"), 5e-324)
+
+
+def random_query(rng: random.Random, projects: Sequence[str], uuids: Sequence[str]) -> Any:
+    """A random wire Query: random fields, out-of-range numbers, odd strings, unknown enums."""
+    from server.api.v1 import common_pb2, query_pb2
+
+    def text() -> str:
+        return rng.choice(
+            [
+                "",
+                "../../etc/passwd",
+                "/etc/passwd",
+                str(uuid_mod.uuid4()),
+                f"{uuid_mod.uuid4()}/../x",
+                rng.choice(list(projects) or ["x"]),
+                rng.choice(list(uuids) or ["y"]),
+                "\x00" * rng.randint(1, 5),
+                "é" * rng.randint(1, 300),
+            ]
+        )
+
+    def num() -> float:
+        return rng.choice([*FLOATS, rng.uniform(-1e3, 1e3)])
+
+    def polygon() -> Any:
+        n = rng.choice([0, 1, 2, 3, 4, 10, 257, 300])
+        return common_pb2.Polygon(
+            vertices=[common_pb2.Point2(x=num(), y=num()) for _ in range(n)], z=num(), height=num()
+        )
+
+    q = query_pb2.Query()
+    if rng.random() < 0.6:
+        q.projects.extend(text() for _ in range(rng.randint(1, 3)))
+    if rng.random() < 0.5:
+        q.type = rng.choice([0, 1, 2, 3, -1, 1 << 30])
+    if rng.random() < 0.4:
+        q.polygon.CopyFrom(polygon())
+    if rng.random() < 0.2:
+        q.sensor_polygon.CopyFrom(polygon())
+    q.fully_inside = rng.random() < 0.2
+    for _ in range(rng.choice([0, 0, 1, 2, 50])):
+        q.intervals.add(from_ns=rng.choice(INT64), to_ns=rng.choice(INT64))
+    for _ in range(rng.choice([0, 0, 1, 3])):
+        q.labels.add(category=text(), name=text())
+    q.must_have_all_labels = rng.random() < 0.3
+    if rng.random() < 0.3:
+        q.uuids.extend(text() for _ in range(rng.randint(1, 4)))
+    if rng.random() < 0.2:
+        q.instance_uuids.extend(text() for _ in range(rng.randint(1, 4)))
+    q.max_results = rng.choice([0, 0, 1, 5, (1 << 32) - 1, 1 << 31])
+    q.sort_by_time = rng.random() < 0.5
+    q.with_data = rng.random() < 0.3
+    return q
+
+
+CLEAR_CODES = ("OK", "INVALID_ARGUMENT", "NOT_FOUND", "RESOURCE_EXHAUSTED", "FAILED_PRECONDITION")
+
+
+def bad_queries(address: str, n: int, seed: int) -> Outcome:
+    """``n`` random Query messages, random LookupTransform / AddLabels / GetUploadStatus
+    values and random raw request bytes; every answer is OK or a clear client-error code
+    (never INTERNAL/UNKNOWN for a message that parses), and the server stays healthy."""
+    import grpc
+
+    from server.api.v1 import (
+        handoff_pb2,
+        handoff_pb2_grpc,
+        labels_pb2,
+        labels_pb2_grpc,
+        meta_pb2,
+        meta_pb2_grpc,
+        query_pb2,
+        query_pb2_grpc,
+    )
+    from server.client import Client
+
+    rng = random.Random(seed)
+    projects = list(served_projects(address))
+    with Client(address, timeout=30) as c:
+        uuids = [r.uuid for r in c.query(query_pb2.Query())][:20]
+    codes: dict[str, int] = {}
+    unclear: list[str] = []
+    options = [("grpc.max_receive_message_length", 256 << 20)]
+    with grpc.insecure_channel(address, options=options) as ch:
+        qs = query_pb2_grpc.QueryServiceStub(ch)
+        ms = meta_pb2_grpc.MetaServiceStub(ch)
+        ls = labels_pb2_grpc.LabelServiceStub(ch)
+        hs = handoff_pb2_grpc.HandoffServiceStub(ch)
+        raw = ch.unary_stream("/sensorvault.v1.QueryService/Query")
+
+        def record(what: str, call: Callable[[], Any], parses: bool = True) -> None:
+            try:
+                call()
+                code = "OK"
+            except grpc.RpcError as err:
+                code = err.code().name  # type: ignore[attr-defined]
+            codes[code] = codes.get(code, 0) + 1
+            if code not in CLEAR_CODES and (parses or code not in ("INTERNAL", "UNKNOWN")):
+                unclear.append(f"{what}: {code}")
+
+        for i in range(n):
+            q = random_query(rng, projects, uuids)
+            method = rng.choice([qs.Query, qs.QueryImages, qs.QueryPointClouds])
+            record(f"query {i}", lambda m=method, q=q: list(m(q, timeout=60)))
+            if i % 4 == 0:
+                req = meta_pb2.LookupTransformRequest(
+                    project=rng.choice([*projects, "x", ""]),
+                    target_frame=rng.choice(["map", "cam", "", "../x"]),
+                    source_frame=rng.choice(["cam", "map", "nope"]),
+                    stamp_ns=rng.choice(INT64),
+                )
+                record("lookup", lambda r=req: ms.LookupTransform(r, timeout=30))
+                record("frames", lambda: ms.GetFrames(
+                    meta_pb2.GetFramesRequest(project=rng.choice([*projects, "../x"])), timeout=30))
+            if i % 8 == 0:
+                label_req = labels_pb2.AddLabelsRequest(
+                    project=rng.choice(["", "../x", str(uuid_mod.uuid4())]),
+                    data_uuid=rng.choice(["", "/etc/passwd", str(uuid_mod.uuid4())]),
+                    category=rng.choice(["", "a/b", "..", "x" * 300]),
+                    labels=[labels_pb2.NewLabel(name=rng.choice(["", "x"]), confidence=num)
+                            for num in (rng.choice(FLOATS),)],
+                )
+                record("labels", lambda r=label_req: ls.AddLabels(r, timeout=30))
+                st = handoff_pb2.UploadStatusRequest(
+                    sha256=rng.choice(["", "a" * 64, "../" * 21 + "a", "A" * 64]),
+                    size=rng.choice([0, 1, 5, (1 << 64) - 1, 1 << 63]),
+                    name=rng.choice(["", "../x.h5", f"{uuid_mod.uuid4()}.h5", "/etc/passwd"]),
+                )
+                record("upload status", lambda r=st: hs.GetUploadStatus(r, timeout=30))
+            blob = rng.randbytes(rng.randint(0, 400))
+            try:
+                query_pb2.Query.FromString(blob)
+                parses = True
+            except Exception:
+                parses = False
+            record(f"raw {i}", lambda b=blob: list(raw(b, timeout=60)), parses)
+    with Client(address, timeout=30) as c:
+        healthy = c.health() == "SERVING" and set(served_projects(address)) == set(projects)
+    return Outcome(
+        "random protobuf requests",
+        "random Query messages (out-of-range values, path-like ids), lookups, labels, upload "
+        "status, raw random request bytes",
+        n,
+        f"codes {dict(sorted(codes.items()))}; unclear {unclear[:3]}; healthy {healthy}",
+        len(unclear) + int(not healthy),
+        {"codes": codes, "unclear": unclear},
+    )
+
+
+def random_bytes_on_port(address: str, n: int, seed: int) -> Outcome:
+    """``n`` connections sending random bytes (some after a valid HTTP/2 preface) to the
+    gRPC port; the server must keep answering health checks and queries."""
+    from server.client import Client
+
+    rng = random.Random(seed)
+    host, port = address.rsplit(":", 1)
+    preface = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
+    before = served_projects(address)
+    for i in range(n):
+        with socket.create_connection((host, int(port)), timeout=5) as s:
+            head = preface if i % 2 else b""
+            try:
+                s.sendall(head + rng.randbytes(rng.randint(1, 64 * 1024)))
+                s.settimeout(0.2)
+                with contextlib.suppress(TimeoutError, OSError):
+                    s.recv(65536)
+            except OSError:
+                pass  # the server may close the connection early: that's fine
+    with Client(address, timeout=30) as c:
+        healthy = c.health() == "SERVING" and served_projects(address) == before
+    return Outcome(
+        "random bytes on the gRPC port",
+        "raw TCP connections with random bytes (half after the HTTP/2 preface)",
+        n,
+        f"health SERVING and projects unchanged: {healthy}",
+        int(not healthy),
+    )
+
+
+# ---------------------------------------------------------------- garbage over live Zenoh
+def zenoh_garbage(work: Path, n: int, seed: int) -> Outcome:
+    """A running recorder receives ``n`` payloads per recorded type on valid rmw_zenoh keys:
+    random bytes, truncated and bit-flipped CDR, and valid messages between them. It keeps
+    recording, counts every message (received == sent, nothing dropped), counts the garbage
+    as bad, and writes a file that opens."""
+    import test_fuzz_cdr as fz
+
+    from recorder import rmw_zenoh
+    from recorder.h5reader import ProjectReader
+    from recorder.zenoh_publisher import RmwZenohPublisher
+    from recorder.zenoh_session import ZenohConfig, build_config, open_session
+
+    rng = random.Random(seed)
+    endpoint = f"tcp/{LOOPBACK}:{free_port()}"
+    out = work / "rec"
+    sent: dict[str, dict[str, int]] = {}
+    with Procs() as procs:
+        rec = procs.start(
+            cli("record", "--source", "zenoh", "--listen", endpoint, "--all", "--out", out,
+                "--json")
+        )  # fmt: skip
+        deadline = time.monotonic() + 60
+        while not list(out.glob("*.h5")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        session = open_session(build_config(ZenohConfig(mode="peer", connect=(endpoint,))))
+        try:
+            pub = RmwZenohPublisher(session)
+            topics = {t: f"/fuzz/{t.split('/')[-1].lower()}" for t in fz.TYPES}
+            for msgtype, topic in topics.items():
+                pub.declare(topic, msgtype)
+            deadline = time.monotonic() + 30
+            while not pub.all_matched() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.5)
+            for i in range(n):
+                for msgtype, topic in topics.items():
+                    valid = fz.VALID_CDR[msgtype]
+                    kind = ("valid", "random", "truncated", "bitflip")[i % 4]
+                    if kind == "valid":
+                        payload = valid
+                    elif kind == "random":
+                        payload = rng.randbytes(rng.randint(0, 600))
+                    elif kind == "truncated":
+                        payload = valid[: rng.randint(0, len(valid) - 1)]
+                    else:
+                        b = bytearray(valid)
+                        for _ in range(rng.randint(1, 8)):
+                            b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+                        payload = bytes(b)
+                    entry = pub._topics[topic]
+                    entry.sequence += 1
+                    att = rmw_zenoh.encode_attachment(entry.sequence, time.time_ns(), entry.gid)
+                    entry.publisher.put(payload, attachment=att)
+                    counts = sent.setdefault(topic, {})
+                    counts[kind] = counts.get(kind, 0) + 1
+            time.sleep(1.0)
+            pub.close()
+        finally:
+            session.close()
+        alive = rec.popen.poll() is None
+        rec.popen.send_signal(signal.SIGINT)
+        rec.popen.wait(timeout=60)
+        lines = rec.out.join()
+    problems: list[str] = []
+    if not alive:
+        problems.append("recorder died")
+    if rec.popen.returncode != 0:
+        problems.append(f"exit {rec.popen.returncode}: {rec.err.lines[-3:]}")
+    result = json.loads(lines[-1]) if lines else {}
+    bad = written = 0
+    for topic, counts in sent.items():
+        got = result.get("topics", {}).get(topic, {})
+        total = sum(counts.values())
+        if got.get("received") != total or got.get("dropped", 0) != 0:
+            problems.append(f"{topic}: received {got.get('received')} of {total}")
+        if got.get("written", 0) + got.get("skipped", 0) + got.get("bad", 0) != total:
+            problems.append(f"{topic}: outcomes do not add up: {got}")
+        # random bytes and truncations can never decode; bit flips may or may not
+        if got.get("bad", 0) < counts.get("random", 0) + counts.get("truncated", 0):
+            problems.append(f"{topic}: only {got.get('bad')} bad")
+        bad += got.get("bad", 0)
+        written += got.get("written", 0)
+    files = [Path(f["path"]) for f in result.get("files", [])]
+    for f in files:
+        with ProjectReader(f) as r:
+            if not r.info().closed_cleanly:
+                problems.append(f"{f.name} not closed cleanly")
+        project_messages(f)
+    return Outcome(
+        "garbage payloads over live Zenoh",
+        f"random/truncated/bit-flipped CDR beside valid messages on {len(sent)} types "
+        "(valid rmw_zenoh keys)",
+        n * len(sent),
+        f"recorder kept running, {bad} counted bad, {written} written, file(s) clean; "
+        f"problems {problems[:3]}",
+        len(problems),
+        {"problems": problems, "bad": bad, "written": written},
+    )
