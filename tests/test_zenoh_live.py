@@ -6,6 +6,7 @@ import asyncio
 import json
 import signal
 import threading
+import time
 from collections import defaultdict
 from typing import Any
 
@@ -417,3 +418,48 @@ def test_is_matched_follows_the_remote_subscriber() -> None:
     finally:
         sub_session.close()
         pub_session.close()
+
+
+class SlowIngest(CollectingIngest):
+    """Takes 5 ms per message: the callbacks lag behind a burst."""
+
+    def offer(self, env: Envelope) -> bool:
+        time.sleep(0.005)
+        return super().offer(env)
+
+
+def test_stop_drains_the_samples_in_flight() -> None:
+    """A burst published right before the robot exits and the recorder stops is kept whole."""
+    ep = loopback_endpoint()
+    pub_session = _publisher_session(ep)
+    ready: list[dict[str, Any]] = []
+    source = ZenohSource(peer_config(connect=[ep]), on_ready=ready.append)
+    ingest = SlowIngest()
+    robot = SyntheticRobot(RobotConfig(cameras=0, lidar=False))
+    n = 100
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        task = asyncio.create_task(source.run(ingest, stop))
+        assert await asyncio.to_thread(wait_until, lambda: bool(ready), 20.0)
+        pub = RmwZenohPublisher(pub_session)
+        pub.declare("/tf", "tf2_msgs/msg/TFMessage")
+        assert await asyncio.to_thread(pub.wait_for_subscribers, 20.0)
+        for i in range(n):
+            pub.publish("/tf", "tf2_msgs/msg/TFMessage", robot.tf_message(START_NS + i))
+        pub.close()
+        pub_session.close()  # the robot exits ...
+        assert len(ingest.items) < n  # ... while its last messages are still on their way
+        stop.set()  # ... and the recorder is stopped at once
+        await asyncio.wait_for(task, 20.0)
+
+    try:
+        asyncio.run(main())
+    finally:
+        source.close()
+    assert ready[0]["ready"] is True and ready[0]["peers"]
+    assert ready[0]["subscriptions"] == ["0/**"]
+    assert len(ingest.items) == n
+    assert source.stats()["/tf"] == {
+        "received": n, "dropped": 0, "bytes": sum(e.nbytes for e in ingest.items), "missed": 0
+    }  # fmt: skip
