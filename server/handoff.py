@@ -52,6 +52,7 @@ from server.errors import (
     FailedPrecondition,
     InvalidArgument,
     LoadFailed,
+    PermissionDenied,
     ResourceExhausted,
     ServerError,
 )
@@ -198,6 +199,12 @@ class IncomingStorage:
     def _inside(self, path: Path, folder: Path) -> Path:
         if path.parent != folder:
             raise InvalidArgument(f"refusing a path outside the data folder: {path}")
+        if folder == self.incoming and self.incoming.is_symlink():
+            # the folder's own name could point anywhere: never write through it
+            raise PermissionDenied(
+                f"{self.incoming} is a symlink; uploads go only into a real folder inside "
+                "the data folder"
+            )
         return path
 
     def part_path(self, sha256: str, size: int) -> Path:
@@ -276,6 +283,8 @@ class IncomingStorage:
     def remove_stale_parts(self, max_age_s: float, now: float) -> list[str]:
         """Removes partial uploads not written to for ``max_age_s``; returns their names."""
         removed: list[str] = []
+        if self.incoming.is_symlink():
+            return removed  # never delete through a link out of the data folder
         try:
             entries = list(self.incoming.iterdir())
         except FileNotFoundError:
