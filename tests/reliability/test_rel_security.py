@@ -75,7 +75,7 @@ def secured(tmp_path_factory: pytest.TempPathFactory) -> Any:
 
 
 def test_every_writing_rpc_refuses_7_missing_or_wrong_tokens(secured: Any) -> None:
-    address, data, project = secured
+    address, data, _ = secured
     before = folder_state(data)
     writing = [m for s in SERVICES if s.full_name in WRITING_SERVICES for m in s.methods]
     assert {m.name for m in writing} == {"GetUploadStatus", "Upload", "AddLabels"}
