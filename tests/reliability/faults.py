@@ -1140,3 +1140,171 @@ def zenoh_garbage(work: Path, n: int, seed: int) -> Outcome:
         len(problems),
         {"problems": problems, "bad": bad, "written": written},
     )
+
+
+# ---------------------------------------------------------------- case 5: load
+def metadata_project(folder: Path, n: int, seed: int = 1) -> tuple[Path, Any]:
+    """A project of ``n`` data written fast: tf and root attributes by ProjectWriter, the
+    summary tables (the index input) written directly from ``scripts/bench_index``'s
+    synthetic generator. Metadata queries only (the data groups are not written)."""
+    scripts = Path(__file__).resolve().parents[2] / "scripts"
+    if str(scripts) not in sys.path:
+        sys.path.insert(0, str(scripts))
+    from bench_index import synthetic_summary
+
+    from recorder.h5writer import write_summary_table
+
+    summary, _ = synthetic_summary(n, np.random.default_rng(seed))
+    project = str(uuid_mod.UUID(int=(seed << 64) | n))
+    path = folder / layout.file_name(project)
+    with ProjectWriter(path, project_uuid=project, name=f"load {n}", frame_id="map") as w:
+        for s in summary.transforms:
+            for k in range(len(s.stamps_ns)):
+                t = s.translations[k]
+                q = s.rotations[k]
+                w.write_transform(
+                    Transform(int(s.stamps_ns[k]), s.parent, s.child,
+                              (float(t[0]), float(t[1]), float(t[2])),
+                              (float(q[0]), float(q[1]), float(q[2]), float(q[3])), s.static)
+                )  # fmt: skip
+    with h5py.File(path, "r+") as f:
+        grp = f.require_group(layout.GROUP_SUMMARY)
+        for name, table in (
+            (layout.SUMMARY_IMAGES, summary.images),
+            (layout.SUMMARY_POINTCLOUDS, summary.pointclouds),
+            (layout.SUMMARY_INTRINSICS, summary.intrinsics),
+            (layout.SUMMARY_LABELS, summary.labels),
+        ):
+            write_summary_table(grp, name, table)
+    return path, summary
+
+
+def _rss_kib(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    return 0
+
+
+def load_case(work: Path, clients: int, seconds: float, n_meta: int, seed: int) -> Outcome:
+    """``clients`` concurrent query clients (spatial / temporal / semantic metadata queries
+    on an ``n_meta``-datum project, payload queries on a real one) plus handoffs in progress,
+    for ``seconds``: every call must succeed; latency percentiles and server RSS reported."""
+    import asyncio
+
+    from server.client import Client
+    from server.handoff_client import HandoffClient
+    from server.query import LabelFilter, Polygon, Query, TimeInterval
+
+    data, robot = work / "data", work / "robot"
+    data.mkdir(parents=True, exist_ok=True)
+    robot.mkdir(parents=True, exist_ok=True)
+    meta_path, summary = metadata_project(data, n_meta, seed)
+    real = write_project(data, images=40, seed=seed + 7)
+    meta_uuid, real_uuid = meta_path.stem, real.stem
+    secs = np.concatenate([summary.images["stamp_seconds"], summary.pointclouds["stamp_seconds"]])
+    t_lo, t_hi = int(secs.min()), int(secs.max())
+    base = next(s for s in summary.transforms if s.child == "base_link")
+    path_xy = np.asarray(base.translations)[:, :2]
+    latencies: dict[str, list[float]] = {"spatial": [], "temporal": [], "semantic": [],
+                                         "payload": []}  # fmt: skip
+    errors: list[str] = []
+    results = [0]
+    lock = threading.Lock()
+    handoffs = [0]
+    with Procs() as procs:
+        proc, address, ready = serve(procs, data, timeout=600)
+        rss_start = _rss_kib(proc.popen.pid)
+        stop = threading.Event()
+
+        def query_client(k: int) -> None:
+            rng = random.Random(seed * 1000 + k)
+            with Client(address, timeout=60) as c:
+                while not stop.is_set():
+                    kind = ("spatial", "temporal", "semantic", "payload")[rng.randrange(4)]
+                    if kind == "spatial":
+                        x, y = path_xy[rng.randrange(len(path_xy))]
+                        h = rng.uniform(5, 20)
+                        q = Query(projects=(meta_uuid,), polygon=Polygon(
+                            ((x - h, y - h), (x + h, y - h), (x + h, y + h), (x - h, y + h)),
+                            z=-5.0, height=10.0), max_results=500)  # fmt: skip
+                    elif kind == "temporal":
+                        s0 = rng.randint(t_lo, t_hi) * 1_000_000_000
+                        q = Query(projects=(meta_uuid,),
+                                  intervals=(TimeInterval(s0, s0 + 10_000_000_000),),
+                                  sort_by_time=True, max_results=500)  # fmt: skip
+                    elif kind == "semantic":
+                        cat = rng.choice(("detections", "segmentation"))
+                        label = LabelFilter(cat, f"class{rng.randrange(20):03d}")
+                        q = Query(projects=(meta_uuid,), labels=(label,), max_results=200)
+                    else:
+                        q = Query(projects=(real_uuid,), with_data=True, max_results=8)
+                    t0 = time.perf_counter()
+                    try:
+                        n = sum(1 for _ in c.query(q))
+                    except Exception as err:
+                        with lock:
+                            errors.append(f"{kind}: {err}")
+                        continue
+                    dt = time.perf_counter() - t0
+                    with lock:
+                        latencies[kind].append(dt)
+                        results[0] += n
+
+        def handoff_loop() -> None:
+            i = 0
+            while not stop.is_set():
+                f = write_project(robot, images=20, width=320, height=240, seed=seed * 97 + i)
+                i += 1
+
+                async def slow(offset: int, index: int) -> None:
+                    await asyncio.sleep(0.02)  # a slow link: the upload spans the queries
+
+                try:
+                    asyncio.run(HandoffClient(address, chunk_size=128 * 1024).handoff(
+                        f, chunk_hook=slow))  # fmt: skip
+                    handoffs[0] += 1
+                except Exception as err:
+                    with lock:
+                        errors.append(f"handoff: {err}")
+
+        threads = [threading.Thread(target=query_client, args=(k,), daemon=True)
+                   for k in range(clients)]  # fmt: skip
+        threads.append(threading.Thread(target=handoff_loop, daemon=True))
+        for t in threads:
+            t.start()
+        time.sleep(seconds)
+        stop.set()
+        for t in threads:
+            t.join(120)
+        rss_end = _rss_kib(proc.popen.pid)
+        alive = proc.popen.poll() is None
+        served = served_projects(address)
+    all_lat = sorted(v for vs in latencies.values() for v in vs)
+
+    def pct(vals: list[float], p: float) -> float:
+        return sorted(vals)[min(len(vals) - 1, int(p * len(vals)))] * 1000 if vals else 0.0
+
+    per_kind = ", ".join(
+        f"{k} {len(v)} p50 {pct(v, 0.5):.0f} p99 {pct(v, 0.99):.0f} ms"
+        for k, v in latencies.items()
+    )
+    lost = len(errors) + int(not alive) + int(served.get(real_uuid) != 40)
+    return Outcome(
+        "load",
+        f"{clients} query clients (spatial/temporal/semantic/payload) + handoffs for "
+        f"{seconds:.0f} s against {ready['data']} data",
+        len(all_lat),
+        f"{results[0]} results, {handoffs[0]} handoffs done, p50 {pct(all_lat, 0.5):.0f} ms, "
+        f"p99 {pct(all_lat, 0.99):.0f} ms ({per_kind}); server RSS {rss_start // 1024} -> "
+        f"{rss_end // 1024} MiB; errors {errors[:3]}",
+        lost,
+        {
+            "errors": errors,
+            "queries": len(all_lat),
+            "handoffs": handoffs[0],
+            "rss": (rss_start, rss_end),
+            "data": ready["data"],
+        },
+    )
