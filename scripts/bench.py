@@ -157,8 +157,17 @@ def summary_text(folder: Path, done: dict[str, Outcome], info: dict[str, Any], q
 def update_readme(body: str, readme: Path = README) -> None:
     """Replace the ``## Benchmarks`` section (up to the next ``## `` heading) or append it."""
     text = readme.read_text()
-    section = (f"{README_SECTION}\n\nFigures from `scripts/bench.py` (tables, CSVs and plots in "
-               f"`scripts/results/`; methods in the script's docstrings).\n\n{body.rstrip()}\n")
+    section = (
+        f"{README_SECTION}\n\n"
+        "`python scripts/bench.py` runs the paper's experiments with the peers side by side in "
+        "one run (~20 min on 2 cores; `pip install -e '.[bench]'` adds matplotlib for the "
+        "plots) and writes CSV and markdown tables and PNG plots to `scripts/results/`; "
+        "`--quick` is a smoke run of a few seconds that CI executes (`tests/test_bench.py`). "
+        "Methods are in the docstrings of `scripts/bench_*.py` and in "
+        "`shared/docs/benchmarks-reference.md`. Every target of the benchmark issue is "
+        "quoted under its table as met or MISSED, with where the time goes.\n\n"
+        f"{body.rstrip()}\n"
+    )
     start = text.find("\n" + README_SECTION + "\n")
     if start < 0:
         readme.write_text(text.rstrip("\n") + "\n\n" + section)
