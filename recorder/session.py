@@ -250,6 +250,7 @@ class RecordingSession:
         self._writer_thread: threading.Thread | None = None
         self._t_start = 0.0
         self._t_end = 0.0
+        self._running_sources: list[Source] = []
 
     # ------------------------------------------------------------ stopping
     def request_stop(self, reason: str = "stopped") -> None:
@@ -445,6 +446,7 @@ class RecordingSession:
         stop = self._stop
         _prepare_out_dir(self.config.out)
         sources = self._build_sources()
+        self._running_sources = list(sources)
         self._t_start = self._clock()
 
         ready: concurrent.futures.Future[None] = concurrent.futures.Future()
@@ -578,6 +580,10 @@ class RecordingSession:
             "mib_per_s": round(written_bytes / MIB / elapsed, 2),
             "queue_high_water_bytes": self.queue.high_water,
             "stopped_by": self.stop_reason or "stopped",
+            # messages a live source saw missing upstream (publisher sequence-number gaps)
+            "missed": sum(
+                int(getattr(src, "missed_total", lambda: 0)()) for src in self._running_sources
+            ),
         }
 
 

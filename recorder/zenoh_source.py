@@ -311,6 +311,11 @@ class ZenohSource:
             raise SourceError(f"liveliness query failed: {err}") from err
         return dict(sorted(found.items()))
 
+    def missed_total(self) -> int:
+        """Messages lost upstream: gaps in the publishers' sequence numbers, all topics."""
+        with self._lock:
+            return sum(c.missed for c in self.counters.values())
+
     def stats(self) -> dict[str, dict[str, int]]:
         with self._lock:
             return {

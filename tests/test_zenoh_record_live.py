@@ -110,7 +110,7 @@ def _check_recording(report: dict[str, Any], result: dict[str, Any]) -> None:
     counts = robot.expected_counts(DURATION_S)
     assert report["matched"] is True and report["interrupted"] is False
     assert {t: v["messages"] for t, v in report["topics"].items()} == counts
-    assert result["dropped"] == 0 and result["bad"] == 0
+    assert result["dropped"] == 0 and result["bad"] == 0 and result["missed"] == 0
     assert {t: v["received"] for t, v in result["topics"].items()} == counts
 
     images: dict[str, list[tuple[int, bytes, list[str]]]] = defaultdict(list)

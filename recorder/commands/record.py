@@ -181,7 +181,8 @@ def report(result: dict[str, Any], *, as_json: bool) -> None:
         )
     t = result["totals"]
     print(
-        f"{t['written']} messages written, {t['dropped']} dropped, {t['bad']} bad, "
+        f"{t['written']} messages written, {t['dropped']} dropped, "
+        f"{result.get('missed', 0)} missed upstream, {t['bad']} bad, "
         f"{t['skipped']} skipped in {result['duration_s']:.1f} s "
         f"({result['messages_per_s']:.1f} msg/s, {result['mib_per_s']:.1f} MiB/s); "
         f"stopped: {result['stopped_by']}"
