@@ -173,3 +173,14 @@ def _check_recording(report: dict[str, Any], result: dict[str, Any]) -> None:
 def test_live_recording_keeps_every_message(tmp_path: Path, recorder_first: bool) -> None:
     report, result = _record_live(tmp_path / "out", recorder_first)
     _check_recording(report, result)
+
+
+def test_json_ready_needs_the_zenoh_source(tmp_path: Path) -> None:
+    proc = sensorvault(
+        "record", "--source", "synthetic", "--json-ready", "--duration", "1", "--out",
+        str(tmp_path / "out"),
+    )  # fmt: skip
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, err
+    assert err.strip() == "sensorvault record: error: --json-ready needs --source zenoh"
+    assert out == "" and not (tmp_path / "out").exists()
