@@ -14,6 +14,8 @@ from collections.abc import Sequence
 from recorder import __version__
 from recorder.errors import SensorvaultError
 
+INTERNAL_ERROR_EXIT = 70  # EX_SOFTWARE: a bug, not bad input
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("server.commands.demo", "simulate, record, hand off, serve and query on loopback"),
@@ -83,6 +85,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"sensorvault {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as err:  # last resort: one line, never a traceback
+        text = str(err).splitlines()[0] if str(err) else ""
+        print(
+            f"sensorvault {args.command}: internal error: {type(err).__name__}: {text}",
+            file=sys.stderr,
+        )
+        return INTERNAL_ERROR_EXIT
 
 
 if __name__ == "__main__":

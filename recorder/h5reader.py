@@ -92,7 +92,14 @@ class ProjectReader:
         self._path = Path(path)
         with H5_LOCK:
             self._f = open_h5_readonly(self._path)
-            if L.ATTR_PROJECT_NAME not in self._f.attrs:
+            try:
+                has_name = L.ATTR_PROJECT_NAME in self._f.attrs
+            except (KeyError, OSError, RuntimeError, ValueError) as err:
+                self._f.close()
+                raise LayoutError(
+                    f"{self._path}: damaged HDF5 file ({err}); try sensorvault recover"
+                ) from err
+            if not has_name:
                 self._f.close()
                 raise LayoutError(
                     f"{self._path}: not a SEEREP project file "

@@ -87,6 +87,16 @@ def _try_open_ro(path: Path) -> tuple[bool, str]:
     return True, ""
 
 
+def _damaged(path: Path, err: BaseException) -> RecoverError:
+    """The error for a file whose own metadata (root group, object headers) is damaged:
+    recover repairs crash damage (status flags, a short tail), not overwritten bytes."""
+    cause = err.__cause__ if isinstance(err, LayoutError) else err
+    return RecoverError(
+        f"{path}: cannot recover: the file's metadata is damaged ({cause}); "
+        f"nothing was changed"
+    )
+
+
 @contextlib.contextmanager
 def _exclusive(path: Path) -> Iterator[None]:
     """Hold an exclusive flock on ``path`` (libhdf5 writers hold one while the file is
@@ -141,17 +151,24 @@ def recover(path: str | os.PathLike[str]) -> RecoverResult:
     if not flags_set and not truncated:
         opens, reason = _try_open_ro(p)
         if opens:
-            with ProjectReader(p) as r:
-                closed = bool(r.root_attr(L.ATTR_CLOSED_CLEANLY, False))
-                recovered = bool(r.root_attr(L.ATTR_RECOVERED, False))
-                ours = _is_ours(r.root_attr(L.ATTR_VERSION, ""))
-                if closed or recovered or not ours:
-                    _count(r, result)
-                    state = "closed cleanly" if closed else "recovered before"
-                    if not ours:
-                        state = "readable (not written by sensorvault)"
-                    result.message = f"nothing to recover: {p} is {state}"
-                    return result
+            try:
+                with ProjectReader(p) as r:
+                    closed = bool(r.root_attr(L.ATTR_CLOSED_CLEANLY, False))
+                    recovered = bool(r.root_attr(L.ATTR_RECOVERED, False))
+                    ours = _is_ours(r.root_attr(L.ATTR_VERSION, ""))
+                    if closed or recovered or not ours:
+                        _count(r, result)
+                        state = "closed cleanly" if closed else "recovered before"
+                        if not ours:
+                            state = "readable (not written by sensorvault)"
+                        result.message = f"nothing to recover: {p} is {state}"
+                        return result
+            except LayoutError as err:
+                if err.__cause__ is None:
+                    raise  # not a project file: said as it is
+                raise _damaged(p, err) from err
+            except (KeyError, OSError, RuntimeError, ValueError) as err:
+                raise _damaged(p, err) from err
 
     result.needed_repair = True
     try:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from recorder import layout
+from recorder.errors import SensorvaultError
 from recorder.h5lock import H5_LOCK
 from recorder.model import ProjectInfo, Summary
 from server.errors import LoadFailed
@@ -143,6 +144,8 @@ def load_project(uuid: str, path: Path) -> LoadedProject:
         summary = read_summary(path)
         summary.info.uuid = uuid  # SEEREP's rule: the file name names the project
         index = ProjectIndex.build(summary, summary.info.frame_id)
+    except SensorvaultError as err:  # names the file itself
+        raise LoadFailed(str(err)) from err
     except Exception as err:  # any failure of one file must not stop the others
         raise LoadFailed(f"{path.name}: {type(err).__name__}: {err}") from err
     return LoadedProject(
