@@ -69,8 +69,10 @@ _META_PER_MESSAGE: Final = 4096  # generous estimate of unflushed metadata per m
 _SUMMARY_PER_ROW: Final = 512
 # free space / file size are measured again once this many payload bytes were accepted since
 # the last measurement (our own writes in between are accounted for exactly; a refusal is
-# always decided on a fresh measurement)
+# always decided on a fresh measurement): 1/16 of the room left, between 256 KiB (nearly
+# full) and 64 MiB (statvfs can take ~0.3 ms while the kernel writes back dirty pages)
 _SPACE_RECHECK_BYTES: Final = 256 * 1024
+_SPACE_RECHECK_MAX: Final = 64 << 20
 _TF_ROW_BYTES: Final = 9 * 8
 _DISK_FULL_ERRNOS: Final = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 _ERRNO_RE: Final = re.compile(r"errno = (\d+)")
@@ -526,7 +528,8 @@ class ProjectWriter:
         if self._space is not None:  # fast path: the last measurement still leaves room
             size0, free0, limit0, at = self._space
             since = self._bytes - at
-            if since + nbytes < _SPACE_RECHECK_BYTES:
+            window = min(max(_SPACE_RECHECK_BYTES, (free0 - need) // 16), _SPACE_RECHECK_MAX)
+            if since + nbytes < window:
                 over = limit0 != resource.RLIM_INFINITY and size0 + since + need > limit0
                 if not over and need <= free0 - since:
                     return
