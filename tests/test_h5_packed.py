@@ -228,3 +228,19 @@ def test_disk_space_is_never_overcommitted_between_measurements(
     assert len(calls) < accepted // 10_000  # not measured for every message
     with ProjectReader(path) as r:
         assert len(r.packed_image_uuids()) == accepted // 10_000
+
+
+def test_vault_returns_packed_payloads_with_data(tmp_path: Path) -> None:
+    from server.query import Query
+    from server.vault import Vault
+
+    images = [_image(i, 48 + i) for i in range(6)] + [_image(9, 2048)]
+    _write(tmp_path, images, pack_below=1000)
+    vault, _ = Vault.open(tmp_path)
+    records = vault.select(Query().validate())
+    assert len(records) == len(images)
+    by_uuid = {img.uuid: img for img in images}
+    for rec in records:
+        got = vault.load(rec).payload
+        assert isinstance(got, Image)
+        _same(got, _normalized(by_uuid[rec.uuid]))
