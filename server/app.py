@@ -83,8 +83,11 @@ async def start(
     """
     host, _ = parse_listen(listen)
     limit = vault.max_message_bytes if max_message_bytes is None else max_message_bytes
+    # gRPC sets SO_REUSEPORT by default, so a second server on a busy port would bind
+    # silently and share (steal) the first one's calls; off, the bind fails loudly.
     server = grpc.aio.server(
-        options=channel_options(limit), interceptors=list(interceptors) or None
+        options=[*channel_options(limit), ("grpc.so_reuseport", 0)],
+        interceptors=list(interceptors) or None,
     )
     services = grpc_api.add_servicers(server, vault)
     services.extend(grpc_transforms.add_servicer(server, vault))  # sub-dataset tf samples

@@ -184,6 +184,8 @@ def test_label_then_query(served: tuple[str, Scene, dict]) -> None:
         (["--from", "yesterday", "--to", "5"], "ISO-8601"),
         (["--polygon", "0,0 1,0 x", "--z", "0", "--height", "1"], "not x,y"),
         (["--label", "justaname"], "CATEGORY=NAME"),
+        (["--limit", "4294967296"], "--limit must be between 0 and 4294967295"),
+        (["--limit", "-1"], "--limit must be between 0"),
     ],
 )
 def test_query_errors_are_one_line(
@@ -232,6 +234,31 @@ def test_token_guards_labels(tmp_path: Path) -> None:
         assert "c=x" in ok.stdout
         # Reading stays open.
         assert cli("projects", "--server", address).returncode == 0
+
+
+def test_limit_at_the_uint32_bound_is_accepted(served: tuple[str, Scene, dict]) -> None:
+    address, _, ready = served
+    proc = cli("query", "--server", address, "--json", "--limit", "4294967295")
+    assert proc.returncode == 0, proc.stderr
+    assert len(json_lines(proc.stdout)) == ready["data"]
+
+
+@pytest.mark.parametrize("mib", ["0", "2048", "99999999999"])
+def test_serve_refuses_message_limits_grpc_cannot_hold(tmp_path: Path, mib: str) -> None:
+    proc = cli("serve", "--data", str(tmp_path), "--max-message-mib", mib)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (
+        f"sensorvault serve: error: --max-message-mib must be between 1 and 2047, got {mib}"
+    )
+
+
+def test_a_second_server_cannot_share_the_port(tmp_path: Path) -> None:
+    with serving(tmp_path) as ready:
+        port = ready["port"]
+        proc = cli("serve", "--data", str(tmp_path), "--listen", f"127.0.0.1:{port}")
+        assert proc.returncode == 2
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert f"cannot listen on 127.0.0.1:{port}" in proc.stderr
 
 
 def test_serve_refuses_a_busy_port_in_one_line(tmp_path: Path) -> None:

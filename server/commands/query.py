@@ -12,6 +12,8 @@ from server.client import Client
 from server.query import DataKind, LabelFilter, Polygon, Query, TimeInterval
 from server.timeparse import TimeParseError, format_time_ns, parse_time_ns
 
+UINT32_MAX = 2**32 - 1  # QueryRequest.max_results is a uint32
+
 _KINDS = {"image": DataKind.IMAGE, "pointcloud": DataKind.POINTCLOUD}
 _TYPE_NAMES = {common_pb2.DATA_TYPE_IMAGE: "image", common_pb2.DATA_TYPE_POINTCLOUD: "pointcloud"}
 
@@ -93,8 +95,8 @@ def parse_labels(values: list[str]) -> tuple[LabelFilter, ...]:
 def build_query(args: argparse.Namespace) -> Query:
     if args.polygon is None and (args.z is not None or args.height is not None):
         raise UsageError("--z and --height need --polygon")
-    if args.limit < 0:
-        raise UsageError("--limit must be >= 0")
+    if not 0 <= args.limit <= UINT32_MAX:
+        raise UsageError(f"--limit must be between 0 and {UINT32_MAX}, got {args.limit}")
     return Query(
         projects=tuple(args.project),
         kind=_KINDS[args.type] if args.type else None,

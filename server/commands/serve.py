@@ -20,6 +20,8 @@ from server.app import DEFAULT_LISTEN, RunningServer, parse_listen, serve
 from server.loader import LoadReport
 from server.vault import DEFAULT_MAX_MESSAGE_BYTES, MIB
 
+MAX_MESSAGE_MIB = (2**31 - 1) // MIB  # gRPC message limits are C ints
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, type=Path, help="folder of <uuid>.h5 projects")
@@ -77,8 +79,10 @@ def run(args: argparse.Namespace) -> int:
     parse_listen(args.listen)
     if not args.data.is_dir():
         raise UsageError(f"--data {args.data} is not a folder")
-    if args.max_message_mib <= 0:
-        raise UsageError("--max-message-mib must be positive")
+    if not 0 < args.max_message_mib <= MAX_MESSAGE_MIB:
+        raise UsageError(
+            f"--max-message-mib must be between 1 and {MAX_MESSAGE_MIB}, got {args.max_message_mib}"
+        )
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="sensorvault serve: %(message)s",
