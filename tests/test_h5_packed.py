@@ -244,3 +244,37 @@ def test_vault_returns_packed_payloads_with_data(tmp_path: Path) -> None:
         got = vault.load(rec).payload
         assert isinstance(got, Image)
         _same(got, _normalized(by_uuid[rec.uuid]))
+
+
+_KILLED_WRITER = r"""
+import os, sys, uuid
+import numpy as np
+from recorder.h5writer import ProjectWriter
+from recorder.model import Header, Image
+path, pid = sys.argv[1], sys.argv[2]
+w = ProjectWriter(path, project_uuid=pid, name="p", frame_id="map", pack_below=1000)
+for i in range(20):
+    w.write_image(Image(str(uuid.UUID(int=i + 1)), Header(10**18 + i, "cam"), 1, 100, "mono8",
+                        False, 100, np.full(100, i, np.uint8)))
+    if i == 11:
+        w.flush()
+os._exit(0)  # killed: no close, images 12..19 never flushed
+"""
+
+
+def test_recover_keeps_the_packed_images_of_the_last_flush(tmp_path: Path) -> None:
+    import sys
+
+    from recorder.recover import recover
+
+    pid = str(uuid_mod.uuid4())
+    path = tmp_path / L.file_name(pid)
+    subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(path), pid], check=True,
+                   timeout=60)
+    recover(path)
+    with ProjectReader(path) as r:
+        assert r.packed_image_uuids() == [str(uuid_mod.UUID(int=i + 1)) for i in range(12)]
+        img = r.read_image(str(uuid_mod.UUID(int=12)))
+        assert np.asarray(img.data).tolist() == [11] * 100
+        summary = r.index_tables()
+        assert len(summary.images) == 12
