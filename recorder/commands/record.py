@@ -10,7 +10,10 @@ Every flag may also come from a TOML file (``--config``, see :mod:`recorder.conf
 win. Output files are ``<out>/<project-uuid>.h5``; with ``--max-size`` / ``--max-duration`` a
 mission is split into several complete files sharing the mission attribute. Ctrl-C / SIGTERM
 stop cleanly. With ``--json`` the result is one JSON object on stdout; the live status goes to
-stderr (only when it is a terminal, or as lines with ``--progress``).
+stderr (only when it is a terminal, or as lines with ``--progress``). With ``--json-ready``
+(zenoh) a first JSON line tells that the recorder is subscribed (and connected, when it dials
+out): a publisher that waits for matching subscribers loses nothing from then on. On
+SIGINT/SIGTERM the messages still in flight are drained before the subscribers go.
 """
 
 from __future__ import annotations
