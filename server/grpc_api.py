@@ -363,23 +363,27 @@ class MetaServicer(meta_pb2_grpc.MetaServiceServicer):
     async def ListProjects(
         self, request: meta_pb2.ListProjectsRequest, context: grpc.aio.ServicerContext
     ) -> meta_pb2.ListProjectsResponse:
-        return meta_pb2.ListProjectsResponse(
-            projects=[project_to_wire(st) for st in self._vault.projects()]
-        )
+        # Worker threads (here and below): the vault lock may be held by a query's select().
+        stats = await asyncio.to_thread(self._vault.projects)
+        return meta_pb2.ListProjectsResponse(projects=[project_to_wire(st) for st in stats])
 
     @_unary
     async def GetFrames(
         self, request: meta_pb2.GetFramesRequest, context: grpc.aio.ServicerContext
     ) -> meta_pb2.GetFramesResponse:
-        project_frame, frames = self._vault.frames(request.project)
+        project_frame, frames = await asyncio.to_thread(self._vault.frames, request.project)
         return meta_pb2.GetFramesResponse(project_frame=project_frame, frames=frames)
 
     @_unary
     async def LookupTransform(
         self, request: meta_pb2.LookupTransformRequest, context: grpc.aio.ServicerContext
     ) -> meta_pb2.LookupTransformResponse:
-        tf = self._vault.lookup_transform(
-            request.project, request.target_frame, request.source_frame, int(request.stamp_ns)
+        tf = await asyncio.to_thread(
+            self._vault.lookup_transform,
+            request.project,
+            request.target_frame,
+            request.source_frame,
+            int(request.stamp_ns),
         )
         x, y, z, w = tf.rotation
         return meta_pb2.LookupTransformResponse(

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import heapq
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from rtree import index as rtree_index
@@ -176,6 +176,8 @@ class ProjectIndex:
         self._t_sorted = np.zeros(0, dtype=np.int64)
         self._label_rows: dict[tuple[str, str], np.ndarray] = {}
         self._name_cats: dict[str, set[str]] = {}
+        self._cat_labels: dict[str, set[str]] = {}  # category -> names, kept by add_labels
+        self._fixed_stats: IndexStats | None = None  # all but categories; data never change
         self._inst_sorted = np.zeros(0, dtype=str)
         self._inst_rows = np.zeros(0, dtype=np.int64)
         self._inst_extra: dict[str, set[int]] = {}
@@ -366,6 +368,7 @@ class ProjectIndex:
             grp = rows[korder[s:e]]  # ascending: both sorts are stable
             self._label_rows[(cat, name)] = grp[np.r_[True, grp[1:] != grp[:-1]]]
             self._name_cats.setdefault(name, set()).add(cat)
+            self._cat_labels.setdefault(cat, set()).add(name)
         inst = self._lab_inst
         has = inst != ""
         if has.any():
@@ -432,20 +435,28 @@ class ProjectIndex:
 
     # ------------------------------------------------------------ metadata
     def stats(self) -> IndexStats:
-        cats: dict[str, set[str]] = {}
-        for cat, name in self._label_rows:
-            cats.setdefault(cat, set()).add(name)
-        ext = self.aabb[self.has_extent]
-        bbox = (np.concatenate([ext[:, :3].min(axis=0), ext[:, 3:].max(axis=0)])
-                if ext.size else None)
-        return IndexStats(
-            image_count=int(np.count_nonzero(self.kind == layout.SUMMARY_KIND_IMAGE)),
-            pointcloud_count=int(np.count_nonzero(self.kind == layout.SUMMARY_KIND_POINTCLOUD)),
-            time_range=(int(self._t_sorted[0]), int(self._t_sorted[-1])) if self.n else None,
-            bbox=bbox,
-            categories=cats,
-            missing_tf_count=int(np.count_nonzero(~self.has_tf)),
-            no_extent_count=int(np.count_nonzero(self.has_tf & ~self.has_extent)),
+        """Counts, time range, bbox (computed once: the data never change) and the label
+        categories (kept up to date by add_labels); a fresh object each call."""
+        fixed = self._fixed_stats
+        if fixed is None:
+            ext = self.aabb[self.has_extent]
+            bbox = (np.concatenate([ext[:, :3].min(axis=0), ext[:, 3:].max(axis=0)])
+                    if ext.size else None)
+            fixed = self._fixed_stats = IndexStats(
+                image_count=int(np.count_nonzero(self.kind == layout.SUMMARY_KIND_IMAGE)),
+                pointcloud_count=int(
+                    np.count_nonzero(self.kind == layout.SUMMARY_KIND_POINTCLOUD)
+                ),
+                time_range=(int(self._t_sorted[0]), int(self._t_sorted[-1])) if self.n else None,
+                bbox=bbox,
+                categories={},
+                missing_tf_count=int(np.count_nonzero(~self.has_tf)),
+                no_extent_count=int(np.count_nonzero(self.has_tf & ~self.has_extent)),
+            )
+        return replace(
+            fixed,
+            bbox=None if fixed.bbox is None else fixed.bbox.copy(),
+            categories={c: set(names) for c, names in self._cat_labels.items()},
         )
 
     def frames(self) -> list[str]:
@@ -467,6 +478,7 @@ class ProjectIndex:
             old = self._label_rows.get(key, np.zeros(0, dtype=np.int64))
             self._label_rows[key] = np.union1d(old, np.asarray([row], dtype=np.int64))
             self._name_cats.setdefault(lb.name, set()).add(lb.category)
+            self._cat_labels.setdefault(lb.category, set()).add(lb.name)
             if lb.instance_uuid:
                 self._inst_extra.setdefault(lb.instance_uuid, set()).add(row)
 
