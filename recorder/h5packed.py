@@ -1,12 +1,15 @@
 """HDF5 I/O of the packed small-image store (``recorder.layout``, packed small images).
 
 Writer side: :func:`append_block` stores one :class:`recorder.packing.PackedBlock` (its new
-strings, a contiguous payload dataset, its index rows). Reader side: :class:`PackedImages`
-loads the index and strings once and returns rows and payloads by uuid. Call everything under
-:data:`recorder.h5lock.H5_LOCK`.
+strings, a contiguous payload dataset written with one pwritev, its index rows). Reader side:
+:class:`PackedImages` loads the index and strings once and returns rows and payloads by uuid.
+Call everything under :data:`recorder.h5lock.H5_LOCK`.
 """
 
 from __future__ import annotations
+
+import os
+from collections.abc import Sequence
 
 import h5py
 import numpy as np
@@ -14,10 +17,36 @@ from h5py import h5d, h5p, h5s, h5t
 
 from recorder import layout as L
 from recorder.errors import LayoutError
-from recorder.packing import PackedBlock, summary_rows
+from recorder.packing import PackedBlock, summary_rows, view
 
+# Payload blocks: contiguous, file space allocated when the dataset is created and never
+# filled by libhdf5, so the payloads can be written straight to their place in the file with
+# one gathering pwritev (no copy into a block buffer first). libhdf5 never caches or writes
+# raw data of a dataset nobody H5Dwrites.
 _DCPL = h5p.create(h5p.DATASET_CREATE)
 _DCPL.set_obj_track_times(False)
+_DCPL.set_alloc_time(h5d.ALLOC_TIME_EARLY)
+_DCPL.set_fill_time(h5d.FILL_TIME_NEVER)
+_IOV_MAX = 1024
+
+
+def pwrite_all(fd: int, parts: Sequence[bytes | np.ndarray], offset: int) -> None:
+    """Write ``parts`` back to back at ``offset`` of ``fd`` (pwritev, short writes resumed)."""
+    views = [v for v in (view(p) for p in parts) if v.nbytes]
+    i = 0
+    while i < len(views):
+        n = os.pwritev(fd, views[i : i + _IOV_MAX], offset)
+        if n <= 0:
+            raise OSError(f"pwritev wrote {n} bytes")
+        offset += n
+        while n and i < len(views):
+            size = len(views[i])
+            if n >= size:
+                n -= size
+                i += 1
+            else:
+                views[i] = views[i][n:]
+                n = 0
 
 
 def _extendible(grp: h5py.Group, name: str, dtype: np.dtype) -> h5py.Dataset:
@@ -45,12 +74,14 @@ def append_block(f: h5py.File, block: PackedBlock) -> None:
         )
     if block.new_strings:
         _append(strings, np.array(block.new_strings, dtype=L.STR_DTYPE))
-    data = np.ascontiguousarray(block.payload, dtype=np.uint8).reshape(-1)
-    space = h5s.create_simple((data.size,))
+    space = h5s.create_simple((block.nbytes,))
     dset = h5d.create(grp.id, L.packed_blob_name(block.block).encode(), h5t.STD_U8LE, space,
                       dcpl=_DCPL)
-    if data.size:
-        dset.write(h5s.ALL, h5s.ALL, data)
+    if block.nbytes:
+        offset = dset.get_offset()
+        if offset is None:
+            raise LayoutError(f"{f.filename}: packed block {block.block} has no file space")
+        pwrite_all(int(f.id.get_vfd_handle()), block.parts, int(offset))
     _append(_extendible(grp, L.PACKED_INDEX, L.PACKED_IMAGE_DTYPE), block.rows)
 
 

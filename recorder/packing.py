@@ -1,6 +1,6 @@
 """Buffering of small images for the packed layout (pure; no h5py, no files).
 
-:class:`PackBuffer` collects payloads back to back in one buffer together with their index
+:class:`PackBuffer` collects payloads (by reference when immutable) together with their index
 rows (``layout.PACKED_IMAGE_DTYPE``; strings as codes into a string table that only grows);
 :meth:`PackBuffer.take` hands out one :class:`PackedBlock` -- the rows, the bytes and the
 strings first used in it -- for the writer to store in one operation
@@ -23,9 +23,31 @@ from recorder import layout as L
 class PackedBlock:
     block: int  # block number: the payload is stored as layout.packed_blob_name(block)
     rows: np.ndarray  # PACKED_IMAGE_DTYPE, one row per image, offsets inside this block
-    payload: np.ndarray  # uint8, the payloads back to back
+    parts: tuple[bytes | np.ndarray, ...]  # the payloads, in order (immutable buffers)
+    nbytes: int  # their total size
     first_code: int  # code of new_strings[0]
     new_strings: tuple[str, ...]  # strings first used by this block, in code order
+
+    @property
+    def payload(self) -> bytes:
+        """The payloads back to back (a copy; the writer writes ``parts`` directly)."""
+        return b"".join(bytes(view(p)) for p in self.parts)
+
+
+def view(part: bytes | np.ndarray) -> memoryview:
+    """A flat byte view of a payload part (no copy)."""
+    mv = part.data if isinstance(part, np.ndarray) else memoryview(part)
+    return mv.cast("B") if mv.format != "B" or mv.ndim != 1 else mv
+
+
+def immutable(data: bytes | np.ndarray) -> bool:
+    """Whether ``data`` cannot change under us: bytes, or read-only views of bytes."""
+    obj: object = data
+    while isinstance(obj, np.ndarray):
+        if obj.flags.writeable:
+            return False
+        obj = obj.base
+    return isinstance(obj, bytes)
 
 
 def should_pack(nbytes: int, pack_below: int, has_labels: bool) -> bool:
@@ -36,14 +58,11 @@ def should_pack(nbytes: int, pack_below: int, has_labels: bool) -> bool:
 class PackBuffer:
     """Pending packed images: payload bytes and index rows, appended in arrival order."""
 
-    def __init__(self, capacity: int = L.PACKED_BLOCK_BYTES) -> None:
+    def __init__(self) -> None:
         self._block = 0
-        self._capacity = max(1, int(capacity))
-        # two buffers used in turn: a block's payload (a view of one) stays valid until the
-        # block after it is taken; reusing them spares the page faults of fresh memory
-        self._bufs = [np.empty(self._capacity, dtype=np.uint8) for _ in range(2)]
-        self._turn = 0
-        self._buf = self._bufs[0]  # filled up to self._n
+        # payloads are kept by reference when immutable (no copy until the block is written
+        # straight from them), else copied once
+        self._parts: list[bytes | np.ndarray] = []
         self._n = 0
         self._rows: list[tuple[Any, ...]] = []
         self._codes: dict[str, int] = {}
@@ -82,13 +101,12 @@ class PackBuffer:
         compressed_format: str,
     ) -> None:
         """Buffer one image (``uuid``: the canonical uuid as ASCII bytes)."""
-        data = payload if isinstance(payload, np.ndarray) else np.frombuffer(payload, np.uint8)
-        start, size = self._n, int(data.size)
-        if start + size > self._buf.size:  # grow by doubling (one copy of what is pending)
-            grown = np.empty(max(2 * self._buf.size, start + size), dtype=np.uint8)
-            grown[:start] = self._buf[:start]
-            self._buf = self._bufs[self._turn] = grown
-        self._buf[start : start + size] = data.reshape(-1)
+        if isinstance(payload, np.ndarray):
+            part: bytes | np.ndarray = payload if immutable(payload) else payload.tobytes()
+        else:
+            part = payload if isinstance(payload, bytes) else bytes(payload)
+        start, size = self._n, view(part).nbytes
+        self._parts.append(part)
         self._n = start + size
         codes = self._codes
         self._rows.append(
@@ -116,21 +134,17 @@ class PackBuffer:
         )
 
     def take(self) -> PackedBlock | None:
-        """Everything pending as one block (None when empty); the buffer starts over.
-
-        The block's payload is a view that stays valid until the next block is taken: write
-        it before that."""
+        """Everything pending as one block (None when empty); the buffer starts over."""
         if not self._rows:
             return None
         rows = np.array(self._rows, dtype=L.PACKED_IMAGE_DTYPE)
         first = self._written_strings
         block = PackedBlock(
-            self._block, rows, self._buf[: self._n], first, tuple(self.strings[first:])
+            self._block, rows, tuple(self._parts), self._n, first, tuple(self.strings[first:])
         )
         self._written_strings = len(self.strings)
         self._block += 1
-        self._turn ^= 1
-        self._buf = self._bufs[self._turn]
+        self._parts = []
         self._n = 0
         self._rows = []
         return block

@@ -29,6 +29,19 @@ def _add(buf: PackBuffer, uid: str, payload: bytes | np.ndarray, seq: int = 0,
 
 
 # ---------------------------------------------------------------- pure
+def test_mutable_payloads_are_copied_immutable_ones_referenced() -> None:
+    buf = PackBuffer()
+    src = bytes(range(10))
+    mutable = np.arange(5, dtype=np.uint8)
+    _add(buf, "a", np.frombuffer(src, np.uint8)[2:6])  # a read-only view of bytes
+    _add(buf, "b", mutable)
+    mutable[:] = 99  # the caller reuses its buffer after write_image returned
+    block = buf.take()
+    assert block is not None
+    assert block.parts[0].base is not None  # kept by reference, not copied
+    assert block.payload == bytes([2, 3, 4, 5, 0, 1, 2, 3, 4])
+
+
 def test_should_pack_only_small_unlabelled_images_when_enabled() -> None:
     assert should_pack(100, 1000, False)
     assert not should_pack(1000, 1000, False)  # the threshold itself goes to a group
@@ -37,14 +50,14 @@ def test_should_pack_only_small_unlabelled_images_when_enabled() -> None:
 
 
 def test_pack_buffer_offsets_blocks_and_string_codes() -> None:
-    buf = PackBuffer(capacity=4)  # grows past its capacity
+    buf = PackBuffer()
     assert buf.take() is None
     _add(buf, "a", b"xyz")
     _add(buf, "b", np.frombuffer(b"hello", np.uint8), seq=2**32 + 5)
     assert (buf.pending_rows, buf.pending_bytes) == (2, 8)
     block = buf.take()
     assert block is not None and block.block == 0
-    assert block.payload.tobytes() == b"xyzhello"
+    assert block.payload == b"xyzhello" and block.nbytes == 8
     assert block.rows["offset"].tolist() == [0, 3] and block.rows["nbytes"].tolist() == [3, 5]
     assert block.rows["uuid"].tolist() == [b"a", b"b"] and block.rows["header_seq"][1] == 5
     assert block.first_code == 0 and block.new_strings == ("cam", "mono8", "")
@@ -55,7 +68,7 @@ def test_pack_buffer_offsets_blocks_and_string_codes() -> None:
     assert second is not None and second.block == 1 and second.rows["offset"].tolist() == [0, 1]
     assert second.first_code == 3 and second.new_strings == ("lidar",)
     assert second.rows["frame_id"].tolist() == [3, 0]
-    assert block.payload.tobytes() == b"xyzhello"  # valid until the next block is taken
+    assert block.payload == b"xyzhello"
     table = summary_rows(np.concatenate([block.rows, second.rows]), buf.strings)
     assert table["frame_id"].tolist() == ["cam", "cam", "lidar", "cam"]
     assert table["uuid"].tolist() == [b"a", b"b", b"c", b"d"]
