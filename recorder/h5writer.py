@@ -957,13 +957,32 @@ def discard_changes(f: h5py.File) -> None:
         os.close(null)
 
 
+def _append_rows(ds: h5py.Dataset, rows: np.ndarray) -> bool:
+    """Grow a resizable 1-D table of ``rows``' dtype in place and write only ``rows``;
+    False (nothing done) when the table cannot grow (contiguous, fixed size, other dtype).
+
+    Crash safety as for the rest of add_labels_to_file: the new extent is metadata, which
+    reaches the disk only at the final flush; the rows land in fresh chunks or in the unused
+    tail of the last chunk, beyond the extent the file on disk still records.
+    """
+    if ds.ndim != 1 or ds.chunks is None or ds.maxshape[0] is not None or ds.dtype != rows.dtype:
+        return False
+    n = int(ds.shape[0])
+    if rows.size:
+        ds.resize((n + rows.size,))
+        ds[n:] = rows
+    return True
+
+
 def add_labels_to_file(
     path: str | os.PathLike[str], data_uuid: str, labels: Sequence[Label]
 ) -> str:
     """Add labels to an image or point cloud of a closed file; returns its kind.
 
     Labels are merged (appended) per category, and the summary labels table, when present,
-    gets the new rows, so a reload sees them.
+    gets the new rows, so a reload sees them: a resizable table grows in place (only the new
+    rows are written; the file's free space is never reused, so copying the table would leak
+    its size per call), an older fixed-size one is copied once into a resizable one.
 
     Guarantee: the file is opened with metadata evictions disabled, and all new datasets
     (merged label datasets and the new summary table) are first written under temporary
@@ -990,13 +1009,16 @@ def add_labels_to_file(
             summary: h5py.Group | None = None
             if L.GROUP_SUMMARY in f and L.SUMMARY_LABELS in f[L.GROUP_SUMMARY]:
                 summary = f[L.GROUP_SUMMARY]
-                old = np.asarray(summary[L.SUMMARY_LABELS][()])
                 new = rows_to_table(label_rows(uid, kind, labels), L.SUMMARY_LABEL_DTYPE)
-                table = np.concatenate([old.astype(L.SUMMARY_LABEL_DTYPE), new])
-                tmp = _TMP_PREFIX + L.SUMMARY_LABELS
-                if tmp in summary:
-                    del summary[tmp]
-                summary.create_dataset(tmp, data=table, maxshape=(None,), chunks=True)
+                if _append_rows(summary[L.SUMMARY_LABELS], new):
+                    summary = None  # appended in place, nothing to swap
+                else:
+                    old = np.asarray(summary[L.SUMMARY_LABELS][()])
+                    table = np.concatenate([old.astype(L.SUMMARY_LABEL_DTYPE), new])
+                    tmp = _TMP_PREFIX + L.SUMMARY_LABELS
+                    if tmp in summary:
+                        del summary[tmp]
+                    summary.create_dataset(tmp, data=table, maxshape=(None,), chunks=True)
             commit_staged(group, moves)
             if summary is not None:
                 commit_staged(summary, [(_TMP_PREFIX + L.SUMMARY_LABELS, L.SUMMARY_LABELS)])

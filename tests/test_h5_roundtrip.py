@@ -20,6 +20,7 @@ import pytest
 from seerep_fixture import CLOUD, IMAGE_1, IMAGE_2, INTRINSICS, write_seerep_file
 
 from recorder import h5writer
+from recorder import layout as L
 from recorder.errors import LayoutError, WriterError
 from recorder.h5reader import ProjectReader
 from recorder.h5writer import ProjectWriter, add_labels_to_file
@@ -531,3 +532,47 @@ def test_info_command_on_a_seerep_file(tmp_path: Path, capsys: pytest.CaptureFix
     text.write_text("x" * 600)
     assert cli_main(["info", str(text)]) == 1
     assert capsys.readouterr().err.strip().endswith("not an HDF5 file")
+
+
+def test_add_labels_to_file_grows_the_summary_table_in_place(tmp_path: Path) -> None:
+    """Free space is never reused, so a copied summary table would leak its size per call."""
+    ci = intrinsics()
+    crowded = image(ci.uuid, 0, labels=[Label("det", f"c{i % 50}") for i in range(20_000)])
+    target = image(ci.uuid, 1)
+    w = make_writer(tmp_path)
+    w.write_intrinsics(ci)
+    w.write_image(crowded)
+    w.write_image(target)
+    w.close()
+    with h5py.File(w.path, "r") as f:
+        table_bytes = f[L.GROUP_SUMMARY][L.SUMMARY_LABELS].id.get_storage_size()
+    assert table_bytes > 500_000
+    size0 = w.path.stat().st_size
+    for i in range(5):
+        add_labels_to_file(w.path, target.uuid, [Label("seg", f"s{i}")])
+    assert w.path.stat().st_size - size0 < table_bytes  # was > 5 * table_bytes
+    with ProjectReader(w.path) as r:
+        assert [lb.name for lb in r.read_image(target.uuid).labels] == [f"s{i}" for i in range(5)]
+        rows = r.index_tables().labels
+    assert len(rows) == 20_005
+
+
+def test_add_labels_to_file_turns_a_fixed_size_summary_table_resizable(tmp_path: Path) -> None:
+    ci = intrinsics()
+    img = image(ci.uuid, labels=[Label("det", "car")])
+    w = make_writer(tmp_path)
+    w.write_intrinsics(ci)
+    w.write_image(img)
+    w.close()
+    with h5py.File(w.path, "r+") as f:
+        summary = f[L.GROUP_SUMMARY]
+        rows = summary[L.SUMMARY_LABELS][()]
+        del summary[L.SUMMARY_LABELS]
+        summary.create_dataset(L.SUMMARY_LABELS, data=rows)  # contiguous, fixed size
+    add_labels_to_file(w.path, img.uuid, [Label("det", "bus")])
+    add_labels_to_file(w.path, img.uuid, [Label("det", "van")])
+    with h5py.File(w.path, "r") as f:
+        assert f[L.GROUP_SUMMARY][L.SUMMARY_LABELS].maxshape == (None,)
+    with ProjectReader(w.path) as r:
+        assert [lb.name for lb in r.read_image(img.uuid).labels] == ["car", "bus", "van"]
+        assert len(r.index_tables().labels) == 3
