@@ -20,6 +20,7 @@ from grpc_reflection.v1alpha import reflection
 
 from recorder.errors import UsageError
 from server import grpc_api, grpc_transforms
+from server.decode_guard import DecodeGuard
 from server.loader import LoadReport
 from server.vault import DEFAULT_MAX_MESSAGE_BYTES, Vault
 
@@ -87,7 +88,8 @@ async def start(
     # silently and share (steal) the first one's calls; off, the bind fails loudly.
     server = grpc.aio.server(
         options=[*channel_options(limit), ("grpc.so_reuseport", 0)],
-        interceptors=list(interceptors) or None,
+        # DecodeGuard innermost: a bad token is refused before the request is looked at.
+        interceptors=[*interceptors, DecodeGuard()],
     )
     services = grpc_api.add_servicers(server, vault)
     services.extend(grpc_transforms.add_servicer(server, vault))  # sub-dataset tf samples

@@ -950,7 +950,14 @@ def bad_queries(address: str, n: int, seed: int) -> Outcome:
         ms = meta_pb2_grpc.MetaServiceStub(ch)
         ls = labels_pb2_grpc.LabelServiceStub(ch)
         hs = handoff_pb2_grpc.HandoffServiceStub(ch)
-        raw = ch.unary_stream("/sensorvault.v1.QueryService/Query")
+        raw_calls = [
+            (query_pb2.Query, lambda b: list(
+                ch.unary_stream("/sensorvault.v1.QueryService/Query")(b, timeout=60))),
+            (meta_pb2.GetFramesRequest, lambda b: ch.unary_unary(
+                "/sensorvault.v1.MetaService/GetFrames")(b, timeout=30)),
+            (handoff_pb2.UploadChunk, lambda b: ch.stream_unary(
+                "/sensorvault.v1.HandoffService/Upload")(iter([b]), timeout=30)),
+        ]  # fmt: skip
 
         def record(what: str, call: Callable[[], Any], parses: bool = True) -> None:
             try:
@@ -959,7 +966,7 @@ def bad_queries(address: str, n: int, seed: int) -> Outcome:
             except grpc.RpcError as err:
                 code = err.code().name  # type: ignore[attr-defined]
             codes[code] = codes.get(code, 0) + 1
-            if code not in CLEAR_CODES and (parses or code not in ("INTERNAL", "UNKNOWN")):
+            if code not in CLEAR_CODES or (not parses and code != "INVALID_ARGUMENT"):
                 unclear.append(f"{what}: {code}")
 
         for i in range(n):
@@ -992,12 +999,13 @@ def bad_queries(address: str, n: int, seed: int) -> Outcome:
                 )
                 record("upload status", lambda r=st: hs.GetUploadStatus(r, timeout=30))
             blob = rng.randbytes(rng.randint(0, 400))
+            msg_cls, raw_call = raw_calls[i % len(raw_calls)]
             try:
-                query_pb2.Query.FromString(blob)
+                msg_cls.FromString(blob)
                 parses = True
             except Exception:
                 parses = False
-            record(f"raw {i}", lambda b=blob: list(raw(b, timeout=60)), parses)
+            record(f"raw {msg_cls.__name__} {i}", lambda b=blob, c=raw_call: c(b), parses)
     with Client(address, timeout=30) as c:
         healthy = c.health() == "SERVING" and set(served_projects(address)) == set(projects)
     return Outcome(

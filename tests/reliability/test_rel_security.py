@@ -248,3 +248,22 @@ def test_no_request_reads_or_writes_outside_the_data_folder(tmp_path: Path) -> N
     assert folder_state(outside) == outside_before
     assert sorted(p.name for p in outside.iterdir()) == [elsewhere.name]
     assert sha(elsewhere) == outside_before[elsewhere.name]
+
+
+def test_undecodable_requests_are_invalid_argument_after_the_token_check(secured: Any) -> None:
+    address, _, _ = secured
+    garbage = b"\xff\xff\xff\xff"
+    with grpc.insecure_channel(address) as ch:
+        query = ch.unary_stream("/sensorvault.v1.QueryService/Query")
+        with pytest.raises(grpc.RpcError) as info:
+            list(query(garbage, timeout=20))
+        assert info.value.code() is grpc.StatusCode.INVALID_ARGUMENT  # type: ignore[attr-defined]
+        assert "not a valid protobuf message" in info.value.details()  # type: ignore[attr-defined]
+        labels = ch.unary_unary("/sensorvault.v1.LabelService/AddLabels")
+        for md, code in (
+            ((), grpc.StatusCode.UNAUTHENTICATED),
+            ((("authorization", f"Bearer {TOKEN}"),), grpc.StatusCode.INVALID_ARGUMENT),
+        ):
+            with pytest.raises(grpc.RpcError) as info:
+                labels(garbage, metadata=md, timeout=20)
+            assert info.value.code() is code  # type: ignore[attr-defined]
