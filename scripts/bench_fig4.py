@@ -278,14 +278,16 @@ def _tables(
         "ours (default) = SEEREP's layout, one group per message: group + `rawdata` dataset + "
         "10 attributes cost h5py/libhdf5 ~150-400 us per message (profiled: ~15-22 us per "
         "attribute, ~30 us per group, ~60 us per dataset), so small messages lose to MCAP",
-        "ours packed = `ProjectWriter(pack_below=1 MiB)`: images below 1 MiB are buffered into "
-        "8 MiB blocks (`sensorvault/packed/images`, recorder/layout.py); what remains per "
-        "message is ~10-15 us of Python (uuid check, free-space bookkeeping, index row), "
-        "about what Python mcap spends; 1 MiB and up keep SEEREP's groups",
-        "write() is a page-cache memcpy here (~2-3.5 GiB/s); HDF5 adds a dataset per message "
-        "(groups) or a second copy into the block buffer (packed), so >= 0.9 x write() is "
-        "out of reach for both; closing it would need payloads written straight from the "
-        "message buffers (e.g. pwritev of many payloads into a preallocated dataset)",
+        "ours packed = `ProjectWriter(pack_below=1 MiB)`: images below 1 MiB are collected "
+        "into 8 MiB blocks (`sensorvault/packed/images`, recorder/layout.py) written straight "
+        "from the message buffers with one pwritev each; what remains per message is ~10 us of "
+        "Python (uuid check, free-space bookkeeping, index row), about what Python mcap "
+        "spends; 1 MiB and up keep SEEREP's groups",
+        "write() here is one syscall copying into the page cache (~1.5-3.5 GiB/s, noisy); "
+        "SEEREP's groups add a dataset + attributes per message (~150-300 us), which is why "
+        "ours stays below 0.9 x write() from 600 KiB; closing it would mean writing large "
+        "payloads with pwrite into early-allocated datasets as the packed store does, and "
+        "creating the attributes in bulk",
     ]
     plot = Plot(
         "fig4_write_throughput",
