@@ -218,9 +218,19 @@ def _unknown(keys: Any, allowed: set[str], prefix: str, origin: str) -> None:
             raise _bad(f"{prefix}{k}", origin, f"unknown key (known: {known})")
 
 
+# A ROS topic name: '/'-separated parts of letters, digits and '_' (no spaces, no empty part).
+_TOPIC_NAME = re.compile(r"/?[A-Za-z0-9_]+(?:/[A-Za-z0-9_]+)*")
+
+
 def _topic(v: str, key: str, origin: str) -> str:
     if not v or not v.strip("/"):
         raise _bad(key, origin, f"not a topic name: {v!r}")
+    if not _TOPIC_NAME.fullmatch(v):
+        raise _bad(
+            key,
+            origin,
+            f"not a valid ROS topic name: {v!r} ('/'-separated parts of letters, digits, '_')",
+        )
     return v if v.startswith("/") else "/" + v
 
 

@@ -235,6 +235,9 @@ def _bad(proc: subprocess.CompletedProcess[str], needle: str) -> None:
         (["--source", "ftp"], "--source"),
         (["--all", "--topic", "/a"], "--all"),
         (["--flush-interval", "0"], "--flush-interval"),
+        (["--topic", "/nope"], "--topic /nope: the synthetic robot publishes no such topic"),
+        (["--topic", "/camera_0/image raw"], "not a valid ROS topic name"),
+        (["--topic", "/camera_0//image_raw"], "not a valid ROS topic name"),
     ],
 )
 def test_bad_flags(tmp_path: Path, args: list[str], needle: str) -> None:

@@ -312,6 +312,22 @@ def config_from_args(args: argparse.Namespace) -> RecordConfig:
     return config
 
 
+def check_synthetic_topics(topics: list[str], sources: list[Source]) -> None:
+    """A ``--topic`` the synthetic robot does not publish would record nothing: refuse it."""
+    from recorder.synthetic_source import SyntheticSource
+
+    for src in sources:
+        if not isinstance(src, SyntheticSource):
+            continue
+        published = src.robot.topics()
+        unknown = [t for t in topics if t not in published]
+        if unknown:
+            raise UsageError(
+                f"--topic {unknown[0]}: the synthetic robot publishes no such topic "
+                f"(it publishes {', '.join(sorted(published))})"
+            )
+
+
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     config.out = Path(config.out) if config.out is not None else None
@@ -323,6 +339,7 @@ def run(args: argparse.Namespace) -> int:
         sources = build_sources(config)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    check_synthetic_topics(config.topics, sources)
     if args.json_ready:
         for src in sources:
             if hasattr(src, "on_ready"):
