@@ -55,6 +55,9 @@ from server import geometry
 from server.errors import InvalidArgument
 
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+# Largest |coordinate| (metres) a polygon may use: far beyond any map, far below where the
+# prism's normals and areas overflow to inf/NaN (1e308 made NaN geometry).
+MAX_COORDINATE = 1e12
 
 
 class DataKind(enum.Enum):
@@ -94,6 +97,19 @@ class Polygon:
             raise InvalidArgument("polygon z and height must be finite")
         if self.height < 0:
             raise InvalidArgument(f"polygon height must not be negative, got {self.height}")
+        if abs(self.z) > MAX_COORDINATE or abs(self.z + self.height) > MAX_COORDINATE:
+            raise InvalidArgument(
+                f"polygon z ({self.z}) and z + height ({self.z + self.height}) must be "
+                f"within +-{MAX_COORDINATE:g}"
+            )
+        big = next(
+            (v for v in verts if any(math.isfinite(c) and abs(c) > MAX_COORDINATE for c in v)),
+            None,
+        )
+        if big is not None:  # before the geometry, whose arithmetic would overflow
+            raise InvalidArgument(
+                f"polygon vertex {big} is outside +-{MAX_COORDINATE:g} (coordinates in metres)"
+            )
         problem = geometry.polygon_problem(verts)
         if problem is not None:
             raise InvalidArgument(problem)

@@ -24,8 +24,14 @@ SQ = ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
         (Polygon(((0, 0), (1, 0), (2, 0)), 0, 1), "self-intersecting"),
         (Polygon(tuple((float(i), float(i % 2)) for i in range(2000)), 0, 1), "at most"),
         (Polygon((("a", 0), (1, 0), (0, 1)), 0, 1), "number pairs"),  # type: ignore[arg-type]
+        (Polygon(((0, 0), (1e308, 0), (0, 1e308)), 0, 1), "vertex .* is outside"),
+        (Polygon(((-2e12, 0), (1, 0), (0, 1)), 0, 1), "vertex .* is outside"),
+        (Polygon(SQ, 1e308, 1), "must be within"),
+        (Polygon(SQ, 0, 1e308), "must be within"),
+        (Polygon(SQ, 1e12, 1e12), "must be within"),
     ],
 )
+@pytest.mark.filterwarnings("error")  # overflowing geometry warned (RuntimeWarning) and made NaN
 def test_bad_polygons_are_invalid_arguments(polygon: Polygon, needle: str) -> None:
     with pytest.raises(InvalidArgument, match=needle):
         polygon.validate()
