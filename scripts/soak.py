@@ -10,7 +10,8 @@ lost (0 expected) -- and exits 1 when anything was lost.
     python scripts/soak.py --only kill,load # some cases
     python scripts/soak.py --seed 7 --work /tmp/soak --keep
 
-Cases (the numbers of issue 6): kill (1: kill -9 of a live Zenoh recording x20 + power-cut
+Cases (the numbers of issue 6): kill (1: kill -9 of a live Zenoh recording x20 at random
+moments -- also inside a flush -- and x10 right after a flush, each with power-cut
 truncations), diskfull (2: recording and handoff), server (3: kill -9 during handoff, label
 writes, load), badinput (4: garbage CDR over Zenoh, bad HDF5 uploads, random protobuf
 requests, random bytes on the port), load (5: 32 clients + handoffs for 60 s against >= 1M
@@ -79,7 +80,12 @@ def _bad_input_server(work: Path, n: dict[str, Any], seed: int) -> list[faults.O
 def cases(n: dict[str, Any], seed: int) -> dict[str, list[Callable[[Path], Any]]]:
     k = n["server_kills"]
     return {
-        "kill": [lambda w: faults.recorder_kills(w, n["kills"], seed, truncations=2)],
+        "kill": [
+            lambda w: faults.recorder_kills(w, n["kills"], seed, truncations=2),
+            lambda w: faults.recorder_kills(
+                w, max(1, n["kills"] // 2), seed + 1, truncations=2, moment="after_flush"
+            ),
+        ],
         "diskfull": [
             lambda w: faults.disk_full_recording(w, limit=2_000_000 + 100_000 * (seed % 7)),
             lambda w: faults.disk_full_handoff(w),

@@ -93,9 +93,10 @@ class Lines:
             self._eof = True
             self._cond.notify_all()
 
-    def wait(self, pred: Callable[[str], bool], timeout: float) -> str | None:
+    def wait(self, pred: Callable[[str], bool], timeout: float, start: int = 0) -> str | None:
+        """The first line from index ``start`` on that satisfies ``pred`` (None: timeout)."""
         deadline = time.monotonic() + timeout
-        seen = 0
+        seen = start
         with self._cond:
             while True:
                 for line in self.lines[seen:]:
@@ -315,10 +316,16 @@ def _flushes(lines: Sequence[str]) -> dict[str, int]:
     return out
 
 
-def recorder_kills(work: Path, kills: int, seed: int, truncations: int = 2) -> Outcome:
+def recorder_kills(
+    work: Path, kills: int, seed: int, truncations: int = 2, moment: str = "random"
+) -> Outcome:
     """``kill -9`` of a live Zenoh recording at ``kills`` seeded moments; every file is
     recovered (and ``truncations`` power-cut copies per kill, cut at random offsets past the
-    last flush); each must open with h5py and h5dump and hold every flushed message."""
+    last flush); each must open with h5py and h5dump and hold every flushed message.
+
+    ``moment``: ``random`` (anywhere, also inside a flush) or ``after_flush`` (at a seeded
+    time, then right after the next flush line: between two flushes, the writer's promise).
+    """
     rng = random.Random(seed)
     endpoint = f"tcp/{LOOPBACK}:{free_port()}"
     flushed_total = kept_total = lost = files = cuts = 0
@@ -342,6 +349,8 @@ def recorder_kills(work: Path, kills: int, seed: int, truncations: int = 2) -> O
                     f"recorder never flushed: {rec.err.join()[-5:]} / sim {sim.err.lines[-5:]}"
                 )
             time.sleep(rng.uniform(0.0, 2.0))
+            if moment == "after_flush":
+                rec.err.wait(lambda s: bool(FLUSH_RE.search(s)), 10, start=len(rec.err.lines))
             rec.kill9()
             flushed = _flushes(rec.err.join())
             assert rec.popen.returncode == -signal.SIGKILL
@@ -358,7 +367,8 @@ def recorder_kills(work: Path, kills: int, seed: int, truncations: int = 2) -> O
         procs.stop(sim)
     return Outcome(
         "recorder kill -9 (live zenoh) + power cut",
-        f"kill -9 at seeded moments, {truncations} random truncations past the last flush each",
+        f"kill -9 at seeded moments ({moment}), {truncations} random truncations past the "
+        "last flush each",
         kills,
         f"{files} files ({cuts} truncated) recovered, opened by h5py+h5dump; "
         f"{kept_total} msgs kept >= {flushed_total} flushed; problems {len(problems)}",
