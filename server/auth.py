@@ -85,13 +85,20 @@ def token_matches(metadata: Iterable[tuple[str, Any]] | None, expected: str) -> 
 
 
 def _denying_handler(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
-    """A handler of the same shape as ``handler`` that ends every call with UNAUTHENTICATED."""
+    """A handler of the same shape as ``handler`` that ends every call with
+    :class:`server.errors.Unauthenticated`, coded by the one error table of grpc_api."""
+    from server.errors import Unauthenticated
+    from server.grpc_api import status_for
+
+    err = Unauthenticated(message)
+    code = status_for(err)
+    assert code is not None, "server.grpc_api.STATUS_BY_ERROR must map Unauthenticated"
 
     async def deny_unary(_request: object, context: grpc.aio.ServicerContext) -> None:
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+        await context.abort(code, str(err))
 
     async def deny_stream(_requests: object, context: grpc.aio.ServicerContext) -> None:
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+        await context.abort(code, str(err))
 
     des, ser = handler.request_deserializer, handler.response_serializer
     if handler.unary_unary is not None:
