@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -116,9 +117,15 @@ class Client:
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         metadata: Sequence[tuple[str, str]] = (),
         tls_ca: str | os.PathLike[str] | None = None,
+        stream_timeout: float | None = None,
     ) -> None:
+        """``timeout``: deadline of unary calls and of the connection a stream waits for;
+        ``stream_timeout``: overall deadline of a streaming call (None: a stream may be
+        long, but it only starts once the server answered the HTTP/2 handshake)."""
         self.target = target
         self.timeout = timeout
+        self.stream_timeout = stream_timeout
+        self._connected = False
         self._metadata = tuple(metadata)
         self._tls_ca = tls_ca
         options = [
@@ -150,6 +157,38 @@ class Client:
 
     def close(self) -> None:
         self._channel.close()
+
+    def _await_connection(self) -> None:
+        """Before a stream (which has no deadline): wait up to ``timeout`` for the channel
+        to connect, so a peer that accepts TCP but never speaks gRPC fails instead of
+        hanging. A refused connection goes on to the call, which fails fast (UNAVAILABLE)."""
+        if self._connected:
+            return
+        settled = threading.Event()
+        seen: list[grpc.ChannelConnectivity] = []
+        final = (
+            grpc.ChannelConnectivity.READY,
+            grpc.ChannelConnectivity.TRANSIENT_FAILURE,
+            grpc.ChannelConnectivity.SHUTDOWN,
+        )
+
+        def watch(state: grpc.ChannelConnectivity) -> None:
+            if state in final:
+                seen.append(state)
+                settled.set()
+
+        self._channel.subscribe(watch, try_to_connect=True)
+        try:
+            settled.wait(self.timeout)
+        finally:
+            self._channel.unsubscribe(watch)
+        if not seen:
+            raise RemoteError(
+                "DEADLINE_EXCEEDED",
+                f"{self.target} accepted no gRPC connection within {self.timeout} s "
+                f"(is it a sensorvault server?)",
+            )
+        self._connected = seen[0] == grpc.ChannelConnectivity.READY
 
     # ---------------------------------------------------------------- calls
     def health(self, service: str = "") -> str:
@@ -193,8 +232,9 @@ class Client:
     def query(self, q: Query | query_pb2.Query) -> Iterator[query_pb2.Result]:
         """Stream the results of ``q`` (a domain Query or a wire message), in server order."""
         msg = q if isinstance(q, query_pb2.Query) else query_to_wire(q)
+        self._await_connection()
         try:
-            yield from self._query.Query(msg)  # no deadline: a stream may be long
+            yield from self._query.Query(msg, timeout=self.stream_timeout)
         except grpc.RpcError as err:
             raise _remote(err) from None
 
@@ -269,8 +309,12 @@ class Client:
         if interval is not None:
             request.interval.from_ns, request.interval.to_ns = interval
         stub = transforms_pb2_grpc.TransformServiceStub(self._channel)
+        self._await_connection()
         try:
-            parts = [series_from_wire(m) for m in stub.GetTransformSamples(request)]
+            parts = [
+                series_from_wire(m)
+                for m in stub.GetTransformSamples(request, timeout=self.stream_timeout)
+            ]
         except grpc.RpcError as err:
             raise _remote(err) from None
         return merge_series(parts)

@@ -21,6 +21,10 @@ _TYPE_NAMES = {common_pb2.DATA_TYPE_IMAGE: "image", common_pb2.DATA_TYPE_POINTCL
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--server", required=True, metavar="HOST:PORT")
     parser.add_argument("--tls-ca", type=Path, default=None, help="CA certificate (PEM) for TLS")
+    parser.add_argument(
+        "--connect-timeout", type=float, default=30.0, metavar="S",
+        help="seconds to wait for the server to connect (default 30)",
+    )
     parser.add_argument("--project", action="append", default=[], metavar="UUID")
     parser.add_argument("--type", choices=sorted(_KINDS), help="image or pointcloud only")
     parser.add_argument("--polygon", metavar='"x,y x,y x,y ..."', help="polygon in the xy plane")
@@ -159,12 +163,14 @@ def run(args: argparse.Namespace) -> int:
     query = build_query(args)
     if args.format is not None and args.out is None:
         raise UsageError("--format needs --out PATH")
+    if not args.connect_timeout > 0:
+        raise UsageError(f"--connect-timeout must be positive, got {args.connect_timeout}")
     if args.out is not None:
-        with Client(args.server, tls_ca=args.tls_ca) as client:
+        with Client(args.server, tls_ca=args.tls_ca, timeout=args.connect_timeout) as client:
             report = client.export(query, args.out, args.format)
         print(json.dumps(report) if args.json else export_line(report), flush=True)
         return 0
-    with Client(args.server, tls_ca=args.tls_ca) as client:
+    with Client(args.server, tls_ca=args.tls_ca, timeout=args.connect_timeout) as client:
         for res in client.query(query):
             print(json.dumps(result_json(res)) if args.json else result_line(res), flush=True)
     return 0
