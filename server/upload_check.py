@@ -113,6 +113,9 @@ def check_upload(
                     if canonical != name:
                         raise LayoutError(f"/{top}/{name[:80]!r} is not named by a UUID")
                 groups.append((top, name))
+        packed = getattr(reader, "packed_image_uuids", None)
+        if packed is not None:  # images in the packed small-image store have no group
+            present[L.GROUP_IMAGES] |= set(packed())
         if summary.from_summary_tables:
             for top, table in (
                 (L.GROUP_IMAGES, summary.images),
