@@ -84,3 +84,22 @@ def test_upload_check_samples_large_files(tmp_path: Path) -> None:
     good = write_project(tmp_path, images=12, seed=10)
     # every group is read when the file is small enough, a sample of them otherwise
     assert len(check_upload(good, max_deep=4).images) == 12
+
+
+def test_upload_check_accepts_packed_small_images(tmp_path: Path) -> None:
+    import uuid
+
+    import numpy as np
+
+    from recorder.h5writer import ProjectWriter
+    from recorder.model import Header, Image
+
+    project = str(uuid.uuid4())
+    path = tmp_path / f"{project}.h5"
+    with ProjectWriter(path, project_uuid=project, name="p", frame_id="map", pack_below=1000) as w:
+        for i in range(5):
+            data = np.full(16, i, np.uint8)
+            w.write_image(
+                Image(str(uuid.uuid4()), Header(i + 1, "cam"), 4, 4, "mono8", False, 4, data)
+            )
+    assert len(check_upload(path).images) == 5
