@@ -114,7 +114,8 @@ class PackedImages:
             if raw.size and int(raw[name].max()) >= len(self.strings):
                 raise LayoutError(f"{f.filename}: packed image index refers to a missing string")
         self.rows = raw
-        self._pos = {u.decode("ascii", "replace"): i for i, u in enumerate(raw["uuid"].tolist())}
+        uuids = raw[L.COL_UUID].tolist()
+        self._pos = {u.decode("ascii", "replace"): i for i, u in enumerate(uuids)}
 
     def __len__(self) -> int:
         return len(self._pos)
@@ -138,8 +139,8 @@ class PackedImages:
 
     def payload(self, uuid: str) -> np.ndarray:
         row = self.row(uuid)
-        name = L.packed_blob_name(int(row["block"]))
-        start, n = int(row["offset"]), int(row["nbytes"])
+        name = L.packed_blob_name(int(row[L.COL_BLOCK]))
+        start, n = int(row[L.COL_OFFSET]), int(row[L.COL_NBYTES])
         try:
             ds = self._f[L.PACKED_IMAGES][name]
             if start + n > ds.shape[0]:

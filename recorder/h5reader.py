@@ -277,18 +277,20 @@ class ProjectReader:
         return Image(
             uuid=uid,
             header=Header(
-                stamp_ns=L.stamp_to_ns(int(row["stamp_seconds"]), int(row["stamp_nanos"])),
-                frame_id=L.normalize_frame(packed.text(row, "frame_id")),
-                seq=int(row["header_seq"]),
+                stamp_ns=L.stamp_to_ns(
+                    int(row[L.COL_STAMP_SECONDS]), int(row[L.COL_STAMP_NANOS])
+                ),
+                frame_id=L.normalize_frame(packed.text(row, L.COL_FRAME_ID)),
+                seq=int(row[L.COL_HEADER_SEQ]),
             ),
-            height=int(row["height"]),
-            width=int(row["width"]),
-            encoding=packed.text(row, "encoding"),
-            is_bigendian=bool(row["is_bigendian"]),
-            step=int(row["step"]),
+            height=int(row[L.COL_HEIGHT]),
+            width=int(row[L.COL_WIDTH]),
+            encoding=packed.text(row, L.COL_ENCODING),
+            is_bigendian=bool(row[L.COL_IS_BIGENDIAN]),
+            step=int(row[L.COL_STEP]),
             data=packed.payload(uid) if with_data else _EMPTY_U8,
-            camera_intrinsics_uuid=packed.text(row, "camera_intrinsics_uuid"),
-            compressed_format=packed.text(row, "format"),
+            camera_intrinsics_uuid=packed.text(row, L.COL_CAMERA_INTRINSICS_UUID),
+            compressed_format=packed.text(row, L.COL_FORMAT),
             labels=[],
         )
 
@@ -605,7 +607,7 @@ class ProjectReader:
             images = _table(img_rows, L.SUMMARY_IMAGE_DTYPE)
             packed = self._packed_images().summary_rows()
             if packed.size:  # packed images have no groups (and no labels)
-                keep = [f"/{L.PACKED_IMAGES}/{u.decode()}" not in skip for u in packed["uuid"]]
+                keep = [f"/{L.PACKED_IMAGES}/{u.decode()}" not in skip for u in packed[L.COL_UUID]]
                 images = np.concatenate([images, packed[np.asarray(keep, dtype=bool)]])
             return (
                 images,

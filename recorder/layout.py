@@ -27,7 +27,10 @@ from typing import Final
 import h5py
 import numpy as np
 
-LAYOUT_VERSION: Final = "sensorvault-1"
+LAYOUT_VERSION_PREFIX: Final = "sensorvault"  # every version sensorvault wrote starts so
+LAYOUT_VERSION: Final = f"{LAYOUT_VERSION_PREFIX}-1"
+# The ROS topic of static transforms (namespaced: "/<ns>/tf_static"); its rows go to tf_static.
+TOPIC_TF_STATIC: Final = "/tf_static"
 
 # ---------------------------------------------------------------- file identity
 FILE_SUFFIX: Final = ".h5"
@@ -173,47 +176,76 @@ SUMMARY_LABELS: Final = "labels"
 
 UUID_DTYPE: Final = np.dtype("S36")
 
+# Column names of the summary tables (and of the packed image index, which shares some).
+COL_UUID: Final = "uuid"
+COL_STAMP_SECONDS: Final = "stamp_seconds"
+COL_STAMP_NANOS: Final = "stamp_nanos"
+COL_FRAME_ID: Final = "frame_id"
+COL_INTRINSICS_UUID: Final = "intrinsics_uuid"
+COL_HEIGHT: Final = "height"
+COL_WIDTH: Final = "width"
+COL_ENCODING: Final = "encoding"
+COL_BOUNDINGBOX: Final = "boundingbox"
+COL_NUM_POINTS: Final = "num_points"
+COL_INTRINSIC_MATRIX: Final = "intrinsic_matrix"
+COL_MAX_VIEWING_DISTANCE: Final = "max_viewing_distance"
+COL_DATA_UUID: Final = "data_uuid"
+COL_DATA_KIND: Final = "data_kind"
+COL_CATEGORY: Final = "category"
+COL_LABEL: Final = "label"
+COL_INSTANCE_UUID: Final = "instance_uuid"
+COL_CONFIDENCE: Final = "confidence"
+# ... and of the packed image index only (PACKED_IMAGE_DTYPE below)
+COL_BLOCK: Final = "block"
+COL_OFFSET: Final = "offset"
+COL_NBYTES: Final = "nbytes"
+COL_HEADER_SEQ: Final = "header_seq"
+COL_STEP: Final = "step"
+COL_IS_BIGENDIAN: Final = "is_bigendian"
+COL_CAMERA_INTRINSICS_UUID: Final = "camera_intrinsics_uuid"
+COL_FORMAT: Final = "format"
+
 SUMMARY_IMAGE_DTYPE: Final = np.dtype(
     [
-        ("uuid", UUID_DTYPE),
-        ("stamp_seconds", np.int64),
-        ("stamp_nanos", np.int32),
-        ("frame_id", STR_DTYPE),
-        ("intrinsics_uuid", UUID_DTYPE),
-        ("height", np.uint32),
-        ("width", np.uint32),
-        ("encoding", STR_DTYPE),
+        (COL_UUID, UUID_DTYPE),
+        (COL_STAMP_SECONDS, np.int64),
+        (COL_STAMP_NANOS, np.int32),
+        (COL_FRAME_ID, STR_DTYPE),
+        (COL_INTRINSICS_UUID, UUID_DTYPE),
+        (COL_HEIGHT, np.uint32),
+        (COL_WIDTH, np.uint32),
+        (COL_ENCODING, STR_DTYPE),
     ]
 )
 SUMMARY_POINTCLOUD_DTYPE: Final = np.dtype(
     [
-        ("uuid", UUID_DTYPE),
-        ("stamp_seconds", np.int64),
-        ("stamp_nanos", np.int32),
-        ("frame_id", STR_DTYPE),
-        ("boundingbox", np.float32, (6,)),
-        ("num_points", np.uint64),
+        (COL_UUID, UUID_DTYPE),
+        (COL_STAMP_SECONDS, np.int64),
+        (COL_STAMP_NANOS, np.int32),
+        (COL_FRAME_ID, STR_DTYPE),
+        (COL_BOUNDINGBOX, np.float32, (6,)),
+        (COL_NUM_POINTS, np.uint64),
     ]
 )
 SUMMARY_INTRINSICS_DTYPE: Final = np.dtype(
     [
-        ("uuid", UUID_DTYPE),
-        ("frame_id", STR_DTYPE),
-        ("height", np.uint32),
-        ("width", np.uint32),
-        ("intrinsic_matrix", np.float64, (9,)),
-        ("max_viewing_distance", np.float64),
+        (COL_UUID, UUID_DTYPE),
+        (COL_FRAME_ID, STR_DTYPE),
+        (COL_HEIGHT, np.uint32),
+        (COL_WIDTH, np.uint32),
+        (COL_INTRINSIC_MATRIX, np.float64, (9,)),
+        (COL_MAX_VIEWING_DISTANCE, np.float64),
     ]
 )
 # data_kind: 0 = image, 1 = point cloud
 SUMMARY_LABEL_DTYPE: Final = np.dtype(
     [
-        ("data_uuid", UUID_DTYPE),
-        ("data_kind", np.uint8),
-        ("category", STR_DTYPE),
-        ("label", STR_DTYPE),
-        ("instance_uuid", STR_DTYPE),
-        ("confidence", np.float32),
+        (COL_DATA_UUID, UUID_DTYPE),
+        (COL_DATA_KIND, np.uint8),
+        (COL_CATEGORY, STR_DTYPE),
+        (COL_LABEL, STR_DTYPE),
+        (COL_INSTANCE_UUID, STR_DTYPE),
+        (COL_CONFIDENCE, np.float32),
     ]
 )
 SUMMARY_KIND_IMAGE: Final = 0
@@ -300,6 +332,14 @@ def stamp_to_ns(seconds: int, nanos: int) -> int:
     return int(seconds) * 1_000_000_000 + int(nanos)
 
 
+def summary_stamps_ns(table: np.ndarray) -> np.ndarray:
+    """int64 nanosecond stamps of a summary table's (stamp_seconds, stamp_nanos) columns."""
+    return (
+        np.asarray(table[COL_STAMP_SECONDS], dtype=np.int64) * 1_000_000_000
+        + np.asarray(table[COL_STAMP_NANOS], dtype=np.int64)
+    )
+
+
 def ns_to_stamp(ns: int) -> tuple[int, int]:
     sec, nsec = divmod(int(ns), 1_000_000_000)
     return sec, nsec
@@ -339,24 +379,24 @@ DEFAULT_PACK_BELOW: Final = 0  # off: every image gets its SEEREP group
 PACKED_STRINGS: Final = "strings"
 PACKED_IMAGE_DTYPE: Final = np.dtype(
     [
-        ("uuid", UUID_DTYPE),
-        ("block", np.uint32),  # payload in dataset packed_blob_name(block)
-        ("offset", np.uint64),  # byte offset inside that block
-        ("nbytes", np.uint64),
-        ("stamp_seconds", np.int64),
-        ("stamp_nanos", np.int32),
-        ("header_seq", np.uint32),
-        ("height", np.uint32),
-        ("width", np.uint32),
-        ("step", np.uint32),
-        ("is_bigendian", np.bool_),
-        ("frame_id", np.uint32),  # codes: positions in the ``strings`` dataset
-        ("encoding", np.uint32),
-        ("camera_intrinsics_uuid", np.uint32),
-        ("format", np.uint32),
+        (COL_UUID, UUID_DTYPE),
+        (COL_BLOCK, np.uint32),  # payload in dataset packed_blob_name(block)
+        (COL_OFFSET, np.uint64),  # byte offset inside that block
+        (COL_NBYTES, np.uint64),
+        (COL_STAMP_SECONDS, np.int64),
+        (COL_STAMP_NANOS, np.int32),
+        (COL_HEADER_SEQ, np.uint32),
+        (COL_HEIGHT, np.uint32),
+        (COL_WIDTH, np.uint32),
+        (COL_STEP, np.uint32),
+        (COL_IS_BIGENDIAN, np.bool_),
+        (COL_FRAME_ID, np.uint32),  # codes: positions in the ``strings`` dataset
+        (COL_ENCODING, np.uint32),
+        (COL_CAMERA_INTRINSICS_UUID, np.uint32),
+        (COL_FORMAT, np.uint32),
     ]
 )
-PACKED_STRING_FIELDS: Final = ("frame_id", "encoding", "camera_intrinsics_uuid", "format")
+PACKED_STRING_FIELDS: Final = (COL_FRAME_ID, COL_ENCODING, COL_CAMERA_INTRINSICS_UUID, COL_FORMAT)
 
 
 def packed_blob_name(block: int) -> str:

@@ -156,13 +156,10 @@ def summary_rows(rows: np.ndarray, strings: Sequence[str]) -> np.ndarray:
     if not len(rows):
         return table
     text = np.asarray(list(strings) or [""], dtype=object)
-    table["uuid"] = rows["uuid"]
-    table["stamp_seconds"] = rows["stamp_seconds"]
-    table["stamp_nanos"] = rows["stamp_nanos"]
-    table["frame_id"] = text[rows["frame_id"]]
-    intr = [s.encode("ascii", "replace")[:36] for s in text[rows["camera_intrinsics_uuid"]]]
-    table["intrinsics_uuid"] = np.asarray(intr, dtype=L.UUID_DTYPE)
-    table["height"] = rows["height"]
-    table["width"] = rows["width"]
-    table["encoding"] = text[rows["encoding"]]
+    for col in (L.COL_UUID, L.COL_STAMP_SECONDS, L.COL_STAMP_NANOS, L.COL_HEIGHT, L.COL_WIDTH):
+        table[col] = rows[col]
+    table[L.COL_FRAME_ID] = text[rows[L.COL_FRAME_ID]]
+    table[L.COL_ENCODING] = text[rows[L.COL_ENCODING]]
+    intr = [s.encode("ascii", "replace")[:36] for s in text[rows[L.COL_CAMERA_INTRINSICS_UUID]]]
+    table[L.COL_INTRINSICS_UUID] = np.asarray(intr, dtype=L.UUID_DTYPE)
     return table

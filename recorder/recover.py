@@ -74,7 +74,7 @@ class RecoverResult:
 
 def _is_ours(version: object) -> bool:
     text = version.decode() if isinstance(version, bytes) else str(version or "")
-    return text.startswith("sensorvault")
+    return text.startswith(L.LAYOUT_VERSION_PREFIX)
 
 
 def _try_open_ro(path: Path) -> tuple[bool, str]:

@@ -425,7 +425,7 @@ class MessageRouter:
 
     # ------------------------------------------------------------ transforms
     def _on_tf(self, topic: str, msgtype: str, msg: Any) -> RouteResult:
-        static = topic.rstrip("/").endswith("tf_static")
+        static = ("/" + topic.strip("/")).endswith(layout.TOPIC_TF_STATIC)
         try:
             transforms = convert.transforms_from_ros(msg, static)
             had_entries = len(msg.transforms) > 0

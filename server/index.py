@@ -202,8 +202,8 @@ class ProjectIndex:
         self.tf = TfTree(summary.transforms, self.project_frame)
         img, pc = summary.images, summary.pointclouds
         ni, npc = len(img), len(pc)
-        uuids = np.concatenate([np.asarray(img["uuid"], dtype=layout.UUID_DTYPE),
-                                np.asarray(pc["uuid"], dtype=layout.UUID_DTYPE)])
+        uuids = np.concatenate([np.asarray(img[layout.COL_UUID], dtype=layout.UUID_DTYPE),
+                                np.asarray(pc[layout.COL_UUID], dtype=layout.UUID_DTYPE)])
         kinds = np.concatenate([np.full(ni, layout.SUMMARY_KIND_IMAGE, np.uint8),
                                 np.full(npc, layout.SUMMARY_KIND_POINTCLOUD, np.uint8)])
         src = np.concatenate([np.arange(ni), np.arange(npc)]).astype(np.int64)
@@ -220,15 +220,13 @@ class ProjectIndex:
         self.kidx[~is_img] = np.arange(pc_src.size)
         stamps = np.zeros(n, dtype=np.int64)
         if ni:
-            stamps[is_img] = (img["stamp_seconds"].astype(np.int64)[img_src] * 1_000_000_000
-                              + img["stamp_nanos"].astype(np.int64)[img_src])
+            stamps[is_img] = layout.summary_stamps_ns(img)[img_src]
         if npc:
-            stamps[~is_img] = (pc["stamp_seconds"].astype(np.int64)[pc_src] * 1_000_000_000
-                               + pc["stamp_nanos"].astype(np.int64)[pc_src])
+            stamps[~is_img] = layout.summary_stamps_ns(pc)[pc_src]
         self.stamp = stamps
         frames = np.empty(n, dtype=object)
-        frames[is_img] = np.asarray(img["frame_id"], dtype=object)[img_src] if ni else []
-        frames[~is_img] = np.asarray(pc["frame_id"], dtype=object)[pc_src] if npc else []
+        frames[is_img] = np.asarray(img[layout.COL_FRAME_ID], dtype=object)[img_src] if ni else []
+        frames[~is_img] = np.asarray(pc[layout.COL_FRAME_ID], dtype=object)[pc_src] if npc else []
         codes, names = _factorize(frames)
         norm = [layout.normalize_frame(f) for f in names]
         ncodes, self.frame_names = _factorize(norm)
@@ -259,9 +257,9 @@ class ProjectIndex:
         self.intr_code = np.full(n, -1, dtype=np.int64)
         self.intr_names = []
         if ni:
-            iu = np.asarray(img["intrinsics_uuid"], dtype=layout.UUID_DTYPE)[img_src]
+            iu = np.asarray(img[layout.COL_INTRINSICS_UUID], dtype=layout.UUID_DTYPE)[img_src]
             if len(intr):
-                tu = np.asarray(intr["uuid"], dtype=layout.UUID_DTYPE)
+                tu = np.asarray(intr[layout.COL_UUID], dtype=layout.UUID_DTYPE)
                 self.intr_names = [u.decode() for u in tu.tolist()]
                 tord = np.argsort(tu)
                 pos = np.searchsorted(tu[tord], iu)
@@ -270,12 +268,13 @@ class ProjectIndex:
                 irow = tord[pos]
                 # an image referring to intrinsics the file does not hold gets no reference
                 self.intr_code[is_img] = np.where(found, irow, -1)
-                w = np.asarray(img["width"], dtype=np.float64)[img_src]
-                h = np.asarray(img["height"], dtype=np.float64)[img_src]
-                w = np.where(w > 0, w, np.asarray(intr["width"], np.float64)[irow])
-                h = np.where(h > 0, h, np.asarray(intr["height"], np.float64)[irow])
-                k = np.asarray(intr["intrinsic_matrix"], dtype=np.float64).reshape(-1, 9)[irow]
-                dist = np.asarray(intr["max_viewing_distance"], dtype=np.float64)[irow]
+                w = np.asarray(img[layout.COL_WIDTH], dtype=np.float64)[img_src]
+                h = np.asarray(img[layout.COL_HEIGHT], dtype=np.float64)[img_src]
+                w = np.where(w > 0, w, np.asarray(intr[layout.COL_WIDTH], np.float64)[irow])
+                h = np.where(h > 0, h, np.asarray(intr[layout.COL_HEIGHT], np.float64)[irow])
+                kall = np.asarray(intr[layout.COL_INTRINSIC_MATRIX], dtype=np.float64)
+                k = kall.reshape(-1, 9)[irow]
+                dist = np.asarray(intr[layout.COL_MAX_VIEWING_DISTANCE], dtype=np.float64)[irow]
                 dist = np.where(np.isfinite(dist) & (dist > 0), dist,
                                 layout.DEFAULT_MAX_VIEWING_DISTANCE)
                 good = (found & (w > 0) & (h > 0) & np.all(np.isfinite(k), axis=1)
@@ -293,12 +292,12 @@ class ProjectIndex:
                         _, first, inv = np.unique(np.column_stack([irow[sel], iw, ih]), axis=0,
                                                   return_index=True, return_inverse=True)
                     u = sel[first]
-                    kk = np.asarray(intr["intrinsic_matrix"], np.float64).reshape(-1, 9)
+                    kk = np.asarray(intr[layout.COL_INTRINSIC_MATRIX], np.float64).reshape(-1, 9)
                     pyr = geometry.view_pyramids(kk[irow[u]], w[u], h[u], dist[u])
                     local_pyr[sel] = pyr[inv.reshape(-1)]
                     img_ok[sel] = np.all(np.isfinite(local_pyr[sel]), axis=(1, 2))
         npc = pc_src.size
-        bb = (np.asarray(pc["boundingbox"], dtype=np.float64).reshape(-1, 6)[pc_src]
+        bb = (np.asarray(pc[layout.COL_BOUNDINGBOX], dtype=np.float64).reshape(-1, 6)[pc_src]
               if npc else np.zeros((0, 6)))
         pc_ok = np.all(np.isfinite(bb), axis=1) & np.all(bb[:, :3] <= bb[:, 3:], axis=1)
         local_box = geometry.boxes_corners(np.where(pc_ok[:, None], bb, 0.0))
@@ -343,18 +342,20 @@ class ProjectIndex:
         if len(labels) == 0 or self.n == 0:
             self._lab_off = np.zeros(self.n + 1, dtype=np.int64)
             return
-        du = np.asarray(labels["data_uuid"], dtype=layout.UUID_DTYPE)
+        du = np.asarray(labels[layout.COL_DATA_UUID], dtype=layout.UUID_DTYPE)
         pos = np.clip(np.searchsorted(self.uuids, du), 0, self.n - 1)
         keep = np.flatnonzero(self.uuids[pos] == du)
         rows = pos[keep]
         order = np.argsort(rows, kind="stable")
         rows, keep = rows[order], keep[order]
-        cat_codes, self._cat_names = _factorize(np.asarray(labels["category"], dtype=object)[keep])
-        name_codes, self._name_names = _factorize(np.asarray(labels["label"], dtype=object)[keep])
+        cats = np.asarray(labels[layout.COL_CATEGORY], dtype=object)[keep]
+        names = np.asarray(labels[layout.COL_LABEL], dtype=object)[keep]
+        cat_codes, self._cat_names = _factorize(cats)
+        name_codes, self._name_names = _factorize(names)
         self._lab_cat, self._lab_name = cat_codes, name_codes
-        inst_obj = np.asarray(labels["instance_uuid"], dtype=object)[keep]
+        inst_obj = np.asarray(labels[layout.COL_INSTANCE_UUID], dtype=object)[keep]
         self._lab_inst = inst_obj.astype(str) if inst_obj.size else np.zeros(0, dtype=str)
-        self._lab_conf = np.asarray(labels["confidence"], dtype=np.float32)[keep]
+        self._lab_conf = np.asarray(labels[layout.COL_CONFIDENCE], dtype=np.float32)[keep]
         self._lab_off = np.searchsorted(rows, np.arange(self.n + 1)).astype(np.int64)
         nn = max(1, len(self._name_names))
         key = cat_codes * nn + name_codes

@@ -122,7 +122,7 @@ def check_upload(
                 (L.GROUP_POINTCLOUDS, summary.pointclouds),
                 (L.GROUP_INTRINSICS, summary.intrinsics),
             ):
-                listed = {_text(u) for u in table["uuid"].tolist()}
+                listed = {_text(u) for u in table[L.COL_UUID].tolist()}
                 if listed != present[top]:
                     extra = sorted(listed - present[top])[:3]
                     unlisted = sorted(present[top] - listed)[:3]

@@ -473,3 +473,13 @@ def test_ros1_style_type_names_are_normalized() -> None:
     legacy = Envelope(e.topic, "tf2_msgs/TFMessage", e.payload, e.encoding, 0, e.nbytes)
     assert router.route(legacy) is RouteResult.WRITTEN
     assert [(t.parent, t.child) for t in sink.transforms] == [("a", "b")]
+
+
+def test_tf_static_is_the_topic_name_not_a_suffix() -> None:
+    router, sink = make()
+    for i, topic in enumerate(("/robot1/tf_static", "/not_tf_static", "tf_static")):
+        msg = bm.tf_msg([bm.transform_stamped(bm.T0, "base", f"c{i}", (1, 0, 0))])
+        assert router.route(env(topic, rt.TF_MESSAGE, msg)) is RouteResult.WRITTEN
+    assert [(t.child, t.static) for t in sink.transforms] == [
+        ("c0", True), ("c1", False), ("c2", True),
+    ]

@@ -49,10 +49,7 @@ def describe(summary: Summary, *, recovered: bool = False) -> dict[str, Any]:
     stamps: list[np.ndarray] = []
     for table in (summary.images, summary.pointclouds):
         if len(table):
-            stamps.append(
-                table["stamp_seconds"].astype(np.int64) * 1_000_000_000
-                + table["stamp_nanos"].astype(np.int64)
-            )
+            stamps.append(L.summary_stamps_ns(table))
     for series in summary.transforms:
         if not series.static and len(series.stamps_ns):
             stamps.append(series.stamps_ns)
@@ -61,7 +58,7 @@ def describe(summary: Summary, *, recovered: bool = False) -> dict[str, Any]:
     end = int(all_stamps.max()) if all_stamps.size else None
     frames: set[str] = set()
     for table in (summary.images, summary.pointclouds, summary.intrinsics):
-        frames.update(str(f) for f in table["frame_id"].tolist())
+        frames.update(str(f) for f in table[L.COL_FRAME_ID].tolist())
     for series in summary.transforms:
         frames.update((series.parent, series.child))
     topics = _topics(info.stats)
