@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from recorder.synthetic import RobotConfig, SyntheticRobot
-from server.commands.demo import png_bytes
+from server.export.png import encode_png
 
 
 def decode_png(blob: bytes) -> tuple[int, int, int, bytes]:
@@ -51,7 +51,8 @@ def decode_png(blob: bytes) -> tuple[int, int, int, bytes]:
 
 def test_png_writer_round_trip() -> None:
     px = bytes(range(256)) * 3
-    w, h, color, raw = decode_png(png_bytes(px, 16, 16, 3))
+    pixels = np.frombuffer(px, dtype=np.uint8).reshape(16, 16, 3)
+    w, h, color, raw = decode_png(encode_png(pixels, 2))
     assert (w, h, color, raw) == (16, 16, 2, px)
 
 
@@ -104,10 +105,15 @@ def test_demo_runs_every_step_and_writes_the_recorded_pixels(tmp_path: Path) -> 
     assert _live_children(str(work)) == []  # record and serve name the workdir
     assert _live_children(endpoint.group(1)) == []  # simulate names its endpoint
 
-    # the sub-dataset: one PNG per result, pixels as the robot published them
-    items = json.loads((work / "subset" / "labels.json").read_text())["items"]
-    assert len(items) == n_results
-    pngs = sorted(p.name for p in (work / "subset").glob("*.png"))
+    # the sub-dataset (server.export's folder format): one PNG per result, pixels as the
+    # robot published them
+    subset = work / "subset"
+    doc = json.loads((subset / "labels.json").read_text())
+    assert doc["format"] == "sensorvault-subset/1"  # the export's, not a demo-only writer
+    items = doc["items"]
+    assert len(items) == n_results == doc["count"] == doc["images"]
+    assert all(item["pose"] is not None for item in items)
+    pngs = sorted(p.relative_to(subset).as_posix() for p in subset.rglob("*.png"))
     assert pngs == sorted(item["file"] for item in items)
     robot = SyntheticRobot(RobotConfig(cameras=3))
     for item in items:

@@ -24,12 +24,10 @@ import secrets
 import selectors
 import shutil
 import socket
-import struct
 import subprocess
 import sys
 import tempfile
 import time
-import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
@@ -56,65 +54,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: a new temporary folder, kept and printed at the end)",
     )
     parser.add_argument("--clean", action="store_true", help="remove the workdir at the end")
-
-
-# ---------------------------------------------------------------- PNG (no dependency)
-
-
-def _png_chunk(kind: bytes, body: bytes) -> bytes:
-    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
-
-
-def png_bytes(pixels: bytes, width: int, height: int, channels: int, depth: int = 8) -> bytes:
-    """A PNG of ``height`` rows of ``width * channels`` samples (big-endian when 16-bit)."""
-    color = {1: 0, 2: 4, 3: 2, 4: 6}[channels]
-    row = width * channels * depth // 8
-    if len(pixels) < row * height:
-        raise ValueError(f"{len(pixels)} bytes of pixels, need {row * height}")
-    raw = b"".join(b"\x00" + pixels[y * row : (y + 1) * row] for y in range(height))
-    header = struct.pack(">IIBBBBB", width, height, depth, color, 0, 0, 0)
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + _png_chunk(b"IHDR", header)
-        + _png_chunk(b"IDAT", zlib.compress(raw, 6))
-        + _png_chunk(b"IEND", b"")
-    )
-
-
-_ENCODINGS = {  # encoding -> (channels, bit depth, byte order of 16-bit samples on the wire)
-    "rgb8": (3, 8),
-    "bgr8": (3, 8),
-    "rgba8": (4, 8),
-    "bgra8": (4, 8),
-    "mono8": (1, 8),
-    "8UC1": (1, 8),
-    "mono16": (1, 16),
-    "16UC1": (1, 16),
-}
-
-
-def image_png(img: Any) -> tuple[bytes, str]:
-    """(file bytes, extension) of an ImagePayload: PNG for raw encodings, as-is if compressed."""
-    if img.compressed_format:
-        ext = "jpg" if "jpeg" in img.compressed_format or "jpg" in img.compressed_format else "png"
-        return bytes(img.data), ext
-    if img.encoding not in _ENCODINGS:
-        raise ValueError(f"unsupported encoding {img.encoding!r}")
-    import numpy as np
-
-    channels, depth = _ENCODINGS[img.encoding]
-    width, height, step = int(img.width), int(img.height), int(img.step)
-    itemsize = depth // 8
-    rows = np.frombuffer(img.data, dtype=np.uint8)[: height * step].reshape(height, step)
-    px = rows[:, : width * channels * itemsize]
-    if depth == 16:
-        order = ">" if img.is_bigendian else "<"
-        px16 = px.copy().view(f"{order}u2").astype(">u2")
-        return png_bytes(px16.tobytes(), width, height, channels, 16), "png"
-    if img.encoding.startswith("bgr"):
-        px = px.reshape(height, width, channels).copy()
-        px[:, :, [0, 2]] = px[:, :, [2, 0]]
-    return png_bytes(np.ascontiguousarray(px).tobytes(), width, height, channels, 8), "png"
 
 
 # ---------------------------------------------------------------- processes
@@ -338,15 +277,22 @@ def _demo(work: Path, duration: float, children: Children) -> None:
     )
 
     # 5: query
-    results, description, query_ms = _query(address, projects)
-    step(5, f"query: {description}: {len(results)} result(s) in {query_ms:.0f} ms")
+    query, n_results, description, query_ms = _query(address, projects)
+    step(5, f"query: {description}: {n_results} result(s) in {query_ms:.0f} ms")
 
-    # 6: sub-dataset
-    written = write_subset(subset_dir, results)
-    step(6, f"sub-dataset: {written} PNG image(s) + labels.json in {subset_dir}")
+    # 6: sub-dataset, written by the same export as `query --out DIR/` (server.export)
+    from server.client import Client
+
+    with Client(address) as client:
+        report = client.export(query, str(subset_dir), "folder")
+    step(
+        6,
+        f"sub-dataset: {report.get('images', 0)} PNG image(s) + labels.json in {subset_dir}",
+    )
 
 
-def _query(address: str, projects: list[str]) -> tuple[list[Any], str, float]:
+def _query(address: str, projects: list[str]) -> tuple[Any, int, str, float]:
+    """The demo's query, how many results it has, its description and its time (ms)."""
     from recorder.synthetic import RobotConfig
     from server.client import Client
     from server.query import DataKind, LabelFilter, Polygon, Query, TimeInterval
@@ -390,65 +336,12 @@ def _query(address: str, projects: list[str]) -> tuple[list[Any], str, float]:
             intervals=(TimeInterval(lo, hi),),
             labels=tuple(LabelFilter(cat, label) for cat in sorted(set(by_label.get(label, [])))),
             sort_by_time=True,
-            with_data=True,
         )
         t0 = time.perf_counter()
-        results = list(client.query(query))
+        n_results = sum(1 for _ in client.query(query))
         ms = (time.perf_counter() - t0) * 1000
     description = (
         f"images labelled {label!r} whose view meets a 5-vertex non-convex prism of 8x8x5 m "
         f"around ({cx:g}, {cy:g}), in the middle 80% of the mission ({(hi - lo) / 1e9:.1f} s)"
     )
-    return results, description, ms
-
-
-def write_subset(folder: Path, results: list[Any]) -> int:
-    """PNG per image result and one labels.json describing every item."""
-    items = []
-    written = 0
-    for res in results:
-        item: dict[str, Any] = {
-            "uuid": res.uuid,
-            "project": res.project,
-            "stamp_ns": int(res.stamp_ns),
-            "frame_id": res.frame_id,
-            "labels": [
-                {
-                    "category": lb.category,
-                    "name": lb.name,
-                    "instance_uuid": lb.instance_uuid,
-                    "confidence": lb.confidence if lb.HasField("confidence") else None,
-                }
-                for lb in res.labels
-            ],
-        }
-        if res.HasField("extent"):
-            item["extent_aabb"] = [
-                [res.extent.aabb.min.x, res.extent.aabb.min.y, res.extent.aabb.min.z],
-                [res.extent.aabb.max.x, res.extent.aabb.max.y, res.extent.aabb.max.z],
-            ]
-            sp = res.extent.sensor_position
-            item["sensor_position"] = [sp.x, sp.y, sp.z]
-        if res.HasField("intrinsics"):
-            ci = res.intrinsics
-            item["intrinsics"] = {
-                "uuid": ci.uuid,
-                "width": ci.width,
-                "height": ci.height,
-                "k": list(ci.k),
-                "distortion_model": ci.distortion_model,
-                "distortion": list(ci.distortion),
-            }
-        if res.HasField("image"):
-            try:
-                blob, ext = image_png(res.image)
-            except ValueError as err:
-                item["skipped"] = str(err)
-            else:
-                name = f"{res.uuid}.{ext}"
-                (folder / name).write_bytes(blob)
-                item["file"] = name
-                written += 1
-        items.append(item)
-    (folder / "labels.json").write_text(json.dumps({"items": items}, indent=2) + "\n")
-    return written
+    return query, n_results, description, ms
