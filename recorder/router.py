@@ -68,6 +68,10 @@ _CONVERT_ERRORS: Final = (
 )
 
 
+# The on_outcome counter of a message whose type is not recorded (counted as skipped too).
+OUTCOME_UNSUPPORTED: Final = "unsupported"
+
+
 class RouteResult(StrEnum):
     WRITTEN = "written"  # records reached the sink
     SKIPPED = "skipped"  # understood, nothing new to store (duplicate CameraInfo, empty tf)
@@ -247,8 +251,11 @@ class MessageRouter:
             msgtype = self._msgtypes[env.msgtype] = ros_types.normalize_msgtype(env.msgtype)
         self._expire_holds_by_wall()
         if not ros_types.is_supported(msgtype):
+            # final outcome "unsupported": a skipped message of a type not recorded
             self._count(env.topic, "unsupported")
-            self._final(env.topic, "skipped")
+            self._count(env.topic, "skipped")
+            if self._on_outcome is not None:
+                self._on_outcome(env.topic, OUTCOME_UNSUPPORTED)
             return RouteResult.SKIPPED_UNSUPPORTED
         try:
             msg = ros_types.deserialize(env, msgtype)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import functools
 import math
 import signal
 import threading
@@ -78,7 +79,8 @@ class Router(Protocol):
     """What the session needs of :class:`recorder.router.MessageRouter`.
 
     The router reports each message's final outcome through the ``on_outcome(topic,
-    counter)`` callback it was built with (``written`` / ``skipped`` / ``bad``), also for
+    counter)`` callback it was built with (``written`` / ``skipped`` / ``unsupported`` (a
+    skipped message of a type not recorded) / ``bad``), also for
     messages it held and wrote later. Optional: ``begin_new_file()`` and ``tick()``.
     """
 
@@ -167,7 +169,7 @@ class FilePart:
             "path": str(self.path),
             "project_uuid": self.project_uuid,
             "part": self.part,
-            "messages": self.messages,
+            "records": self.messages,  # images, clouds, intrinsics, transform rows
             "bytes": self.bytes,
             "file_size": self.size,
         }
@@ -189,9 +191,10 @@ def _delta(now: dict[str, TopicCounts], before: dict[str, TopicCounts]) -> dict[
 
 def _outcome_counter(stats: RecorderStats) -> OutcomeCallback:
     """The router's ``on_outcome`` callback: count final outcomes in the recorder stats."""
-    counters = {
+    counters: dict[str, Callable[[str], None]] = {
         "written": stats.count_written,
         "skipped": stats.count_skipped,
+        "unsupported": functools.partial(stats.count_skipped, unsupported=True),
         "bad": stats.count_bad,
     }
 

@@ -7,10 +7,13 @@ Counters (all per topic):
 - ``written``: messages whose records reached the HDF5 writer
 - ``skipped``: understood but not stored (a type the recorder does not record, a duplicate
   CameraInfo, a topic not selected)
+- ``unsupported``: the part of ``skipped`` whose type the recorder does not record (shown
+  apart so a duplicate CameraInfo is not mistaken for a lost type)
 - ``bad``: could not be decoded or converted
 - ``bytes``: payload bytes of the messages accepted into the queue
 
-``received == dropped + written + skipped + bad`` once the queue is drained. The queue's high
+``received == dropped + written + skipped + bad`` (and ``unsupported <= skipped``) once the
+queue is drained. The queue's high
 water mark (bytes) is kept beside the topics. :meth:`RecorderStats.to_dict` gives the JSON
 object stored in the root attribute ``layout.ATTR_STATS`` and printed by the CLI.
 """
@@ -20,7 +23,7 @@ from __future__ import annotations
 import threading
 from dataclasses import asdict, dataclass
 
-COUNTERS = ("received", "written", "dropped", "skipped", "bad", "bytes")
+COUNTERS = ("received", "written", "dropped", "skipped", "unsupported", "bad", "bytes")
 
 
 @dataclass(slots=True)
@@ -29,6 +32,7 @@ class TopicCounts:
     written: int = 0
     dropped: int = 0
     skipped: int = 0
+    unsupported: int = 0
     bad: int = 0
     bytes: int = 0
 
@@ -73,9 +77,13 @@ class RecorderStats:
         with self._lock:
             self._get(topic).written += n
 
-    def count_skipped(self, topic: str, n: int = 1) -> None:
+    def count_skipped(self, topic: str, n: int = 1, *, unsupported: bool = False) -> None:
+        """``unsupported``: skipped because the recorder does not record the type."""
         with self._lock:
-            self._get(topic).skipped += n
+            c = self._get(topic)
+            c.skipped += n
+            if unsupported:
+                c.unsupported += n
 
     def count_bad(self, topic: str, n: int = 1) -> None:
         with self._lock:

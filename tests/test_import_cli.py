@@ -153,11 +153,12 @@ def test_import_ros2_bag(tmp_path: Path, storage: str) -> None:
         "received": 5,
         "written": 1,
         "skipped": 4,
+        "unsupported": 0,  # duplicate CameraInfo, not an unsupported type
         "dropped": 0,
         "bad": 0,
         "bytes": topics["/camera/color/camera_info"]["bytes"],
     }
-    assert topics["/chatter"]["skipped"] == 5
+    assert topics["/chatter"]["skipped"] == topics["/chatter"]["unsupported"] == 5
     with ProjectReader(path) as reader:
         assert len(reader.image_uuids()) == 10
         assert len(reader.pointcloud_uuids()) == 5

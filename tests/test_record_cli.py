@@ -76,6 +76,11 @@ def test_three_cameras_15hz_for_10s_records_450_images(tmp_path: Path) -> None:
         info = reader.info()
         assert info.closed_cleanly and info.name == "lero" and info.frame_id == "map"
         assert len(reader.image_uuids()) == 450
+        # files[].records counts stored records (every tf row), messages counts ROS messages
+        tf_rows = sum(len(s.stamps_ns) for s in reader.index_tables().transforms)
+        assert "messages" not in entry
+        assert entry["records"] == 450 + len(reader.intrinsics_uuids()) + tf_rows
+        assert result["messages"] == sum(t["written"] for t in result["topics"].values())
         img = reader.read_image(reader.image_uuids()[0])
         assert (img.height, img.width, img.encoding) == (480, 640, "rgb8")
         assert np.asarray(img.data).size == 480 * 640 * 3

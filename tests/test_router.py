@@ -414,10 +414,11 @@ def test_scene_counts_and_outcome_callback() -> None:
     assert sum(outcomes.values()) == len(envs)
     for topic, c in counts.per_topic.items():
         assert c["written"] == outcomes[(topic, "written")]
-        assert c["skipped"] == outcomes[(topic, "skipped")]
+        assert c["skipped"] == outcomes[(topic, "skipped")] + outcomes[(topic, "unsupported")]
+        assert c["unsupported"] == outcomes[(topic, "unsupported")]
         assert c["pending"] == 0
     assert len(sink.images) == 10 and len(sink.clouds) == 5 and len(sink.intrinsics) == 1
-    assert counts.unsupported == 5
+    assert counts.unsupported == 5 == sum(n for (_, c), n in outcomes.items() if c == "unsupported")
     for img in sink.images.values():
         assert sink.labels_of(img.uuid) == ["person"]
     for pc in sink.clouds.values():

@@ -48,6 +48,7 @@ def test_to_dict_is_json_ready() -> None:
             "written": 1,
             "dropped": 0,
             "skipped": 0,
+            "unsupported": 0,
             "bad": 0,
             "bytes": 921600,
         }

@@ -179,14 +179,15 @@ def report(result: dict[str, Any], *, as_json: bool) -> None:
         return
     for f in result["files"]:
         print(
-            f"{f['path']}  part {f['part']}  {f['messages']} messages  "
+            f"{f['path']}  part {f['part']}  {f['records']} records  "
             f"{f['file_size'] / MIB:.1f} MiB"
         )
     t = result["totals"]
     print(
         f"{t['written']} messages written, {t['dropped']} dropped, "
         f"{result.get('missed', 0)} missed upstream, {t['bad']} bad, "
-        f"{t['skipped']} skipped in {result['duration_s']:.1f} s "
+        f"{t['skipped']} skipped ({t.get('unsupported', 0)} of unsupported types) "
+        f"in {result['duration_s']:.1f} s "
         f"({result['messages_per_s']:.1f} msg/s, {result['mib_per_s']:.1f} MiB/s); "
         f"stopped: {result['stopped_by']}"
     )

@@ -223,7 +223,7 @@ def _demo(work: Path, duration: float, children: Children) -> None:
     received = rec_report.get("totals", {}).get("received", 0)
     if received != published:
         raise DemoError(f"record received {received} of {published} published messages")
-    files = [Path(f["path"]) for f in rec_report.get("files", []) if f.get("messages", 0) > 0]
+    files = [Path(f["path"]) for f in rec_report.get("files", []) if f.get("records", 0) > 0]
     if not files:
         raise DemoError(f"record wrote nothing: {_tail(logs / 'record.log')}")
     rec_bytes = int(rec_report.get("totals", {}).get("bytes", 0))
