@@ -126,31 +126,47 @@ def experiments(quick: bool, workdir: Path | None) -> dict[str, Callable[[Callab
                                                        log=log)
         out["server"] = lambda log: bench_server.run(workdir=workdir, log=log)
         out["handoff"] = lambda log: handoff(300, 3, workdir, log)
-        out["live"] = lambda log: bench_live.run(multiples=(1, 5, 10, 15), seconds=30,
+        out["live"] = lambda log: bench_live.run(multiples=(1, 2, 3, 5, 8, 10), seconds=30,
                                                  workdir=workdir, log=log)
     return out
 
 
 # ---------------------------------------------------------------- output
-def summary_text(folder: Path, done: dict[str, Outcome], info: dict[str, Any], quick: bool,
-                 seconds: float, link_prefix: str = "") -> str:
-    """All tables and plots of a run as markdown; plot links are ``link_prefix + name.png``."""
-    when = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
+# what SUMMARY.md shows, in order: (table stems, plot stems) per experiment
+SUMMARY_ORDER: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = (
+    ("fig4", ("fig4_targets", "fig4_write_throughput"),
+     ("fig4_write_throughput", "fig4_whole_run")),
+    ("convert", ("conversion",), ()),
+    ("live", ("live_recording",), ()),
+    ("server", ("server_load", "server_queries"), ()),
+    ("handoff", ("handoff",), ()),
+)
+
+
+def summary_text(folder: Path, info: dict[str, Any], quick: bool, link_prefix: str = "") -> str:
+    """Every table and plot present in ``folder`` (the latest run of each experiment) as
+    markdown; plot links are ``link_prefix + name.png``."""
+    runs = json.loads((folder / "runs.json").read_text()) if (folder / "runs.json").exists() else {}
     lines = [
-        f"Latest {'quick ' if quick else ''}run: {when}, {seconds / 60:.1f} min, "
-        "`python scripts/bench.py" + (" --quick" if quick else "") + "`.",
-        "",
         f"Machine: {machine_line(info)}. The machine is shared (other jobs ran beside the "
         "benchmark), so absolute figures are noisy; compare rows within one table, which ran "
         "interleaved in the same run.",
         "",
     ]
-    for tables, plots in done.values():
-        for t in tables:
-            lines += [f"### {t.title}", "", markdown(t).rstrip(), ""]
+    for name, tables, plots in SUMMARY_ORDER:
+        present = [t for t in tables if (folder / f"{t}.md").exists()]
+        if not present:
+            continue
+        when = runs.get(name, {})
+        if when:
+            mode = " --quick" if when.get("quick") else ""
+            lines += [f"*{name}: run {when['at']}, {when['seconds'] / 60:.1f} min "
+                      f"(`python scripts/bench.py{mode}`)*", ""]
+        for t in present:
+            lines += [(folder / f"{t}.md").read_text().rstrip(), ""]
         for p in plots:
-            if isinstance(p, Plot) and (folder / f"{p.name}.png").exists():
-                lines += [f"![{p.title}]({link_prefix}{p.name}.png)", ""]
+            if (folder / f"{p}.png").exists():
+                lines += [f"![{p}]({link_prefix}{p}.png)", ""]
     return "\n".join(lines)
 
 
@@ -187,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, default=None, help="scratch folder for outputs")
     ap.add_argument("--readme", action="store_true",
                     help="replace README's '## Benchmarks' section with the summary")
+    ap.add_argument("--summary", action="store_true",
+                    help="run nothing: rebuild SUMMARY.md (and README with --readme) from the "
+                         "results folder")
     args = ap.parse_args(argv)
     tmp_out = None
     if args.out is None:
@@ -197,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out
     out.mkdir(parents=True, exist_ok=True)
     todo = experiments(args.quick, args.workdir)
+    if args.summary:
+        todo = {}
     if args.only:
         names = [n.strip() for n in args.only.split(",") if n.strip()]
         unknown = [n for n in names if n not in todo]
@@ -209,10 +230,20 @@ def main(argv: list[str] | None = None) -> int:
         print("matplotlib not installed: plots skipped (pip install -e '.[bench]')")
     started = time.perf_counter()
     done: dict[str, Outcome] = {}
+    runs_path = out / "runs.json"
+    runs = json.loads(runs_path.read_text()) if runs_path.exists() else {}
+    failed: list[str] = []
     for name, fn in todo.items():
+        os.sync()  # the previous experiment's dirty pages must not be written back during this one
+        time.sleep(0 if args.quick else 3)
         t0 = time.perf_counter()
         print(f"[{name}] ...", flush=True)
-        tables, plots = fn(lambda msg: print(msg, flush=True))
+        try:
+            tables, plots = fn(lambda msg: print(msg, flush=True))
+        except (Exception, SystemExit) as err:  # one broken experiment must not stop the rest
+            print(f"[{name}] FAILED: {err}", flush=True)
+            failed.append(name)
+            continue
         for t in tables:
             save_table(t, out)
             print(markdown(t))
@@ -220,20 +251,26 @@ def main(argv: list[str] | None = None) -> int:
             if isinstance(p, Plot):
                 save_plot(p, out)
         done[name] = (tables, plots)
-        print(f"[{name}] {time.perf_counter() - t0:.1f} s", flush=True)
+        elapsed = time.perf_counter() - t0
+        runs[name] = {"at": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+                      "seconds": round(elapsed, 1), "quick": args.quick}
+        print(f"[{name}] {elapsed:.1f} s", flush=True)
     seconds = time.perf_counter() - started
     info["load_average_after"] = os.getloadavg()[0]
     (out / "machine.json").write_text(json.dumps(info, indent=2) + "\n")
-    (out / "SUMMARY.md").write_text(summary_text(out, done, info, args.quick, seconds))
+    runs_path.write_text(json.dumps(runs, indent=2, sort_keys=True) + "\n")
+    (out / "SUMMARY.md").write_text(summary_text(out, info, args.quick))
     print(f"results in {out} ({seconds:.1f} s)")
-    if args.readme:
+    if failed:
+        print(f"FAILED experiments: {', '.join(failed)}")
+    if args.readme and not failed:
         try:
             prefix = out.resolve().relative_to(README.parent).as_posix() + "/"
         except ValueError:
             prefix = out.resolve().as_posix() + "/"
-        update_readme(summary_text(out, done, info, args.quick, seconds, prefix))
+        update_readme(summary_text(out, info, args.quick, prefix))
         print(f"README section '{README_SECTION}' updated")
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

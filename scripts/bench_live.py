@@ -199,6 +199,21 @@ def run_rate(sink: str, multiple: float, seconds: float, base: Path) -> dict[str
     }
 
 
+def disk_probe(folder: Path, mib: int = 256) -> float:
+    """MiB/s of writing ``mib`` MiB and fsyncing it (the disk, not the page cache)."""
+    path = folder / "probe.bin"
+    block = os.urandom(1 << 20)
+    t0 = time.perf_counter()
+    with open(path, "wb") as f:
+        for _ in range(mib):
+            f.write(block)
+        f.flush()
+        os.fsync(f.fileno())
+    seconds = time.perf_counter() - t0
+    path.unlink()
+    return mib / seconds
+
+
 def run(
     multiples: tuple[float, ...] = (1, 2, 5, 8, 10, 15),
     seconds: float = 30.0,
@@ -214,6 +229,7 @@ def run(
          "publisher max late s", "messages", "lost", "queue peak MiB", "zero drops"],
     )
     best: dict[str, float] = {}
+    disk = disk_probe(base)
     try:
         for sink in ("ours", "mcap sink"):
             best[sink] = 0.0
@@ -233,6 +249,12 @@ def run(
     table.notes.append(
         f"highest zero-drop rate: ours {ours:g} x Lero ({ours * LERO_MIB_S:.0f} MiB/s), MCAP sink "
         f"{other:g} x ({other * LERO_MIB_S:.0f} MiB/s)")
+    table.notes.append(
+        f"disk probe before the ladder: {disk:.0f} MiB/s sustained (256 MiB written, fsync); "
+        "ours fsyncs at every flush (1 s, its crash-safety guarantee), so its zero-drop rate is "
+        "bounded by the disk's sustained write rate; the MCAP sink only fills the page cache "
+        "(fsync once at the end), so it is bounded by memory until the kernel throttles dirty "
+        "pages")
     table.notes.append(
         f"targets: ours >= 5 x Lero ({'met' if ours >= 5 else 'MISSED'}; aim 10 x: "
         f"{'met' if ours >= 10 else 'not reached'}); ours >= MCAP sink "
