@@ -38,7 +38,11 @@ MIB = 1024 * KIB
 GIB = 1024 * MIB
 SIZES = (10 * KIB, 100 * KIB, 200 * KIB, 600 * KIB, MIB, 4 * MIB, 6 * MIB, 10 * MIB)
 TOTAL = 250 * MIB
-TESTDATA = Path(__file__).resolve().parents[2] / "shared" / "testdata"
+_BESIDE = Path(__file__).resolve().parents[2] / "shared" / "testdata"
+TESTDATA = Path(
+    os.environ.get("SENSORVAULT_TESTDATA")
+    or (_BESIDE if _BESIDE.is_dir() else "/work/shared/testdata")
+)
 T0 = 1_700_000_000 * 1_000_000_000
 
 Messages = list[bytes]

@@ -18,10 +18,7 @@ from recorder.bag_source import BagSource
 from recorder.envelope import Encoding, Envelope
 from recorder.errors import SourceError
 from recorder.router import MessageRouter
-
-TESTDATA = Path("/work/shared/testdata")
-LUMINAR = TESTDATA / "embag_luminar_pointcloud.bag"
-TILT = TESTDATA / "plotjuggler_tilt_laser.bag"
+from tests.testdata import LUMINAR, TILT
 
 
 class FakeIngest:

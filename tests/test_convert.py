@@ -15,10 +15,7 @@ from recorder import convert, imagesize, layout
 from recorder import ros_types as rt
 from recorder.envelope import Encoding, Envelope
 from recorder.errors import DecodeError
-
-TESTDATA = Path("/work/shared/testdata")
-LUMINAR = TESTDATA / "embag_luminar_pointcloud.bag"
-TILT = TESTDATA / "plotjuggler_tilt_laser.bag"
+from tests.testdata import LUMINAR, TILT
 
 
 def roundtrip(msg: object, msgtype: str, ros1: bool = False) -> object:

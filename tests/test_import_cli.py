@@ -18,10 +18,7 @@ from rosbags.highlevel import AnyReader
 from recorder import layout
 from recorder import ros_types as rt
 from recorder.h5reader import ProjectReader
-
-TESTDATA = Path("/work/shared/testdata")
-LUMINAR = TESTDATA / "embag_luminar_pointcloud.bag"
-TILT = TESTDATA / "plotjuggler_tilt_laser.bag"
+from tests.testdata import LUMINAR, TILT
 
 
 def sensorvault(*args: str | Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:

@@ -20,8 +20,8 @@ from server.tf import quat_to_matrix
 from server.vault import Vault, matrix_to_quaternion
 from tests.seerep_fixture import write_seerep_file
 from tests.server_data import write_scene
+from tests.testdata import TESTDATA
 
-TESTDATA = Path("/work/shared/testdata")
 BAGS = ["embag_luminar_pointcloud.bag", "plotjuggler_tilt_laser.bag"]
 SEEREP_UUID = "9d3b5e0a-1c2f-4a6b-8e7d-0f1a2b3c4d5e"
 
