@@ -352,6 +352,19 @@ def rows_to_table(rows: list[tuple[Any, ...]], dtype: np.dtype) -> np.ndarray:
     return table
 
 
+def refuse_nul(what: str, texts: Iterable[str]) -> None:
+    """ValueError (a bad message, nothing written) when a text field holds a NUL character:
+    HDF5 variable-length strings cannot store one, and failing inside the write would stop
+    the whole recording."""
+    for text in texts:
+        if "\x00" in text:
+            raise ValueError(f"{what}: text {text[:40]!r} contains a NUL character; refused")
+
+
+def _label_texts(labels: Iterable[Label]) -> list[str]:
+    return [t for lb in labels for t in (lb.category, lb.name, lb.instance_uuid)]
+
+
 # ---------------------------------------------------------------- the writer
 @dataclass(slots=True)
 class _TfSeries:
@@ -602,6 +615,7 @@ class ProjectWriter:
 
     # ------------------------------------------------------------ messages
     def write_intrinsics(self, ci: CameraIntrinsics) -> None:
+        refuse_nul("camera intrinsics", (ci.header.frame_id, ci.distortion_model))
         with H5_LOCK:
             self._ensure_open()
             self._check_space(1024)
@@ -645,6 +659,11 @@ class ProjectWriter:
         )
 
     def write_image(self, img: Image) -> None:
+        refuse_nul(
+            "image",
+            (img.header.frame_id, img.encoding, img.compressed_format,
+             img.camera_intrinsics_uuid, *_label_texts(img.labels)),
+        )  # fmt: skip
         data = _as_u8(img.data)
         packed = should_pack(int(data.size), self._pack_below, bool(img.labels))
         with H5_LOCK:
@@ -722,6 +741,10 @@ class ProjectWriter:
             self._add_labels_locked(uid, KIND_IMAGE, img.labels, gid)
 
     def write_pointcloud(self, pc: PointCloud) -> None:
+        refuse_nul(
+            "point cloud",
+            (pc.header.frame_id, *(f.name for f in pc.fields), *_label_texts(pc.labels)),
+        )
         data = _as_u8(pc.data)
         with H5_LOCK:
             self._ensure_open()
@@ -780,6 +803,7 @@ class ProjectWriter:
 
     def write_transform(self, tf: Transform) -> None:
         """Buffer one transform row; rows reach the file at the next flush (or close)."""
+        refuse_nul("transform", (tf.parent, tf.child))
         parent = L.normalize_frame(tf.parent)
         child = L.normalize_frame(tf.child)
         key = (parent, child, bool(tf.static))
@@ -844,6 +868,7 @@ class ProjectWriter:
         """Append labels to an image or point cloud written earlier in this file."""
         if kind not in _KIND_GROUP:
             raise WriterError(f"label kind must be 'image' or 'pointcloud', got {kind!r}")
+        refuse_nul("labels", _label_texts(labels))
         with H5_LOCK:
             self._ensure_open()
             uid = L.canonical_uuid(data_uuid)

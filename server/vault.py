@@ -300,6 +300,8 @@ class Vault:
         for lb in labels:
             if not lb.name:
                 raise InvalidArgument("a label name must not be empty")
+            if "\x00" in lb.name or "\x00" in cat:
+                raise InvalidArgument(f"label {lb.name[:40]!r} contains a NUL character")
             instance = project_uuid(lb.instance_uuid, "instance") if lb.instance_uuid else ""
             conf = float(lb.confidence)
             if not math.isnan(conf) and not 0.0 <= conf <= 1.0:

@@ -1097,9 +1097,13 @@ def zenoh_garbage(work: Path, n: int, seed: int) -> Outcome:
             for i in range(n):
                 for msgtype, topic in topics.items():
                     valid = fz.VALID_CDR[msgtype]
-                    kind = ("valid", "random", "truncated", "bitflip")[i % 4]
+                    kind = ("valid", "random", "truncated", "bitflip", "nul")[i % 5]
                     if kind == "valid":
                         payload = valid
+                    elif kind == "nul":  # valid CDR, a NUL inside the frame id string
+                        payload = valid.replace(b"cam\x00", b"c\x00m\x00", 1).replace(
+                            b"lidar\x00", b"li\x00ar\x00", 1
+                        ).replace(b"a\x00", b"\x00\x00", 1)
                     elif kind == "random":
                         payload = rng.randbytes(rng.randint(0, 600))
                     elif kind == "truncated":
@@ -1138,7 +1142,10 @@ def zenoh_garbage(work: Path, n: int, seed: int) -> Outcome:
         if got.get("written", 0) + got.get("skipped", 0) + got.get("bad", 0) != total:
             problems.append(f"{topic}: outcomes do not add up: {got}")
         # random bytes and truncations can never decode; bit flips may or may not
-        if got.get("bad", 0) < counts.get("random", 0) + counts.get("truncated", 0):
+        must_be_bad = counts.get("random", 0) + counts.get("truncated", 0)
+        if "detection" not in topic:  # a detection's frame id is matched, never stored
+            must_be_bad += counts.get("nul", 0)
+        if got.get("bad", 0) + got.get("skipped", 0) < must_be_bad:
             problems.append(f"{topic}: only {got.get('bad')} bad")
         bad += got.get("bad", 0)
         written += got.get("written", 0)

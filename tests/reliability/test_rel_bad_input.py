@@ -103,3 +103,35 @@ def test_upload_check_accepts_packed_small_images(tmp_path: Path) -> None:
                 Image(str(uuid.uuid4()), Header(i + 1, "cam"), 4, 4, "mono8", False, 4, data)
             )
     assert len(check_upload(path).images) == 5
+
+
+def test_a_nul_in_a_text_field_refuses_that_message_only(tmp_path: Path) -> None:
+    import uuid
+
+    import numpy as np
+
+    from recorder.h5reader import ProjectReader
+    from recorder.h5writer import ProjectWriter
+    from recorder.model import Header, Image, Label, PointCloud, PointField, Transform
+
+    project = str(uuid.uuid4())
+    path = tmp_path / f"{project}.h5"
+    pixels = np.zeros(16, np.uint8)
+    with ProjectWriter(path, project_uuid=project, name="p", frame_id="map") as w:
+        bad = [
+            lambda: w.write_image(Image(str(uuid.uuid4()), Header(1, "c\x00m"), 4, 4, "mono8",
+                                        False, 4, pixels)),
+            lambda: w.write_image(Image(str(uuid.uuid4()), Header(1, "cam"), 4, 4, "mono8",
+                                        False, 4, pixels, labels=[Label("c", "x\x00")])),
+            lambda: w.write_pointcloud(PointCloud(str(uuid.uuid4()), Header(1, "lidar"), 1, 1,
+                [PointField("x\x00", 0, 7, 1)], False, 4, 4, np.zeros(4, np.uint8), True,
+                np.zeros(6, np.float32))),
+            lambda: w.write_transform(Transform(1, "map", "b\x00ase", (0, 0, 0), (0, 0, 0, 1))),
+        ]  # fmt: skip
+        for call in bad:
+            with pytest.raises(ValueError, match="NUL"):
+                call()
+        w.write_image(Image(str(uuid.uuid4()), Header(2, "cam"), 4, 4, "mono8", False, 4, pixels))
+    with ProjectReader(path) as r:
+        assert r.info().closed_cleanly and len(r.image_uuids()) == 1
+        assert r.pointcloud_uuids() == [] and r.transforms() == []
