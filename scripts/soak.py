@@ -31,8 +31,8 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-for folder in (ROOT / "tests" / "reliability", ROOT / "tests"):
-    sys.path.insert(0, str(folder))
+for folder in (ROOT / "tests", ROOT / "tests" / "reliability", ROOT):
+    sys.path.insert(0, str(folder))  # this checkout's code first, whatever is installed
 
 import faults  # noqa: E402  (tests/reliability/faults.py: the case functions)
 
