@@ -69,6 +69,9 @@ def free_port() -> int:
 def clean_env(**extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k != "SENSORVAULT_TOKEN"}
     env.setdefault("GRPC_VERBOSITY", "NONE")
+    # subprocesses run this checkout's code, whatever the editable install points at
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
     env.update(extra)
     return env
 
