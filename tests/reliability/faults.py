@@ -471,6 +471,17 @@ def _restart(procs: Procs, old: Proc, data: Path, port: int) -> tuple[Proc, str]
 
 
 # ---------------------------------------------------------------- case 3: server killed
+def _wait_for_partial(incoming: Path, timeout: float) -> None:
+    """Wait (bounded) until a partial upload in ``incoming`` holds at least one byte."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for part in incoming.glob("*.part"):
+            with contextlib.suppress(OSError):
+                if part.stat().st_size > 0:
+                    return
+        time.sleep(0.01)
+
+
 def server_kill_handoff(work: Path, kills: int, seed: int) -> Outcome:
     """``kill -9`` of the server at ``kills`` seeded moments of one handoff; it is restarted
     each time and the client resumes; the project must arrive whole and be served."""
@@ -496,6 +507,10 @@ def server_kill_handoff(work: Path, kills: int, seed: int) -> Outcome:
             state["sent"] += 1
             if at and state["sent"] >= at[0]:
                 at.pop(0)
+                # Kill only once the server holds some bytes of this upload (on a loaded
+                # machine it can lag many chunks behind the client), so the case tests a
+                # resume and not a restart from zero.
+                await asyncio.to_thread(_wait_for_partial, data / ".incoming", 10.0)
                 state["proc"], _ = await asyncio.to_thread(
                     _restart, procs, state["proc"], data, port
                 )
