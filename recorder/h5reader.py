@@ -68,13 +68,19 @@ def describe_open_error(path: str | os.PathLike[str], err: BaseException) -> str
     return f"{path}: cannot open HDF5 file: {text.splitlines()[0] if text else err!r}"
 
 
-def open_h5_readonly(path: str | os.PathLike[str]) -> h5py.File:
-    """Open ``path`` 'r' with specific LayoutErrors for the usual bad inputs (call locked)."""
+def require_file(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a Path; LayoutError when it is missing or a directory."""
     p = Path(path)
     if not p.exists():
         raise LayoutError(f"{p}: no such file")
     if p.is_dir():
         raise LayoutError(f"{p}: is a directory, not an HDF5 file")
+    return p
+
+
+def open_h5_readonly(path: str | os.PathLike[str]) -> h5py.File:
+    """Open ``path`` 'r' with specific LayoutErrors for the usual bad inputs (call locked)."""
+    p = require_file(path)
     try:
         if not h5py.is_hdf5(os.fspath(p)):
             raise LayoutError(f"{p}: not an HDF5 file")

@@ -36,7 +36,7 @@ import numpy as np
 from recorder import layout as L
 from recorder.errors import LayoutError, RecoverError
 from recorder.h5lock import H5_LOCK
-from recorder.h5reader import ProjectReader, describe_open_error
+from recorder.h5reader import ProjectReader, describe_open_error, require_file
 from recorder.h5writer import open_crash_safe, write_summary_table
 from recorder.superblock import clear_status_flags, read_superblock
 
@@ -130,11 +130,7 @@ def _h5clear(path: Path) -> bool:
 
 def recover(path: str | os.PathLike[str]) -> RecoverResult:
     """Repair ``path`` in place; see the module docstring."""
-    p = Path(path)
-    if not p.exists():
-        raise LayoutError(f"{p}: no such file")
-    if p.is_dir():
-        raise LayoutError(f"{p}: is a directory, not an HDF5 file")
+    p = require_file(path)
     try:
         sb = read_superblock(p)
     except OSError as err:
