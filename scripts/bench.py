@@ -119,15 +119,16 @@ def experiments(quick: bool, workdir: Path | None) -> dict[str, Callable[[Callab
             sizes=(300,), repeats=1, n_queries=10, grpc_queries=3, workdir=workdir, log=log)
         out["handoff"] = lambda log: handoff(16, 1, workdir, log)
         out["live"] = lambda log: bench_live.run(multiples=(1,), seconds=1, workdir=workdir,
-                                                 log=log)
+                                                 log=log, storages=("disk",))
     else:
         out["fig4"] = lambda log: bench_fig4.run(runs=10, workdir=workdir, log=log)
         out["convert"] = lambda log: bench_convert.run(seconds=60, repeats=2, workdir=workdir,
                                                        log=log)
         out["server"] = lambda log: bench_server.run(workdir=workdir, log=log)
         out["handoff"] = lambda log: handoff(300, 3, workdir, log)
-        out["live"] = lambda log: bench_live.run(multiples=(1, 2, 3, 5, 8, 10), seconds=30,
-                                                 workdir=workdir, log=log)
+        out["live"] = lambda log: bench_live.run(multiples=(1, 2, 3, 5, 8, 10, 12),
+                                                 seconds=30, workdir=workdir, log=log,
+                                                 disk_multiples=(1, 2, 3, 5))
     return out
 
 

@@ -12,10 +12,17 @@ publisher is done:
   the raw CDR messages with Python mcap, chunked and uncompressed (its fastest indexed mode).
   A baseline for this benchmark, not a product feature.
 
+The sink has the recorder's durability policy: it fsyncs every ``--fsync-interval`` seconds
+(1 s, the recorder's default flush interval), so both are bounded by the same disk.
+
 A rate passes when every published message was received and stored (no drop in the queue,
-no sequence gap upstream). Each sink climbs the ladder until its first failure. The offered
-rate is checked too: ``publish MiB/s`` is what the simulator achieved (on 2 cores the
-publisher competes with the sink for CPU).
+no sequence gap upstream). The two sinks run side by side: at each rate ours, then the MCAP
+sink, and each stops climbing at its first failure. The offered rate is checked too:
+``publish MiB/s`` is what the simulator achieved (on 2 cores the publisher competes with the
+sink for CPU).
+
+Each ladder runs once per storage: ``disk`` (the benchmark's work folder, the disk a robot
+would record to) and ``tmpfs`` (``/dev/shm``: no disk below, so the software's own limit).
 """
 
 from __future__ import annotations
@@ -65,8 +72,11 @@ class _Item:
     nbytes: int
 
 
-def mcap_sink_main(connect: str, out: Path) -> int:
-    """Record every topic into ``out`` until SIGINT/SIGTERM; print counters as JSON."""
+def mcap_sink_main(connect: str, out: Path, fsync_interval: float = 1.0) -> int:
+    """Record every topic into ``out`` until SIGINT/SIGTERM; print counters as JSON.
+
+    Like the recorder, the sink makes what it wrote durable every ``fsync_interval`` seconds
+    (``<= 0``: only at the end)."""
     from mcap.writer import CompressionType
     from mcap.writer import Writer as McapWriter
 
@@ -97,7 +107,12 @@ def mcap_sink_main(connect: str, out: Path) -> int:
             w = McapWriter(f, compression=CompressionType.NONE)
             w.start(profile="ros2", library="bench mcap sink")
             channels: dict[str, int] = {}
+            next_sync = time.monotonic() + fsync_interval
             while True:
+                if fsync_interval > 0 and time.monotonic() >= next_sync:
+                    f.flush()
+                    os.fsync(f.fileno())
+                    next_sync = time.monotonic() + fsync_interval
                 item = queue.get(timeout=0.2)
                 if item is None:
                     if queue.drained():
@@ -214,51 +229,80 @@ def disk_probe(folder: Path, mib: int = 256) -> float:
     return mib / seconds
 
 
+STORAGES = ("disk", "tmpfs")
+SINKS = ("ours", "mcap sink")
+
+
+def _storage_dir(storage: str, workdir: Path | None) -> Path:
+    if storage == "tmpfs":
+        shm = Path("/dev/shm")
+        if not shm.is_dir():
+            raise SystemExit("bench_live: /dev/shm is not available for the tmpfs ladder")
+        return Path(tempfile.mkdtemp(prefix="bench_live_", dir=shm))
+    return Path(tempfile.mkdtemp(prefix="bench_live_", dir=workdir))
+
+
 def run(
     multiples: tuple[float, ...] = (1, 2, 5, 8, 10, 15),
     seconds: float = 30.0,
     workdir: Path | None = None,
     log: Callable[[str], None] = print,
+    storages: tuple[str, ...] = STORAGES,
+    disk_multiples: tuple[float, ...] | None = None,
 ) -> tuple[list[Table], list[object]]:
-    base = Path(tempfile.mkdtemp(prefix="bench_live_", dir=workdir))
+    """Climb the ladder per storage, ours and the MCAP sink side by side at each rate.
+
+    ``disk_multiples`` (default: ``multiples``) is the ladder on the disk, which a throttled
+    VM disk usually ends early."""
     table = Table(
         "live_recording",
         f"Live recording over Zenoh (loopback, {seconds:g} s per rate): Lero load = 3 x 15 Hz "
-        f"x 640x480 rgb8 = {LERO_MIB_S:.0f} MiB/s of images (+ CameraInfo, /tf 50 Hz)",
-        ["sink", "x Lero", "cameras x rate x resolution", "offered MiB/s", "published MiB/s",
-         "publisher max late s", "messages", "lost", "queue peak MiB", "zero drops"],
+        f"x 640x480 rgb8 = {LERO_MIB_S:.0f} MiB/s of images (+ CameraInfo, /tf 50 Hz); both "
+        "sinks fsync every second",
+        ["storage", "sink", "x Lero", "cameras x rate x resolution", "offered MiB/s",
+         "published MiB/s", "publisher max late s", "messages", "lost", "queue peak MiB",
+         "zero drops"],
     )
-    best: dict[str, float] = {}
-    disk = disk_probe(base)
-    try:
-        for sink in ("ours", "mcap sink"):
-            best[sink] = 0.0
-            for m in multiples:
-                r = run_rate(sink, m, seconds, base)
-                table.add(sink, m, r["config"], r["offered_mib_s"], r["published_mib_s"],
-                          r["max_late_s"], r["published"], r["lost"], r["queue_peak_mib"],
-                          "yes" if r["ok"] else "no")
-                log(f"  live {sink} {m:g} x: published {r['published_mib_s']:.0f} MiB/s, "
-                    f"lost {r['lost']}")
-                if not r["ok"]:
+    summary: list[str] = []
+    for storage in storages:
+        base = _storage_dir(storage, workdir)
+        ladder_here = disk_multiples if storage == "disk" and disk_multiples else multiples
+        best = {sink: 0.0 for sink in SINKS}
+        failed: set[str] = set()
+        try:
+            disk = disk_probe(base)
+            for m in ladder_here:
+                for sink in SINKS:
+                    if sink in failed:
+                        continue
+                    r = run_rate(sink, m, seconds, base)
+                    table.add(storage, sink, m, r["config"], r["offered_mib_s"],
+                              r["published_mib_s"], r["max_late_s"], r["published"], r["lost"],
+                              r["queue_peak_mib"], "yes" if r["ok"] else "no")
+                    log(f"  live {storage} {sink} {m:g} x: published "
+                        f"{r['published_mib_s']:.0f} MiB/s, lost {r['lost']}")
+                    if r["ok"]:
+                        best[sink] = m
+                    else:
+                        failed.add(sink)
+                if len(failed) == len(SINKS):
                     break
-                best[sink] = m
-    finally:
-        shutil.rmtree(base, ignore_errors=True)
-    ours, other = best["ours"], best["mcap sink"]
+        finally:
+            shutil.rmtree(base, ignore_errors=True)
+        ours, other = best["ours"], best["mcap sink"]
+        top = "" if len(failed) == len(SINKS) else f" (the ladder ended at {ladder_here[-1]:g} x)"
+        summary.append(
+            f"{storage}: write+fsync probe {disk:.0f} MiB/s (256 MiB); highest zero-drop rate: "
+            f"ours {ours:g} x Lero ({ours * LERO_MIB_S:.0f} MiB/s), MCAP sink {other:g} x "
+            f"({other * LERO_MIB_S:.0f} MiB/s){top}; targets: ours >= 5 x Lero "
+            f"({'met' if ours >= 5 else 'MISSED'}; aim 10 x: "
+            f"{'met' if ours >= 10 else 'not reached'}), ours >= MCAP sink "
+            f"({'met' if ours >= other else 'MISSED'})")
+    table.notes.extend(summary)
     table.notes.append(
-        f"highest zero-drop rate: ours {ours:g} x Lero ({ours * LERO_MIB_S:.0f} MiB/s), MCAP sink "
-        f"{other:g} x ({other * LERO_MIB_S:.0f} MiB/s)")
-    table.notes.append(
-        f"disk probe before the ladder: {disk:.0f} MiB/s sustained (256 MiB written, fsync); "
-        "ours fsyncs at every flush (1 s, its crash-safety guarantee), so its zero-drop rate is "
-        "bounded by the disk's sustained write rate; the MCAP sink only fills the page cache "
-        "(fsync once at the end), so it is bounded by memory until the kernel throttles dirty "
-        "pages")
-    table.notes.append(
-        f"targets: ours >= 5 x Lero ({'met' if ours >= 5 else 'MISSED'}; aim 10 x: "
-        f"{'met' if ours >= 10 else 'not reached'}); ours >= MCAP sink "
-        f"({'met' if ours >= other else 'MISSED'})")
+        "both sinks fsync every second (ours: its flush interval, the crash-safety promise; the "
+        "sink: the same policy, --fsync-interval 1), so on the disk both are bounded by the "
+        "disk's sustained write rate; tmpfs has no disk below and shows the software's limit")
     return [table], []
 
 
@@ -267,8 +311,9 @@ def main() -> int:
     ap.add_argument("--mcap-sink", action="store_true", required=True)
     ap.add_argument("--connect", required=True)
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--fsync-interval", type=float, default=1.0)
     args = ap.parse_args()
-    return mcap_sink_main(args.connect, args.out)
+    return mcap_sink_main(args.connect, args.out, args.fsync_interval)
 
 
 if __name__ == "__main__":
