@@ -136,6 +136,21 @@ def test_query_polygon_limit_and_text_lines(served: tuple[str, Scene, dict]) -> 
     assert [r["uuid"] for r in json_lines(proc.stdout)] == [scene.images[0]]
 
 
+def test_query_sensor_polygon_selects_by_sensor_position(served: tuple[str, Scene, dict]) -> None:
+    # the base drives from x=0 (T0) to x=10 (T0+10 s); the camera sits 1 m above it and the
+    # images are taken every 2 s, so the camera is at x = 0, 2, 4, 6, 8
+    address, scene, _ = served
+    base = ["query", "--server", address, "--json", "--sort-time", "--type", "image"]
+    proc = cli(*base, "--sensor-polygon", "3,-1 7,-1 7,1 3,1", "--sensor-z", "0",
+               "--sensor-height", "2")
+    assert proc.returncode == 0, proc.stderr
+    assert [r["uuid"] for r in json_lines(proc.stdout)] == scene.images[2:4]
+    proc = cli(*base, "--sensor-polygon", "3,-1 7,-1 7,1 3,1", "--sensor-z", "1.5",
+               "--sensor-height", "2")  # above the camera
+    assert proc.returncode == 0, proc.stderr
+    assert json_lines(proc.stdout) == []
+
+
 def test_projects_command(served: tuple[str, Scene, dict]) -> None:
     address, scene, _ = served
     proc = cli("projects", "--server", address, "--json")
@@ -184,6 +199,8 @@ def test_label_then_query(served: tuple[str, Scene, dict]) -> None:
         (["--from", "yesterday", "--to", "5"], "ISO-8601"),
         (["--polygon", "0,0 1,0 x", "--z", "0", "--height", "1"], "not x,y"),
         (["--label", "justaname"], "CATEGORY=NAME"),
+        (["--sensor-polygon", "0,0 1,0 1,1"], "--sensor-polygon needs --sensor-z"),
+        (["--sensor-z", "1"], "--sensor-z and --sensor-height need --sensor-polygon"),
         (["--limit", "4294967296"], "--limit must be between 0 and 4294967295"),
         (["--limit", "-1"], "--limit must be between 0"),
     ],

@@ -32,6 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=float, default=None, help="prism height (>= 0)")
     parser.add_argument("--fully-inside", action="store_true", help="extent within the prism")
     parser.add_argument(
+        "--sensor-polygon", metavar='"x,y x,y x,y ..."', default=None,
+        help="the sensor's origin (camera or lidar position) lies in this xy polygon",
+    )
+    parser.add_argument("--sensor-z", type=float, default=None, help="sensor prism bottom")
+    parser.add_argument("--sensor-height", type=float, default=None, help="sensor prism height")
+    parser.add_argument(
         "--from", dest="from_", action="append", default=[], metavar="T",
         help="interval start: integer ns or ISO-8601 (pairs with the next --to)",
     )
@@ -55,7 +61,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def parse_polygon(text: str, z: float | None, height: float | None) -> Polygon:
+def parse_polygon(
+    text: str, z: float | None, height: float | None, flag: str = "--polygon",
+    z_flag: str = "--z", height_flag: str = "--height",
+) -> Polygon:
     """``"x,y x,y x,y"`` with ``--z`` and ``--height`` -> Polygon (validated by the server)."""
     vertices = []
     for token in text.split():
@@ -65,9 +74,9 @@ def parse_polygon(text: str, z: float | None, height: float | None) -> Polygon:
                 raise ValueError
             vertices.append((float(parts[0]), float(parts[1])))
         except ValueError:
-            raise UsageError(f"--polygon vertex {token!r} is not x,y") from None
+            raise UsageError(f"{flag} vertex {token!r} is not x,y") from None
     if z is None or height is None:
-        raise UsageError("--polygon needs --z and --height")
+        raise UsageError(f"{flag} needs {z_flag} and {height_flag}")
     return Polygon(vertices=tuple(vertices), z=z, height=height)
 
 
@@ -99,6 +108,10 @@ def parse_labels(values: list[str]) -> tuple[LabelFilter, ...]:
 def build_query(args: argparse.Namespace) -> Query:
     if args.polygon is None and (args.z is not None or args.height is not None):
         raise UsageError("--z and --height need --polygon")
+    if args.sensor_polygon is None and (
+        args.sensor_z is not None or args.sensor_height is not None
+    ):
+        raise UsageError("--sensor-z and --sensor-height need --sensor-polygon")
     if not 0 <= args.limit <= UINT32_MAX:
         raise UsageError(f"--limit must be between 0 and {UINT32_MAX}, got {args.limit}")
     return Query(
@@ -106,6 +119,11 @@ def build_query(args: argparse.Namespace) -> Query:
         kind=_KINDS[args.type] if args.type else None,
         polygon=parse_polygon(args.polygon, args.z, args.height) if args.polygon else None,
         fully_inside=args.fully_inside,
+        sensor_polygon=(
+            parse_polygon(args.sensor_polygon, args.sensor_z, args.sensor_height,
+                          "--sensor-polygon", "--sensor-z", "--sensor-height")
+            if args.sensor_polygon else None
+        ),
         intervals=parse_intervals(args.from_, args.to),
         labels=parse_labels(args.label),
         must_have_all_labels=args.all_labels,
