@@ -52,6 +52,15 @@ from recorder import layout as L
 from recorder.errors import DiskFullError, LayoutError, WriterError
 from recorder.h5lock import H5_LOCK
 from recorder.h5packed import append_block
+from recorder.journal import (
+    JournalAppender,
+    block_record,
+    image_record,
+    intrinsics_record,
+    labels_record,
+    pointcloud_record,
+    tf_record,
+)
 from recorder.model import CameraIntrinsics, Image, Label, PointCloud, Transform
 from recorder.packing import PackBuffer, should_pack, summary_rows
 from recorder.superblock import clear_status_flags, read_superblock
@@ -157,12 +166,15 @@ _DCPL = _untimed(h5p.DATASET_CREATE)  # contiguous (the default), no filters, no
 _GCPL = _untimed(h5p.GROUP_CREATE)
 
 
-def _raw_dataset(gid: Any, name: str, data: np.ndarray) -> None:
-    """A contiguous, unfiltered uint8 1-D dataset holding ``data``."""
+def _raw_dataset(gid: Any, name: str, data: np.ndarray) -> int | None:
+    """A contiguous, unfiltered uint8 1-D dataset holding ``data``; returns the file offset
+    of its raw bytes (None when empty), which the journal records."""
     space = h5s.create_simple((data.size,))
     dset = h5d.create(gid, name.encode(), _Types.U8, space, dcpl=_DCPL)
     if data.size:
         dset.write(h5s.ALL, h5s.ALL, data)
+        return dset.get_offset()
+    return None
 
 
 def _header_attrs(gid: Any, stamp_ns: int, frame_id: str, seq: int) -> None:
@@ -423,9 +435,14 @@ class ProjectWriter:
         part: int = 0,
         disk_reserve: int | None = DEFAULT_DISK_RESERVE,
         pack_below: int = L.DEFAULT_PACK_BELOW,
+        journal: bool = True,
     ) -> None:
         """``pack_below``: images without labels whose payload is smaller than this many
-        bytes go to the packed small-image store (``recorder.layout``); 0 = off."""
+        bytes go to the packed small-image store (``recorder.layout``); 0 = off.
+
+        ``journal``: keep the sidecar journal ``<path>.journal`` (``recorder.journal``) from
+        which ``sensorvault recover`` rebuilds every flushed message even when a kill tore
+        the file's metadata inside a flush; removed at clean close."""
         self._path = Path(path)
         self._pack_below = max(0, int(pack_below))
         self._pack = PackBuffer()
@@ -451,6 +468,11 @@ class ProjectWriter:
         self._tf_taken: dict[bool, set[str]] = {False: set(), True: set()}
         self._devnull_fd: int | None = None
         self._space: tuple[int, int, int, int] | None = None  # size, free, limit, at _bytes
+        self._journal: JournalAppender | None = None
+        self._jpending: list[bytes] = []  # journal records of messages since the last flush
+        self._jblocks = 0  # packed blocks journaled
+        self._jstrings = 0  # packed-store strings journaled
+        self._raw_at: int | None = None  # file offset of the last raw dataset written
         if self._path.exists():
             raise WriterError(f"{self._path}: file exists; the writer never overwrites a file")
         with H5_LOCK:
@@ -480,10 +502,27 @@ class ProjectWriter:
                 ):
                     self._g[gname] = h5g.create(root, gname.encode())
                 self._flush_locked()
+                if journal:
+                    self._journal = JournalAppender(
+                        L.journal_path(self._path),
+                        {
+                            "project_uuid": self._project_uuid,
+                            "name": name,
+                            "frame_id": frame_id,
+                            "mission": mission,
+                            "part": int(part),
+                            "pack_below": self._pack_below,
+                            "started_ns": int(np.asarray(self._f.attrs[L.ATTR_STARTED_NS])),
+                            "file": self._path.name,
+                            "layout": L.LAYOUT_VERSION,
+                        },
+                    )
             except BaseException as err:
                 self._abandon()
                 with contextlib.suppress(OSError):
                     self._path.unlink()
+                if self._journal is not None:
+                    self._journal.remove()
                 if isinstance(err, OSError) and is_disk_full(err):
                     raise DiskFullError(f"{self._path}: no space to create the file") from err
                 if isinstance(err, (OSError, ValueError)):
@@ -595,6 +634,8 @@ class ProjectWriter:
 
     def _abandon(self) -> None:
         self._closed = True
+        if self._journal is not None:
+            self._journal.close()  # kept: the file did not close cleanly
         with contextlib.suppress(Exception):
             for gid in getattr(self, "_g", {}).values():
                 gid.close()
@@ -620,6 +661,8 @@ class ProjectWriter:
             self._ensure_open()
             self._check_space(1024)
             self._guard("camera intrinsics", lambda: self._write_intrinsics(ci))
+            if self._journal is not None:
+                self._jpending.append(intrinsics_record(ci))
             self._messages += 1
             self._since_flush += 1
 
@@ -673,6 +716,8 @@ class ProjectWriter:
                 self._guard("image", lambda: self._pack_image(img, data))
             else:
                 self._guard("image", lambda: self._write_image(img, data))
+                if self._journal is not None:
+                    self._jpending.append(image_record(img, self._raw_at, int(data.size)))
             self._messages += 1
             self._since_flush += 1
             self._bytes += int(data.size)
@@ -723,7 +768,7 @@ class ProjectWriter:
         _a_str(gid, L.ATTR_CAMERA_INTRINSICS_UUID, img.camera_intrinsics_uuid)
         if img.compressed_format:
             _a_str(gid, L.ATTR_FORMAT, img.compressed_format)
-        _raw_dataset(gid, L.DATASET_RAWDATA, data)
+        self._raw_at = _raw_dataset(gid, L.DATASET_RAWDATA, data)
         intr = img.camera_intrinsics_uuid
         self._image_rows.append(
             (
@@ -750,6 +795,8 @@ class ProjectWriter:
             self._ensure_open()
             self._check_space(data.size)
             self._guard("point cloud", lambda: self._write_pointcloud(pc, data))
+            if self._journal is not None:
+                self._jpending.append(pointcloud_record(pc, self._raw_at, int(data.size)))
             self._messages += 1
             self._since_flush += 1
             self._bytes += int(data.size)
@@ -787,7 +834,7 @@ class ProjectWriter:
         if bbox.size != 6:
             raise WriterError(f"point cloud {uid}: boundingbox needs 6 values, got {bbox.size}")
         _a_arr(gid, L.ATTR_BOUNDINGBOX, _Types.F32, bbox)
-        _raw_dataset(gid, L.DATASET_POINTS, data)
+        self._raw_at = _raw_dataset(gid, L.DATASET_POINTS, data)
         self._pc_rows.append(
             (
                 uid.encode(),
@@ -881,6 +928,8 @@ class ProjectWriter:
             if self._kinds.get(uid) != kind:
                 raise WriterError(f"{self._path}: no {kind} {uid} in this file")
             self._guard("labels", lambda: self._add_labels_locked(uid, kind, labels))
+            if self._journal is not None and labels:
+                self._jpending.append(labels_record(uid, kind, labels))
 
     def _add_labels_locked(
         self, uid: str, kind: str, labels: Sequence[Label], gid: Any = None
@@ -910,12 +959,49 @@ class ProjectWriter:
             self._guard("flush", self._flush_locked)
 
     def _flush_locked(self) -> None:
+        tf_records = self._journal_tf()  # before the pending rows are written (and cleared)
         self._write_pending_packed()
         self._write_pending_tf()
         os.fsync(self._fd)  # raw data first
         self._f.flush()
         os.fsync(self._fd)
         self._since_flush = 0
+        if self._journal is not None:
+            # after the fsync: every journaled message's raw bytes are durable, and a kill
+            # inside a later H5Fflush cannot touch them (the file never reuses space)
+            records = self._jpending
+            self._jpending = []
+            records.extend(self._journal_blocks())
+            records.extend(tf_records)
+            self._journal.append(records)
+
+    def _journal_tf(self) -> list[bytes]:
+        if self._journal is None:
+            return []
+        series = [s for s in self._tf.values() if s.pending]
+        return [tf_record(s.parent, s.child, s.static, s.pending) for s in series]
+
+    def _journal_blocks(self) -> list[bytes]:
+        """Records of the packed blocks written since the last flush (per block, not per
+        image: rows, new strings and the block payload's offset in the file)."""
+        out = []
+        strings = self._pack.strings
+        while self._jblocks < len(self._packed_rows):
+            rows = self._packed_rows[self._jblocks]
+            self._jblocks += 1
+            block = int(rows[L.COL_BLOCK][0])
+            grp = h5g.open(self._f.id, L.PACKED_IMAGES.encode())
+            dset = h5d.open(grp, L.packed_blob_name(block).encode())
+            nbytes = int(dset.get_space().get_simple_extent_dims()[0])
+            codes = [int(rows[c].max()) for c in L.PACKED_STRING_FIELDS]
+            first = self._jstrings
+            last = max(first, max(codes) + 1)
+            self._jstrings = last
+            out.append(
+                block_record(block, dset.get_offset() if nbytes else None, nbytes, first, rows,
+                             strings[first:last])
+            )  # fmt: skip
+        return out
 
     def close(self, stats: dict[str, Any] | None = None) -> None:
         """Write the summary tables and root attributes, flush and close. Idempotent."""
@@ -949,6 +1035,8 @@ class ProjectWriter:
         self._g = {}
         self._f.close()
         self._closed = True
+        if self._journal is not None:
+            self._journal.remove()  # the file is complete and fsynced (by _flush_locked)
 
     def __enter__(self) -> ProjectWriter:
         return self

@@ -20,8 +20,10 @@ Labels live as five datasets per category inside an image or point cloud group.
 
 from __future__ import annotations
 
+import os
 import re
 import uuid as uuid_mod
+from pathlib import Path
 from typing import Final
 
 import h5py
@@ -34,6 +36,11 @@ TOPIC_TF_STATIC: Final = "/tf_static"
 
 # ---------------------------------------------------------------- file identity
 FILE_SUFFIX: Final = ".h5"
+# Append-only sidecar journal of a file being written (``recorder.journal``): ``<file>.journal``.
+# While it exists the file is not finished (handoff --watch skips it); removed at clean close.
+JOURNAL_SUFFIX: Final = ".journal"
+# What ``sensorvault recover`` keeps beside a file it rebuilt from its journal.
+DAMAGED_SUFFIX: Final = ".damaged"
 
 # Root attributes (SEEREP).
 ATTR_PROJECT_NAME: Final = "projectname"
@@ -268,6 +275,12 @@ def canonical_uuid(value: str) -> str:
     if isinstance(value, str) and _CANONICAL_UUID.fullmatch(value):
         return value  # already canonical (the writer's hot path): skip parsing
     return str(uuid_mod.UUID(value))
+
+
+def journal_path(path: str | os.PathLike[str]) -> Path:
+    """The journal of project file ``path``: ``<path>.journal`` beside it."""
+    p = Path(path)
+    return p.with_name(p.name + JOURNAL_SUFFIX)
 
 
 def project_uuid_from_filename(name: str) -> str | None:

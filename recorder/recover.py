@@ -59,6 +59,11 @@ class RecoverResult:
     quarantined: list[str] = field(default_factory=list)  # original paths set aside
     dropped: list[str] = field(default_factory=list)  # damaged metadata: left unreachable
     tf_rows_dropped: int = 0
+    journal: str = ""  # "" (none), "verified" (repair kept all), "rebuilt" (replayed)
+    journal_messages: int = 0  # messages the journal holds
+    damaged_copy: str = ""  # the damaged original kept beside a rebuilt file
+    salvaged_extra: int = 0  # messages carried over beyond the journal
+    journal_lost: list[str] = field(default_factory=list)  # journaled, raw bytes unreadable
 
     @property
     def messages_kept(self) -> int:
@@ -129,8 +134,18 @@ def _h5clear(path: Path) -> bool:
 
 
 def recover(path: str | os.PathLike[str]) -> RecoverResult:
-    """Repair ``path`` in place; see the module docstring."""
+    """Repair ``path`` in place; see the module docstring (and :mod:`recorder.rebuild` for
+    files with a journal)."""
     p = require_file(path)
+    if L.journal_path(p).exists():
+        from recorder.rebuild import recover_with_journal
+
+        return recover_with_journal(p, repair)
+    return repair(p)
+
+
+def repair(p: Path) -> RecoverResult:
+    """The repair in place (steps 1-4 of the module docstring), journal or not."""
     try:
         sb = read_superblock(p)
     except OSError as err:
@@ -352,7 +367,7 @@ def _rebuild_without(f: h5py.File, top: str, bad: set[str]) -> bool:
 
 
 def _count(r: ProjectReader, result: RecoverResult) -> None:
-    result.images = len(r.image_uuids())
+    result.images = len(r.image_uuids()) + len(r.packed_image_uuids())
     result.pointclouds = len(r.pointcloud_uuids())
     result.intrinsics = len(r.intrinsics_uuids())
     series = r.transforms()

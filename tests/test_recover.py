@@ -46,10 +46,11 @@ WRITER = textwrap.dedent(
     from recorder.h5writer import ProjectWriter
     from recorder.model import (CameraIntrinsics, Header, Image, PointCloud, PointField,
                                 Transform)
-    path, size, loops, every, kinds = sys.argv[1:6]
+    path, size, loops, every, kinds, journal = sys.argv[1:7]
     size, loops, every = int(size), int(loops), int(every)
+    # pack_below=0: these tests damage and inspect the SEEREP groups of the images
     w = ProjectWriter(path, project_uuid=os.path.basename(path)[:-3], name="crash",
-                      frame_id="map")
+                      frame_id="map", pack_below=0, journal=journal == "journal")
     ci = CameraIntrinsics(str(uuid.uuid4()), Header(1, "cam"), 480, 640, "plumb_bob",
                           np.zeros(5), np.array([500., 0, 320, 0, 500, 240, 0, 0, 1]),
                           np.eye(3).ravel(), np.zeros(12))
@@ -75,10 +76,15 @@ WRITER = textwrap.dedent(
 )
 
 
-def writer_cmd(tmp_path: Path, path: Path, size: int, loops: int, every: int, kinds: str) -> list:
+def writer_cmd(
+    tmp_path: Path, path: Path, size: int, loops: int, every: int, kinds: str, journal: bool = False
+) -> list:
+    """The crash writer; without its journal by default (these tests check the repair in
+    place; ``tests/test_journal.py`` covers recover with a journal)."""
     script = tmp_path / "crash_writer.py"
     script.write_text(WRITER)
-    return [sys.executable, str(script), str(path), str(size), str(loops), str(every), kinds]
+    return [sys.executable, str(script), str(path), str(size), str(loops), str(every), kinds,
+            "journal" if journal else "-"]  # fmt: skip
 
 
 def new_file(tmp_path: Path) -> Path:
@@ -118,9 +124,8 @@ def h5tools_ok(path: Path) -> None:
 def message_count(path: Path) -> int:
     with ProjectReader(path) as r:
         tf_rows = sum(len(s.stamps_ns) for s in r.transforms())
-        return (
-            len(r.image_uuids()) + len(r.pointcloud_uuids()) + len(r.intrinsics_uuids()) + tf_rows
-        )
+        images = len(r.image_uuids()) + len(r.packed_image_uuids())
+        return images + len(r.pointcloud_uuids()) + len(r.intrinsics_uuids()) + tf_rows
 
 
 def sha(path: Path) -> str:
@@ -144,7 +149,7 @@ def test_no_metadata_reaches_the_disk_between_flushes(tmp_path: Path) -> None:
     """A copy taken between flushes is exactly the last flush (with libhdf5's default
     metadata cache, a copy after these 3000 unflushed messages does not even open)."""
     path = new_file(tmp_path)
-    w = ProjectWriter(path, project_uuid=path.stem, name="s", frame_id="map")
+    w = ProjectWriter(path, project_uuid=path.stem, name="s", frame_id="map", pack_below=0)
     data = np.ones(1000, np.uint8)
 
     def img(i: int) -> Image:
@@ -471,7 +476,7 @@ def test_disk_full_keeps_what_was_flushed(tmp_path: Path, reserve: str) -> None:
     assert "disk full" in out["error"]
     assert out["flushed"] >= 5
     with ProjectReader(path) as r:
-        kept = len(r.image_uuids())
+        kept = len(r.image_uuids()) + len(r.packed_image_uuids())
         closed = r.info().closed_cleanly
     if reserve == "default":
         # refused before writing: the file was closed cleanly with every accepted message
