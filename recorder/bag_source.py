@@ -1,12 +1,15 @@
 """Messages from recorded bags: ROS 1 ``.bag`` files, rosbag2 folders, ``.db3`` or ``.mcap``.
 
-:class:`BagSource` reads with rosbags' ``AnyReader`` in a worker thread and hands one
-:class:`~recorder.envelope.Envelope` per message to ``await ingest.put(env)`` (a file source
-waits for room and never drops). Payloads stay raw: CDR for rosbag2, ROS 1 bytes for
-``.bag`` files, with the type name normalized to ROS 2 style and ``recv_ns`` = the bag's log
-time. A supported type whose definition in the bag differs from the recorder's (another
-vision_msgs revision, a custom CameraInfo fork) is decoded with the bag's own definition and
-handed over as an already-built message object (``Encoding.OBJECT``).
+:class:`BagSource` reads with rosbags' ``AnyReader`` (ROS 1 chunks sliced without copies by
+:mod:`recorder.rosbag1_raw`) in a worker thread and hands one
+:class:`~recorder.envelope.Envelope` per message to the session's queue (a file source waits
+for room and never drops). Payloads stay raw: CDR for rosbag2, ROS 1 bytes for ``.bag``
+files, with the type name normalized to ROS 2 style and ``recv_ns`` = the bag's log time;
+only ROS 1 sensor_msgs/Image messages are parsed in the reading thread, into a message
+object whose pixels are a slice of the bag (``Encoding.OBJECT``). A supported type whose
+definition in the bag differs from the recorder's (another vision_msgs revision, a custom
+CameraInfo fork) is decoded with the bag's own definition and handed over as an
+already-built message object (``Encoding.OBJECT``).
 """
 
 from __future__ import annotations
@@ -20,9 +23,9 @@ from typing import Any, Protocol
 
 from rosbags.highlevel import AnyReader
 
-from recorder import ros_types
+from recorder import convert, ros_types, rosbag1_raw
 from recorder.envelope import Encoding, Envelope
-from recorder.errors import SourceError
+from recorder.errors import DecodeError, SourceError
 
 # Envelopes per hand-over from the reading thread to the event loop.
 _BATCH = 64
@@ -34,6 +37,10 @@ class IngestLike(Protocol):
     def offer(self, env: Envelope) -> bool: ...
 
     async def put(self, env: Envelope) -> bool | None: ...
+
+
+class BlockingIngest(Protocol):
+    def put_blocking(self, env: Envelope, halt: threading.Event | None = None) -> bool: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,6 +68,17 @@ def _connection_matches(conn: Any, reader: AnyReader, msgtype: str) -> bool:
         except Exception:
             return False
     return digest == ros_types.ros1_md5(msgtype)
+
+
+def _ros1_messages(reader: AnyReader, conns: Sequence[Any]) -> Iterator[tuple[Any, int, Any]]:
+    """The selected connections' raw messages of every ROS 1 bag of ``reader``, merged in
+    log-time order the way AnyReader merges them (bags grouped by reader)."""
+    by_owner: dict[int, tuple[Any, list[Any]]] = {}
+    for c in sorted(conns, key=lambda x: id(x.owner)):
+        by_owner.setdefault(id(c.owner), (c.owner, []))[1].append(c)
+    return rosbag1_raw.merge_messages(
+        rosbag1_raw.messages(owner, owned) for owner, owned in by_owner.values()
+    )
 
 
 class BagSource:
@@ -152,30 +170,49 @@ class BagSource:
 
     # ------------------------------------------------------------ reading
     def envelopes(self, stop: threading.Event | None = None) -> Iterator[Envelope]:
-        """Every selected message as an Envelope, in log-time order (blocking; a thread)."""
+        """Every selected message as an Envelope, in log-time order (blocking; a thread).
+
+        ROS 1 bags are read by :mod:`recorder.rosbag1_raw` (chunks sliced without copies);
+        their sensor_msgs/Image messages are parsed here, in the reading thread, into
+        :class:`~recorder.convert.RawImageMsg` objects whose pixels are a slice of the bag
+        (``Encoding.OBJECT``); the other messages are handed on as their ROS 1 bytes.
+        """
         reader = self._open()
         try:
             conns = [c for c in reader.connections if c.topic in self._selected]
             if not conns:
                 return
-            meta: dict[int, tuple[str, bool]] = {}
+            meta: dict[int, tuple[str, bool, bool]] = {}
             for c in conns:
                 msgtype = ros_types.normalize_msgtype(c.msgtype)
-                meta[id(c)] = (msgtype, not _connection_matches(c, reader, msgtype))
+                matches = _connection_matches(c, reader, msgtype)
+                fast_image = not reader.is2 and matches and msgtype == ros_types.IMAGE
+                meta[id(c)] = (msgtype, not matches, fast_image)
             raw_encoding = Encoding.CDR if reader.is2 else Encoding.ROS1
+            stream: Iterator[tuple[Any, int, Any]] = (
+                reader.messages(connections=conns) if reader.is2 else _ros1_messages(reader, conns)
+            )
             try:
-                for conn, t_ns, raw in reader.messages(connections=conns):
+                for conn, t_ns, raw in stream:
                     if stop is not None and stop.is_set():
                         return
-                    msgtype, as_object = meta[id(conn)]
+                    msgtype, as_object, fast_image = meta[id(conn)]
                     payload: object = raw
                     encoding = raw_encoding
-                    if as_object:
+                    if fast_image:
+                        try:
+                            payload = convert.image_from_ros1_bytes(raw)
+                            encoding = Encoding.OBJECT
+                        except DecodeError:
+                            payload = bytes(raw)  # rosbags decides (the router counts it bad)
+                    elif as_object:
                         try:
                             payload = reader.deserialize(raw, conn.msgtype)
                             encoding = Encoding.OBJECT
                         except Exception:
-                            payload = raw  # the router counts it as bad
+                            payload = bytes(raw)  # the router counts it as bad
+                    elif not isinstance(raw, bytes):
+                        payload = bytes(raw)
                     yield Envelope(
                         topic=conn.topic,
                         msgtype=msgtype,
@@ -194,9 +231,14 @@ class BagSource:
     async def run(self, ingest: IngestLike, stop: asyncio.Event) -> int:
         """Read every selected message into ``ingest`` until done or ``stop`` is set.
 
-        Returns the number of envelopes handed over. Raises SourceError when the bag
-        cannot be read.
+        With an ingest that offers ``put_blocking`` (the session's :class:`Ingest`), the
+        reading thread hands each message straight to the queue; otherwise batches of
+        messages hop through the event loop to ``await ingest.put(env)``. Returns the
+        number of envelopes handed over. Raises SourceError when the bag cannot be read.
         """
+        put_blocking = getattr(ingest, "put_blocking", None)
+        if put_blocking is not None:
+            return await self._run_direct(put_blocking, stop)
         loop = asyncio.get_running_loop()
         # Unbounded on purpose: ``room`` limits the batches in flight to _BACKLOG.
         batches: asyncio.Queue[list[Envelope] | BaseException | None] = asyncio.Queue()
@@ -271,4 +313,33 @@ class BagSource:
                 await asyncio.sleep(0.01)
             if not thread_done.cancelled():
                 thread_done.exception()
+        return sent
+
+    async def _run_direct(self, put_blocking: Any, stop: asyncio.Event) -> int:
+        """The reading thread puts every envelope itself; the loop only watches ``stop``."""
+        halt = threading.Event()
+        sent = 0
+
+        def worker() -> None:
+            nonlocal sent
+            for env in self.envelopes(halt):
+                if not put_blocking(env, halt):
+                    return
+                sent += 1
+
+        thread_done = asyncio.ensure_future(asyncio.to_thread(worker))
+        stop_wait = asyncio.ensure_future(stop.wait())
+        try:
+            await asyncio.wait({thread_done, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            halt.set()
+            stop_wait.cancel()
+            # The worker sees the halt flag within one put slice.
+            while not thread_done.done():
+                await asyncio.sleep(0.01)
+        err = thread_done.exception() if not thread_done.cancelled() else None
+        if err is not None:
+            if isinstance(err, SourceError):
+                raise err
+            raise SourceError(f"error while reading bag: {err}") from err
         return sent

@@ -11,7 +11,9 @@ numeric ``id`` vs ``hypothesis.class_id``); every converter accepts both.
 from __future__ import annotations
 
 import math
+import struct
 import uuid as uuid_mod
+from dataclasses import dataclass
 from typing import Any, Final
 
 import numpy as np
@@ -82,6 +84,77 @@ def image_from_ros(msg: Any, uuid: str) -> Image:
         is_bigendian=bool(msg.is_bigendian),
         step=step,
         data=data,
+    )
+
+
+# ---------------------------------------------------------------- raw ROS 1 Image
+_U32: Final = struct.Struct("<I")
+_HEADER_NUMS: Final = struct.Struct("<IiI")  # seq, stamp sec (int32 as rosbags), nsec
+_SIZE: Final = struct.Struct("<II")  # height, width
+_STEP: Final = struct.Struct("<BII")  # is_bigendian, step, data length
+
+
+@dataclass(frozen=True, slots=True)
+class RawStamp:
+    sec: int
+    nanosec: int
+
+
+@dataclass(frozen=True, slots=True)
+class RawHeader:
+    seq: int
+    stamp: RawStamp
+    frame_id: str
+
+
+@dataclass(frozen=True, slots=True)
+class RawImageMsg:
+    """A sensor_msgs/Image parsed by hand: the fields :func:`image_from_ros` reads, with
+    ``data`` a slice of the raw message (no copy)."""
+
+    header: RawHeader
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: memoryview
+
+
+def _ros1_string(raw: memoryview, pos: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(raw, pos)
+    pos += 4
+    if pos + n > len(raw):
+        raise DecodeError("ROS 1 string runs past the end of the message")
+    return str(raw[pos : pos + n], "utf-8"), pos + n
+
+
+def image_from_ros1_bytes(raw: bytes | memoryview) -> RawImageMsg:
+    """Parse a ROS 1 sensor_msgs/Image (the Noetic definition) without copying its pixels.
+
+    Accepts exactly what rosbags' deserializer accepts (the message must be consumed to
+    its last byte, strings UTF-8); anything else is a :class:`DecodeError`.
+    """
+    mv = raw if isinstance(raw, memoryview) else memoryview(raw)
+    try:
+        seq, sec, nsec = _HEADER_NUMS.unpack_from(mv, 0)
+        frame_id, pos = _ros1_string(mv, 12)
+        height, width = _SIZE.unpack_from(mv, pos)
+        encoding, pos = _ros1_string(mv, pos + 8)
+        bigendian, step, size = _STEP.unpack_from(mv, pos)
+    except (struct.error, UnicodeDecodeError) as err:
+        raise DecodeError(f"cannot decode a ROS 1 Image: {err}") from err
+    pos += 9
+    if pos + size != len(mv):
+        raise DecodeError(f"ROS 1 Image of {len(mv)} bytes holds {size} data bytes at offset {pos}")
+    return RawImageMsg(
+        header=RawHeader(seq, RawStamp(sec, nsec), frame_id),
+        height=height,
+        width=width,
+        encoding=encoding,
+        is_bigendian=bigendian,
+        step=step,
+        data=mv[pos:],
     )
 
 

@@ -4,6 +4,8 @@
   it never blocks; when the queue is full the message is counted as dropped.
 - :meth:`Ingest.put` is for file and synthetic sources running on the event loop: it waits
   for room without blocking the loop, so nothing is ever dropped.
+- :meth:`Ingest.put_blocking` is the same for a source's own reading thread (a bag import
+  hands each message straight from its reader thread to the writer thread's queue).
 
 Once the queue is closed (the session is stopping) messages are ignored and not counted.
 With ``topics`` given, messages of other topics are ignored too (not counted; both methods
@@ -13,6 +15,7 @@ return True: handled by not recording them) -- for sources that cannot filter th
 from __future__ import annotations
 
 import asyncio
+import threading
 from collections.abc import Collection
 
 from recorder.byte_queue import ByteQueue, QueueClosed
@@ -66,3 +69,19 @@ class Ingest:
             if ok:
                 self.stats.count_received(env.topic, env.nbytes)
                 return True
+
+    def put_blocking(self, env: Envelope, halt: threading.Event | None = None) -> bool:
+        """Enqueue from a worker thread, waiting for room (never drops). False when the
+        queue is closed or ``halt`` is set while waiting (the message is then not counted)."""
+        if self.topics is not None and env.topic not in self.topics:
+            return True
+        while True:
+            try:
+                ok = self.queue.put(env, _PUT_SLICE_S)
+            except QueueClosed:
+                return False
+            if ok:
+                self.stats.count_received(env.topic, env.nbytes)
+                return True
+            if halt is not None and halt.is_set():
+                return False

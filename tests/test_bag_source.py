@@ -159,11 +159,30 @@ def test_ros1_bag_made_here(tmp_path: Path) -> None:
     run(src, ingest)
     sink = FakeSink()
     router = MessageRouter(sink)
+    sent = {(r.topic, r.t_ns): r.msg for r in recs}
+    images = 0
     for e in ingest.items:
-        assert e.encoding is Encoding.ROS1
+        if e.msgtype == rt.IMAGE:  # parsed in the reading thread, pixels not copied
+            assert e.encoding is Encoding.OBJECT
+            assert isinstance(e.payload, convert.RawImageMsg)
+            assert isinstance(e.payload.data, memoryview)
+            got = convert.image_from_ros(e.payload, "u")
+            want = convert.image_from_ros(sent[(e.topic, e.recv_ns)], "u")
+            assert got.header == want.header and got.header.seq == want.header.seq
+            assert (got.height, got.width, got.step, got.encoding, got.is_bigendian) == (
+                want.height,
+                want.width,
+                want.step,
+                want.encoding,
+                want.is_bigendian,
+            )
+            assert bytes(got.data) == bytes(want.data) and len(got.data) > 0
+            images += 1
+        else:
+            assert e.encoding is Encoding.ROS1 and isinstance(e.payload, bytes)
         router.route(e)
     counts = router.close()
-    assert counts.bad == 0
+    assert counts.bad == 0 and images == 3
     assert len(sink.images) == 6 and len(sink.intrinsics) == 1
     assert {(t.parent, t.child) for t in sink.transforms if t.static} == {
         ("base_link", bm.CAMERA_FRAME),
@@ -328,3 +347,66 @@ def test_cancelled_run_finishes_cleanly() -> None:
         return task.cancelled(), len(ingest.items)
 
     assert asyncio.run(main()) == (True, 3)
+
+
+# ---------------------------------------------------------------- the raw ROS 1 reader
+def _rosbags_messages(paths: list[Path]) -> list[tuple[str, int, bytes]]:
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader(paths, default_typestore=rt.ROS1_TYPESTORE) as reader:
+        return [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+
+
+def _raw_messages(paths: list[Path]) -> list[tuple[str, int, bytes]]:
+    from rosbags.highlevel import AnyReader
+
+    from recorder.bag_source import _ros1_messages
+
+    with AnyReader(paths, default_typestore=rt.ROS1_TYPESTORE) as reader:
+        return [
+            (c.topic, t, bytes(raw)) for c, t, raw in _ros1_messages(reader, reader.connections)
+        ]
+
+
+@pytest.mark.parametrize("compression", [None, "BZ2", "LZ4"])
+def test_raw_ros1_reader_gives_what_rosbags_gives(tmp_path: Path, compression: str | None) -> None:
+    from rosbags.rosbag1 import Writer as Writer1
+
+    recs = bm.camera_scene(3, ros1=True)
+    path = tmp_path / "c.bag"
+    writer = Writer1(path)
+    if compression is not None:
+        writer.set_compression(getattr(Writer1.CompressionFormat, compression))
+    writer.chunk_threshold = 3000  # several chunks, some holding a single message
+    with writer:
+        conns: dict[str, object] = {}
+        for rec in recs:
+            if rec.topic not in conns:
+                conns[rec.topic] = writer.add_connection(
+                    rec.topic, rec.msgtype, typestore=rt.ROS1_TYPESTORE
+                )
+            writer.write(conns[rec.topic], rec.t_ns, bm.serialize(rec, ros1=True))
+    want = _rosbags_messages([path])
+    assert len(want) == len(recs)
+    assert _raw_messages([path]) == want
+
+
+def test_raw_ros1_reader_real_bags_and_merge() -> None:
+    for paths in ([TILT], [LUMINAR], [LUMINAR, TILT]):
+        assert _raw_messages(paths) == _rosbags_messages(paths)
+
+
+def test_truncated_ros1_chunk_is_source_error(tmp_path: Path) -> None:
+    from rosbags.highlevel import AnyReader
+
+    from recorder import rosbag1_raw
+
+    recs = bm.camera_scene(2, ros1=True)
+    path = bm.write_ros1_bag(tmp_path / "t.bag", recs)
+    with AnyReader([path], default_typestore=rt.ROS1_TYPESTORE) as reader:
+        owner = reader.connections[0].owner
+        first = min(owner.chunks)
+        info = owner.chunks[first]
+        owner.chunks[first] = info._replace(datasize=10)  # the index claims a tiny chunk
+        with pytest.raises(SourceError, match="truncated"):
+            list(rosbag1_raw.messages(owner, owner.connections))

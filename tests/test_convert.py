@@ -402,3 +402,30 @@ def test_bad_category_is_value_error() -> None:
     with pytest.raises(ValueError):
         convert.labels_from_detections(msg, "///")
     assert layout.label_category_name("/a/b") == "a_b"
+
+
+def test_ros1_image_parsed_by_hand_matches_rosbags() -> None:
+    from recorder.envelope import Encoding, Envelope
+
+    msg = rt.ROS1_TYPESTORE.types[rt.IMAGE](
+        header=bm.header(1_700_000_000_123_456_789, "/cam", True, 7),
+        height=3,
+        width=5,
+        encoding="rgb8",
+        is_bigendian=0,
+        step=16,  # a padded row
+        data=np.arange(48, dtype=np.uint8),
+    )
+    raw = bytes(rt.ROS1_TYPESTORE.serialize_ros1(msg, rt.IMAGE))
+    ref = rt.deserialize(Envelope("/i", rt.IMAGE, raw, Encoding.ROS1, 0, len(raw)))
+    got = convert.image_from_ros1_bytes(memoryview(raw))
+    a, b = convert.image_from_ros(got, "u"), convert.image_from_ros(ref, "u")
+    assert a.header == b.header and a.header.seq == b.header.seq == 7
+    assert (a.width, a.height, a.step, a.encoding, a.is_bigendian) == (
+        b.width, b.height, b.step, b.encoding, b.is_bigendian
+    )  # fmt: skip
+    assert bytes(a.data) == bytes(b.data) and a.data.size == 3 * b.step
+    assert np.shares_memory(a.data, np.frombuffer(raw, np.uint8))  # pixels not copied
+    for bad in (raw[:-1], raw + b"\0", raw[:10], raw[:12] + b"\xff\xff\xff\xff" + raw[16:]):
+        with pytest.raises(DecodeError):
+            convert.image_from_ros1_bytes(bad)
