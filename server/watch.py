@@ -4,10 +4,11 @@ A recording is handed off once it is *closed* -- the recorder set ``layout.ATTR_
 and the superblock no longer says "open for writing" (the probe that finds this out lives in
 ``server.commands.handoff``) -- and it is *settled*: its size and mtime did not change between
 two polls, or it was last modified at least ``settle_ns`` ago. A file that is still being
-written is never picked. What was handed off is remembered in ``DIR/.sensorvault-handoff.json``
-by name, size and mtime; a file that changed since (same name, other size or mtime) is a
-candidate again, and the server decides (same content -> one project; other content ->
-ALREADY_EXISTS).
+written is never picked, nor one with a journal beside it (``layout.journal_path``: its writer
+never finished; ``sensorvault recover`` completes it). What was handed off is remembered in
+``DIR/.sensorvault-handoff.json`` by name, size and mtime; a file that changed since (same
+name, other size or mtime) is a candidate again, and the server decides (same content -> one
+project; other content -> ALREADY_EXISTS).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ class FileFacts:
     size: int
     mtime_ns: int
     closed: bool
+    journaled: bool = False  # a writer's journal lies beside it: not finished
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,7 +60,7 @@ def to_hand_off(
     """Names (sorted) of closed, settled recordings not yet handed off in their current form."""
     picked = []
     for facts in seen:
-        if not is_recording_name(facts.name) or not facts.closed:
+        if not is_recording_name(facts.name) or not facts.closed or facts.journaled:
             continue
         before = previous.get(facts.name)
         unchanged = (

@@ -107,7 +107,8 @@ def facts_of(path: Path) -> FileFacts | None:
         st = path.stat()
     except OSError:
         return None
-    return FileFacts(path.name, st.st_size, st.st_mtime_ns, is_closed(path))
+    journaled = layout.journal_path(path).exists()
+    return FileFacts(path.name, st.st_size, st.st_mtime_ns, is_closed(path), journaled)
 
 
 def recordings_in(folder: Path) -> Iterator[Path]:
