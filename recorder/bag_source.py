@@ -140,7 +140,9 @@ class BagSource:
 
     def _open(self) -> AnyReader:
         try:
-            reader = AnyReader(self.paths, default_typestore=ros_types.TYPESTORE)
+            ros1 = self.paths[0].suffix == ".bag"  # (ROS 1 bags carry their definitions)
+            default = ros_types.ROS1_TYPESTORE if ros1 else ros_types.TYPESTORE
+            reader = AnyReader(self.paths, default_typestore=default)
             reader.open()
         except Exception as err:  # AnyReaderError, FileNotFoundError, yaml / sqlite errors
             names = ", ".join(str(p) for p in self.paths)

@@ -11,7 +11,8 @@ raises :class:`~recorder.errors.DecodeError` -- nothing else -- when the bytes a
 
 from __future__ import annotations
 
-from typing import Final
+import threading
+from typing import TYPE_CHECKING, Final
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
@@ -113,10 +114,34 @@ def _make_store(store: Stores, extra: dict[str, str]) -> Typestore:
     return ts
 
 
-TYPESTORE: Final[Typestore] = _make_store(Stores.ROS2_JAZZY, _VISION_MSGS_ROS2)
-ROS1_TYPESTORE: Final[Typestore] = _make_store(
-    Stores.ROS1_NOETIC, {**_TF2_MSGS_ROS1, **_VISION_MSGS_ROS1}
-)
+# Built on first use (each costs ~0.1 s of start-up; a ROS 1 import never needs the ROS 2
+# one): ``ros_types.TYPESTORE`` / ``ROS1_TYPESTORE`` resolve through the module __getattr__.
+_STORES: dict[str, Typestore] = {}
+_STORES_LOCK = threading.Lock()
+_STORE_RECIPES: Final = {
+    "TYPESTORE": (Stores.ROS2_JAZZY, _VISION_MSGS_ROS2),
+    "ROS1_TYPESTORE": (Stores.ROS1_NOETIC, {**_TF2_MSGS_ROS1, **_VISION_MSGS_ROS1}),
+}
+
+if TYPE_CHECKING:
+    TYPESTORE: Typestore
+    ROS1_TYPESTORE: Typestore
+
+
+def _store(name: str) -> Typestore:
+    ts = _STORES.get(name)
+    if ts is None:
+        with _STORES_LOCK:
+            ts = _STORES.get(name)
+            if ts is None:
+                ts = _STORES[name] = _make_store(*_STORE_RECIPES[name])
+    return ts
+
+
+def __getattr__(name: str) -> Typestore:
+    if name in _STORE_RECIPES:
+        return _store(name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 # ---------------------------------------------------------------- names
 # ROS 1 type names (after adding "/msg/") that became another name in ROS 2.
@@ -154,7 +179,7 @@ def is_supported(msgtype: str) -> bool:
 def rihs01(msgtype: str) -> str:
     """The ROS 2 type hash ``RIHS01_<64 hex>`` of a type in :data:`TYPESTORE`."""
     try:
-        return TYPESTORE.hash_rihs01(normalize_msgtype(msgtype))
+        return _store("TYPESTORE").hash_rihs01(normalize_msgtype(msgtype))
     except Exception as err:  # rosbags raises KeyError / TypesysError for unknown types
         raise DecodeError(f"no type hash for unknown message type {msgtype!r}") from err
 
@@ -162,7 +187,7 @@ def rihs01(msgtype: str) -> str:
 def ros1_md5(msgtype: str) -> str:
     """The ROS 1 MD5 sum of a type in :data:`ROS1_TYPESTORE` ("" when unknown)."""
     try:
-        return ROS1_TYPESTORE.generate_msgdef(normalize_msgtype(msgtype))[1]
+        return _store("ROS1_TYPESTORE").generate_msgdef(normalize_msgtype(msgtype))[1]
     except Exception:
         return ""
 
@@ -189,9 +214,9 @@ def deserialize(env: Envelope, msgtype: str | None = None) -> object:
         payload = bytes(payload)
     try:
         if env.encoding is Encoding.CDR:
-            return TYPESTORE.deserialize_cdr(payload, typename)
+            return _store("TYPESTORE").deserialize_cdr(payload, typename)
         if env.encoding is Encoding.ROS1:
-            return ROS1_TYPESTORE.deserialize_ros1(payload, typename)
+            return _store("ROS1_TYPESTORE").deserialize_ros1(payload, typename)
     except Exception as err:  # SerdeError, KeyError (unknown type), IndexError, ...
         raise DecodeError(f"{env.topic}: cannot decode {typename}: {err}") from err
     raise DecodeError(f"{env.topic}: unknown encoding {env.encoding!r}")
