@@ -1,19 +1,29 @@
 """Experiment 2, the paper's experiment A: converting a Lero-like bag after the mission.
 
 A ROS 1 bag like the Lero robot's (3 cameras x 15 Hz x 640x480 rgb8 with CameraInfo, /tf at
-50 Hz, /tf_static once) is written with rosbags' writer. Then, interleaved per repeat:
+50 Hz, /tf_static once) is written with rosbags' writer and fsynced (it stays in the page
+cache, as after a copy off the robot). Then, interleaved per repeat (A B C D A B C D):
 
 * ``cp`` of the bag (the limit: the bytes must be read and written once);
 * rosbags merely iterating its messages (``AnyReader.messages()``, no deserialization);
 * ``rosbags-convert`` to rosbag2 MCAP;
-* ``sensorvault import`` into a project file.
+* ``sensorvault import`` into a project file;
+* ``sensorvault import`` once more with ``os.fsync`` stubbed out in a wrapper (a measurement
+  only: what the import costs at page-cache speed, like the other tools' ``seconds``).
 
-Each tool runs as a subprocess (except the iteration); its seconds are measured, then its
-output is fsynced (``+ fsync`` column) and deleted. Overhead = seconds / mission seconds.
+What is timed: ``seconds`` = the tool's process from start to exit (its own durability
+included: the import fsyncs at every flush and at close; cp and rosbags-convert do not
+fsync). ``+ fsync s`` = until the output is on disk (the output fsynced after the tool
+exited; for the import that is a no-op). ``no fsync s`` = page-cache speed (cp and rosbags:
+their seconds; the import: the stubbed run). Each tool runs as a subprocess of this
+checkout (PYTHONPATH), started without pyenv shims. The import's ``start s`` = its process
+time minus its session time (interpreter start, imports, opening the bag's index).
+Overhead = seconds / mission seconds.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -36,6 +46,14 @@ NS = 1_000_000_000
 T0 = 1_700_000_000 * NS
 MIB = 1 << 20
 CAMERAS, RATE, WIDTH, HEIGHT, TF_RATE = 3, 15.0, 640, 480, 50.0
+NO_FSYNC = "sensorvault import, os.fsync stubbed"
+PROFILE_NOTE = (
+    "where import time goes (py-spy): see the note in the README / the helper's report"
+)
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "MISSED"
 
 
 def make_lero_bag(path: Path, seconds: float) -> dict[str, float]:
@@ -98,10 +116,33 @@ def _fsync_tree(path: Path) -> None:
             os.close(fd)
 
 
-def _run(cmd: list[str]) -> None:
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+REPO = Path(__file__).resolve().parents[1]
+# The import with os.fsync stubbed out: a measurement of the page-cache speed only.
+_NO_FSYNC = (
+    "import os, sys; os.fsync = lambda fd: None; sys.argv[0] = 'sensorvault'; "
+    "from recorder.cli import main; sys.exit(main())"
+)
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(REPO), *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])]
+    )
+    return env
+
+
+def _exe(name: str) -> str:
+    """The console script next to this interpreter (no pyenv shim in the timing)."""
+    here = Path(sys.executable).parent / name
+    return str(here) if here.exists() else name
+
+
+def _run(cmd: list[str]) -> str:
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=_env())
     if proc.returncode != 0:
         raise SystemExit(f"{cmd[0]} failed: {proc.stderr.strip()[-500:]}")
+    return proc.stdout
 
 
 def iterate(bag: Path) -> int:
@@ -128,29 +169,35 @@ def run(
         log(f"  convert: bag {size / MIB:.0f} MiB, {info['images']:.0f} images, written in "
             f"{info['seconds_to_write']:.1f} s")
         _fsync_tree(bag)
+        importer = [sys.executable, "-m", "recorder.cli", "import", str(bag), "--json", "--out"]
         tools: dict[str, list[str] | None] = {
             "cp of the bag": ["cp", str(bag)],
             "rosbags iterate": None,
-            "rosbags-convert to MCAP": ["rosbags-convert", "--src", str(bag), "--dst-storage",
-                                        "mcap", "--dst"],
-            "sensorvault import": ["sensorvault", "import", str(bag), "--json", "--out"],
+            "rosbags-convert to MCAP": [_exe("rosbags-convert"), "--src", str(bag),
+                                        "--dst-storage", "mcap", "--dst"],
+            "sensorvault import": importer,
+            NO_FSYNC: [sys.executable, "-c", _NO_FSYNC, *importer[3:]],
         }
         secs: dict[str, list[float]] = {n: [] for n in tools}
         synced: dict[str, list[float]] = {n: [] for n in tools}
+        start: list[float] = []
         for _ in range(repeats):
             for name, tool in tools.items():
                 out = base / "out"
                 t0 = time.perf_counter()
                 if tool is None:
                     iterate(bag)
+                    stdout = ""
                 else:
-                    _run([*tool, str(out)])
+                    stdout = _run([*tool, str(out)])
                 t1 = time.perf_counter()
                 if tool is not None:
                     _fsync_tree(out)
                 t2 = time.perf_counter()
                 secs[name].append(t1 - t0)
                 synced[name].append(t2 - t0)
+                if name == "sensorvault import":
+                    start.append(t1 - t0 - float(json.loads(stdout)["duration_s"]))
                 if out.is_dir():
                     shutil.rmtree(out)
                 elif out.exists():
@@ -160,28 +207,41 @@ def run(
             f"Conversion (experiment A): Lero-like ROS 1 bag, {CAMERAS} cameras x {RATE:.0f} Hz "
             f"x {WIDTH}x{HEIGHT} rgb8 + CameraInfo + tf, {seconds:.0f} s mission, "
             f"{info['images']:.0f} images, {size / MIB:,.0f} MiB; median of {repeats}",
-            ["tool", "seconds", "min", "max", "+ fsync s", "MiB/s", "overhead % of mission",
-             "/ cp"],
+            ["tool", "seconds", "min", "max", "+ fsync s", "no fsync s", "MiB/s",
+             "overhead % of mission", "/ cp"],
         )
-        cp = Spread.of(secs["cp of the bag"]).median
+
+        def med(values: list[float]) -> float:
+            return Spread.of(values).median
+
+        cp = med(secs["cp of the bag"])
         for name in tools:
+            if name == NO_FSYNC:
+                continue
             sp = Spread.of(secs[name])
-            table.add(name, sp.median, sp.lo, sp.hi, Spread.of(synced[name]).median,
+            page = med(secs[NO_FSYNC] if name == "sensorvault import" else secs[name])
+            table.add(name, sp.median, sp.lo, sp.hi, med(synced[name]), page,
                       size / MIB / sp.median, 100 * sp.median / seconds, sp.median / cp)
-        imp = Spread.of(secs["sensorvault import"]).median
-        conv = Spread.of(secs["rosbags-convert to MCAP"]).median
+        imp, imp_page = med(secs["sensorvault import"]), med(secs[NO_FSYNC])
+        conv = med(secs["rosbags-convert to MCAP"])
+        conv_synced = med(synced["rosbags-convert to MCAP"])
+        cp_synced = med(synced["cp of the bag"])
         table.notes.append(
-            f"targets: import <= 1.5 x cp: {imp / cp:.2f} x "
-            f"({'met' if imp <= 1.5 * cp else 'MISSED'}); "
-            f"faster than rosbags-convert: {conv / imp:.2f} x "
-            f"({'met' if imp < conv else 'MISSED'})")
+            f"targets, page-cache speed (no fsync anywhere): import <= 1.5 x cp: "
+            f"{imp_page / cp:.2f} x ({_met(imp_page <= 1.5 * cp)}); faster than "
+            f"rosbags-convert: {conv / imp_page:.2f} x ({_met(imp_page < conv)})")
+        table.notes.append(
+            f"targets, durable (until the output is on disk): import {imp:.2f} s vs cp + fsync "
+            f"{cp_synced:.2f} s = {imp / cp_synced:.2f} x ({_met(imp <= 1.5 * cp_synced)}); vs "
+            f"rosbags-convert + fsync {conv_synced:.2f} s: {conv_synced / imp:.2f} x "
+            f"({_met(imp < conv_synced)})")
+        table.notes.append(
+            f"the disk: cp + fsync wrote the bag at {size / MIB / cp_synced:,.0f} MiB/s; the "
+            f"import's own start (interpreter, imports, bag index) {med(start):.2f} s of its "
+            f"{imp:.2f} s; 'no fsync s' of the import = the same import with os.fsync stubbed "
+            f"out (a measurement, not a mode)")
         table.notes.append("paper: 26.43 s for a 4 min mission (+11 %), C++ on 8 cores")
-        table.notes.append(
-            "where import time goes (py-spy, 10 s bag): ~0.7 s process start and imports, "
-            "then rosbags reading the bag (Python read + copy per message) ~30 %, the HDF5 "
-            "rawdata writes ~30 %, per-message groups/attributes and CDR handling the rest; "
-            "cp copies in the kernel at page-cache speed, which a Python pipeline that reads, "
-            "decodes and writes every message cannot approach")
+        table.notes.append(PROFILE_NOTE)
         return [table], []
     finally:
         shutil.rmtree(base, ignore_errors=True)
