@@ -280,7 +280,7 @@ def project_messages(path: Path) -> dict[str, int]:
     from recorder.h5reader import ProjectReader
 
     with ProjectReader(path) as r:
-        images = r.image_uuids()
+        images = r.image_uuids() + r.packed_image_uuids()
         clouds = r.pointcloud_uuids()
         for u in images:
             r.read_image(u, True)
@@ -390,11 +390,14 @@ def _power_cuts(path: Path, rng: random.Random, n: int, folder: Path) -> list[Pa
     folder.mkdir(parents=True, exist_ok=True)
     lo = min(sb.stored_eof, size)
     copies = []
+    journal = layout.journal_path(path)
     for k in range(n):
         cut = rng.randint(lo, size) if size > lo else lo
         dst = folder / f"{k}-{path.name}"
         shutil.copyfile(path, dst)
         os.truncate(dst, cut)
+        if journal.exists():  # a power cut keeps the writer's (fsynced) journal too
+            shutil.copyfile(journal, layout.journal_path(dst))
         copies.append(dst)
     return copies
 

@@ -3,10 +3,10 @@ moments, and power cuts (the file truncated past its last flush); after
 ``sensorvault recover`` every file opens with h5py and h5dump and holds every message the
 recorder reported flushed (its ``--progress`` flush lines).
 
-Here each kill lands right after a flush line (between two flushes: what the writer
-promises). A kill INSIDE a flush can leave /images unreadable (libhdf5 updates the v1 B-tree
-in place before the new symbol-table node is on disk: "bad symbol table node signature");
-``scripts/soak.py`` kills at fully random moments and reports such losses."""
+Each kill lands at a seeded random moment (after the first flush line), so also inside a
+flush: a kill there can tear libhdf5's in-place B-tree / symbol-table rewrite, and recover
+then rebuilds the file from the writer's journal (``recorder.journal``; deterministic
+reproduction in ``tests/test_journal.py``). ``scripts/soak.py`` runs 20 such kills."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ def test_flush_line_format_is_what_the_crash_tests_parse() -> None:
 
 
 def test_recorder_killed_3_times_and_power_cut_loses_nothing_flushed(tmp_path: Path) -> None:
-    out = recorder_kills(tmp_path, KILLS, seed=6, truncations=2, moment="after_flush")
+    out = recorder_kills(tmp_path, KILLS, seed=6, truncations=2, moment="random")
     print(out.line())
     assert out.times == KILLS
     assert out.details["problems"] == []
