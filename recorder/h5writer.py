@@ -14,8 +14,11 @@ Crash safety (checked by ``tests/test_recover.py``): the file is created with
 So after ``kill -9`` the file opens and holds exactly what the last :meth:`ProjectWriter.flush`
 wrote. A flush itself is not atomic: a kill during the few milliseconds libhdf5 spends writing
 metadata can leave the newest group(s) pointing beyond the superblock's end-of-file (seen in
-2 of 150 random kills with a flush after every message); ``sensorvault recover`` drops such
-groups and keeps every message of the completed flushes.
+2 of 150 random kills with a flush after every message), or tear an in-place B-tree /
+symbol-table rewrite so a whole group no longer lists. Therefore the writer keeps a sidecar
+journal (``recorder.journal``, ``<file>.journal``): after each flush's fsync it appends the
+metadata and raw-data offsets of what that flush made durable; ``sensorvault recover``
+rebuilds the file from it when the repair in place misses a journaled message.
 
 Per-message groups, datasets and attributes go through h5py's low-level API
 (``h5g``/``h5d``/``h5a``), about twice as fast as the high-level one

@@ -15,6 +15,10 @@ Steps of :func:`recover`:
 
 A file closed cleanly (or recovered before) with nothing to repair is left unchanged.
 A readable message is never removed.
+
+With the writer's journal beside the file (``<file>.h5.journal``, ``recorder.journal``) the
+repaired file is checked against it and, when the repair fails or misses a journaled
+message, rebuilt from it (``recorder.rebuild``): a kill inside a flush loses nothing flushed.
 """
 
 from __future__ import annotations

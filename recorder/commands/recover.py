@@ -7,7 +7,10 @@ Examples::
 
 Clears the "open for write" marks a killed writer leaves, pads a truncated file, sets aside
 groups that do not read, rewrites the summary tables and marks the file recovered. A file
-that was closed cleanly is left unchanged ("nothing to recover"). See :mod:`recorder.recover`.
+that was closed cleanly is left unchanged ("nothing to recover"). With the writer's journal
+beside the file, every journaled message must survive the repair, else the file is rebuilt
+from the journal and the damaged original kept as ``FILE.damaged`` (:mod:`recorder.rebuild`).
+See :mod:`recorder.recover`.
 """
 
 from __future__ import annotations
