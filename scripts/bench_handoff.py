@@ -1,9 +1,11 @@
 """Handoff throughput beside a plain socket copy of the same file over loopback, same run.
 
-Usage: ``python scripts/bench_handoff.py [--mib 200] [--chunk-mib 4] [--repeat 3]``
+Usage: ``python scripts/bench_handoff.py [--mib 200] [--chunk-mib 4] [--repeat 3]
+[--modes cache,durable] [--cache-dir /dev/shm] [--durable-dir DIR]``
 
-Writes a recorder project of about ``--mib`` MiB (random rgb8 images) into a temp folder,
-then, ``--repeat`` times each:
+Writes a recorder project of about ``--mib`` MiB (random rgb8 images) into a temp folder
+(on the cache dir, so reading it costs the same in every mode), then, ``--repeat`` times,
+interleaved (floors, then socket copy and handoff per mode, and again):
 
 * handoff: ``sensorvault serve`` runs as a separate process on 127.0.0.1 with an empty data
   folder; :class:`server.handoff_client.HandoffClient` streams the file (sha256 first, chunks
@@ -12,18 +14,32 @@ then, ``--repeat`` times each:
   file in a temp folder, fsyncs and acknowledges with one byte; the sender uses
   ``socket.sendfile``;
 * gRPC floor: the same bytes client-streamed in the same chunks to a grpc.aio servicer (a
-  separate process) that only counts them -- what Python gRPC itself costs.
+  separate process) that only counts them -- what Python gRPC itself costs; both processes
+  with the allocator settings the handoff uses (:mod:`server.malloc_tuning`), and once more
+  with glibc's defaults (``floor, glibc defaults``) to show what those settings are worth.
 
-Prints MiB/s for both (median of the runs) and the handoff's parts (client hash, streaming
-and server-side finish).
+Both receivers fsync what they wrote, the same way (write the chunks, one fsync at the end;
+the handoff also fsyncs two directory entries). The modes differ only in where they write:
+
+* ``cache``: a tmpfs folder (``--cache-dir``, default /dev/shm): fsync returns at once, so
+  this is the "to page cache" figure -- the transfer's own cost;
+* ``durable``: a folder on the real disk (``--durable-dir``, default the system temp dir):
+  the fsync waits for the disk, whose throttled write rate then bounds both transfers.
+
+Prints MiB/s (median, min-max of the runs) per mode, the ratio to the socket copy, the
+handoff's parts (client hash, streaming, server-side finish) and the CPU seconds each side
+spent.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
+import resource
+import shutil
 import signal
 import socket
 import statistics
@@ -32,6 +48,7 @@ import sys
 import tempfile
 import time
 import uuid as uuid_mod
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -68,9 +85,12 @@ conn.close()
 
 
 GRPC_SINK = r"""
-import asyncio
+import asyncio, sys
 import grpc
 from server.api.v1 import handoff_pb2, handoff_pb2_grpc
+from server.malloc_tuning import keep_large_buffers
+if sys.argv[1] == "tuned":
+    keep_large_buffers()
 
 class Sink(handoff_pb2_grpc.HandoffServiceServicer):
     async def Upload(self, requests, context):
@@ -115,6 +135,8 @@ def make_project(folder: Path, mib: int) -> Path:
 
 
 def socket_copy(path: Path, workdir: Path) -> float:
+    """Seconds to send ``path`` over a loopback TCP socket to a receiver process that writes
+    it into ``workdir`` and fsyncs it before acknowledging."""
     out = workdir / "copy.bin"
     proc = subprocess.Popen(
         [sys.executable, "-c", RECEIVER, str(out)], stdout=subprocess.PIPE, text=True
@@ -133,17 +155,33 @@ def socket_copy(path: Path, workdir: Path) -> float:
             raise RuntimeError("socket copy incomplete")
         return seconds
     finally:
-        proc.wait(timeout=30)
+        proc.wait(timeout=60)
         out.unlink(missing_ok=True)
 
 
-def grpc_floor(path: Path, chunk: int) -> float:
-    """Seconds to client-stream ``path`` to a servicer that discards it (separate process)."""
+def _proc_cpu(pid: int) -> float:
+    """CPU seconds (user + system, all threads) of a live process."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def grpc_floor(path: Path, chunk: int, tuned: bool = True) -> float:
+    """Seconds to client-stream ``path`` to a servicer that discards it (separate process);
+    ``tuned``: both sides with :func:`server.malloc_tuning.keep_large_buffers` (this process
+    keeps it once applied, so run the untuned floors in a fresh process: see main)."""
     import grpc
 
     from server.api.v1 import handoff_pb2, handoff_pb2_grpc
 
-    proc = subprocess.Popen([sys.executable, "-c", GRPC_SINK], stdout=subprocess.PIPE, text=True)
+    mode = "tuned" if tuned else "default"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", GRPC_SINK, mode], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout is not None
         port = int(proc.stdout.readline())
@@ -171,7 +209,29 @@ def grpc_floor(path: Path, chunk: int) -> float:
         proc.wait(timeout=30)
 
 
+UNTUNED_FLOOR = r"""
+import json, sys
+from pathlib import Path
+sys.path[:0] = [sys.argv[3]]
+from bench_handoff import grpc_floor
+print(json.dumps(grpc_floor(Path(sys.argv[1]), int(sys.argv[2]), tuned=False)))
+"""
+
+
+def grpc_floor_untuned(path: Path, chunk: int) -> float:
+    """:func:`grpc_floor` with glibc's allocator defaults, in a fresh client process."""
+    out = subprocess.run(
+        [sys.executable, "-c", UNTUNED_FLOOR, str(path), str(chunk), str(Path(__file__).parent)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return float(out.stdout.strip().splitlines()[-1])
+
+
 def handoff_once(path: Path, workdir: Path, chunk: int) -> dict[str, float]:
+    """One handoff of ``path`` to a fresh ``sensorvault serve`` whose data folder is in
+    ``workdir``: seconds in total and per part, and the CPU seconds of client and server."""
     data = Path(tempfile.mkdtemp(dir=workdir))
     proc = subprocess.Popen(
         ["sensorvault", "serve", "--data", str(data), "--listen", "127.0.0.1:0", "--json-ready"],
@@ -188,9 +248,11 @@ def handoff_once(path: Path, workdir: Path, chunk: int) -> dict[str, float]:
             if not marks or (len(marks) == 1 and done == total):
                 marks.append(time.perf_counter())
 
+        server_cpu0, client_cpu0 = _proc_cpu(proc.pid), _own_cpu()
         started = time.perf_counter()
         out = asyncio.run(client.handoff(path, progress=progress))
         ended = time.perf_counter()
+        server_cpu, client_cpu = _proc_cpu(proc.pid) - server_cpu0, _own_cpu() - client_cpu0
         if out.bytes_sent != path.stat().st_size or len(marks) != 2:
             raise RuntimeError("not one full upload")
         return {
@@ -198,56 +260,92 @@ def handoff_once(path: Path, workdir: Path, chunk: int) -> dict[str, float]:
             "hash": out.hash_seconds,
             "stream": marks[1] - marks[0],
             "finish": ended - marks[1],
+            "client_cpu": client_cpu,
+            "server_cpu": server_cpu,
         }
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
+        shutil.rmtree(data, ignore_errors=True)
+
+
+@dataclass(frozen=True)
+class Spread:
+    median: float
+    lo: float
+    hi: float
+
+    @classmethod
+    def of(cls, values: list[float]) -> Spread:
+        return cls(statistics.median(values), min(values), max(values))
+
+    def text(self, digits: int = 0) -> str:
+        return f"{self.median:.{digits}f} ({self.lo:.{digits}f}-{self.hi:.{digits}f})"
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--mib", type=int, default=200)
     ap.add_argument("--chunk-mib", type=float, default=4.0)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--modes", default="cache,durable", help="comma list of cache, durable")
+    ap.add_argument("--cache-dir", type=Path, default=Path("/dev/shm"))
+    ap.add_argument("--durable-dir", type=Path, default=Path(tempfile.gettempdir()))
+    ap.add_argument("--no-untuned-floor", action="store_true")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory(prefix="bench_handoff_") as tmp:
-        work = Path(tmp)
+    modes = [m for m in args.modes.split(",") if m]
+    chunk = int(args.chunk_mib * MIB)
+    dirs = {"cache": args.cache_dir, "durable": args.durable_dir}
+    with contextlib.ExitStack() as stack:
+        work = {
+            m: Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="bench_handoff_",
+                                                                    dir=dirs[m])))
+            for m in modes
+        }
+        src = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="bench_handoff_src_",
+                                                                   dir=args.cache_dir)))
         t0 = time.perf_counter()
-        path = make_project(work, args.mib)
+        path = make_project(src, args.mib)
         size = path.stat().st_size
-        print(f"file: {size / MIB:.1f} MiB project written in {time.perf_counter() - t0:.1f} s")
-        sock, hand, floor = [], [], []
-        for _ in range(args.repeat):
-            sock.append(socket_copy(path, work))
-            floor.append(grpc_floor(path, int(args.chunk_mib * MIB)))
-            hand.append(handoff_once(path, work, int(args.chunk_mib * MIB)))
         mib = size / MIB
-        s_med = statistics.median(sock)
-        h_med = statistics.median(h["total"] for h in hand)
-        st_med = statistics.median(h["stream"] for h in hand)
-        print(
-            f"plain socket copy (sendfile -> recv_into+write+fsync): median {s_med:.3f} s "
-            f"= {mib / s_med:.0f} MiB/s   runs {[round(mib / s) for s in sock]}"
-        )
-        f_med = statistics.median(floor)
-        print(
-            f"gRPC floor (client-streaming the bytes to a servicer that drops them): median "
-            f"{f_med:.3f} s = {mib / f_med:.0f} MiB/s   runs {[round(mib / s) for s in floor]}"
-        )
-        print(
-            f"handoff end to end (sha256 + stream + verify/place/index): median {h_med:.3f} s "
-            f"= {mib / h_med:.0f} MiB/s   runs {[round(mib / h['total']) for h in hand]}"
-        )
-        print(
-            f"  of which streaming only: median {st_med:.3f} s = {mib / st_med:.0f} MiB/s; "
-            f"client sha256 {statistics.median(h['hash'] for h in hand):.3f} s; "
-            f"server finish {statistics.median(h['finish'] for h in hand):.3f} s"
-        )
-        print(
-            f"handoff / socket copy (end to end): {s_med / h_med:.2f}; "
-            f"streaming only: {s_med / st_med:.2f}  (chunk {args.chunk_mib} MiB, "
-            f"{os.cpu_count()} cores)"
-        )
+        print(f"file: {mib:.1f} MiB project written in {time.perf_counter() - t0:.1f} s; "
+              f"{args.repeat} interleaved runs, chunk {args.chunk_mib:g} MiB, "
+              f"{os.cpu_count()} cores; modes: "
+              + ", ".join(f"{m} -> {dirs[m]}" for m in modes), flush=True)
+        sock: dict[str, list[float]] = {m: [] for m in modes}
+        hand: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
+        floor: list[float] = []
+        floor_default: list[float] = []
+        for _ in range(args.repeat):
+            floor.append(grpc_floor(path, chunk))
+            if not args.no_untuned_floor:
+                floor_default.append(grpc_floor_untuned(path, chunk))
+            for m in modes:
+                sock[m].append(socket_copy(path, work[m]))
+                hand[m].append(handoff_once(path, work[m], chunk))
+        print("MiB/s: median (min-max)")
+        f = Spread.of([mib / s for s in floor])
+        print(f"gRPC floor (same chunks to a servicer that drops them): {f.text()}")
+        if floor_default:
+            fd = Spread.of([mib / s for s in floor_default])
+            print(f"gRPC floor, glibc defaults: {fd.text()}")
+        for m in modes:
+            what = {"cache": "to page cache (tmpfs)", "durable": "durable (disk, fsync)"}[m]
+            s = Spread.of([mib / x for x in sock[m]])
+            h = Spread.of([mib / x["total"] for x in hand[m]])
+            st = Spread.of([mib / x["stream"] for x in hand[m]])
+            part = {k: Spread.of([x[k] for x in hand[m]]) for k in hand[m][0]}
+            print(f"[{m}] {what}")
+            print(f"  plain socket copy (sendfile -> recv_into+write+fsync): {s.text()}")
+            print(f"  handoff end to end (sha256 + stream + verify/place/index): {h.text()}")
+            print(f"  handoff streaming part only: {st.text()}")
+            print("  handoff parts, s: " + ", ".join(
+                f"{k} {part[k].text(3)}" for k in ("hash", "stream", "finish")))
+            print(f"  handoff CPU s: client {part['client_cpu'].text(2)}, "
+                  f"server {part['server_cpu'].text(2)}")
+            print(f"  ratio handoff / socket copy (medians): end to end "
+                  f"{h.median / s.median:.2f}, streaming only {st.median / s.median:.2f}; "
+                  f"floor / socket copy {f.median / s.median:.2f}")
     return 0
 
 

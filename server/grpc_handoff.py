@@ -23,6 +23,8 @@ from server.handoff import (
     UploadHeader,
     UploadSession,
 )
+from server.handoff_wire import IncomingChunk, decode_chunk
+from server.malloc_tuning import keep_large_buffers
 from server.vault import Vault
 
 log = logging.getLogger("sensorvault.server.handoff")
@@ -61,7 +63,7 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
     @_unary
     async def Upload(
         self,
-        request_iterator: AsyncIterator[handoff_pb2.UploadChunk],
+        request_iterator: AsyncIterator[IncomingChunk],
         context: grpc.aio.ServicerContext,
     ) -> handoff_pb2.UploadResponse:
         session: UploadSession | None = None
@@ -71,9 +73,9 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
         try:
             async for chunk in request_iterator:
                 if session is None:
-                    if not chunk.HasField("header"):
-                        raise InvalidArgument("the first UploadChunk must carry the header")
                     h = chunk.header
+                    if h is None:
+                        raise InvalidArgument("the first UploadChunk must carry the header")
                     header = UploadHeader(name=h.name, sha256=h.sha256, size=int(h.size))
                     present = await asyncio.to_thread(self._service.already_present, header)
                     if present is not None:
@@ -107,8 +109,25 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
 
 
 def add_handoff_servicer(server: grpc.aio.Server, service: HandoffService) -> str:
-    """Registers the servicer; returns the service's full name (for health/reflection)."""
-    handoff_pb2_grpc.add_HandoffServiceServicer_to_server(HandoffServicer(service), server)
+    """Registers the servicer; returns the service's full name (for health/reflection).
+
+    Upload's chunks are parsed by :func:`server.handoff_wire.decode_chunk` (the payload stays
+    a view into the received bytes) instead of the generated protobuf deserializer.
+    """
+    servicer = HandoffServicer(service)
+    handlers = {
+        "GetUploadStatus": grpc.unary_unary_rpc_method_handler(
+            servicer.GetUploadStatus,
+            request_deserializer=handoff_pb2.UploadStatusRequest.FromString,
+            response_serializer=handoff_pb2.UploadStatusResponse.SerializeToString,
+        ),
+        "Upload": grpc.stream_unary_rpc_method_handler(
+            servicer.Upload,
+            request_deserializer=decode_chunk,
+            response_serializer=handoff_pb2.UploadResponse.SerializeToString,
+        ),
+    }
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
     return SERVICE_NAME
 
 
@@ -118,6 +137,7 @@ def handoff_services(
     """An ``extra_services`` hook for ``server.app.start``: the handoff into the vault's folder."""
 
     def hook(server: grpc.aio.Server, vault: Vault) -> list[str]:
+        keep_large_buffers()  # received chunks reuse heap memory (see server.malloc_tuning)
         service = HandoffService(vault.data_dir, vault, max_upload_bytes=max_upload_bytes)
         for name in service.remove_stale():
             log.info("removed abandoned partial upload %s", name)

@@ -137,7 +137,7 @@ def check_position(expected_offset: int, size: int, offset: int, length: int) ->
     return end
 
 
-def check_crc(offset: int, data: bytes, crc32: int) -> None:
+def check_crc(offset: int, data: bytes | memoryview, crc32: int) -> None:
     if zlib.crc32(data) != crc32:
         raise UploadCorrupted(
             f"chunk at offset {offset} ({len(data)} bytes) is corrupted: crc32 differs"
@@ -499,7 +499,7 @@ class UploadSession:
         self.close()
         self._service.storage.discard(self.header.sha256, self.header.size)
 
-    def write(self, offset: int, data: bytes, crc32: int) -> None:
+    def write(self, offset: int, data: bytes | memoryview, crc32: int) -> None:
         """Appends one chunk; its sha256 update runs beside its crc32 check and file write."""
         with self._slot.lock:
             f = self._own()

@@ -29,6 +29,8 @@ from server.api.v1 import handoff_pb2, handoff_pb2_grpc, meta_pb2
 from server.auth import bearer_metadata, channel_credentials
 from server.errors import ServerError
 from server.handoff import CHUNK_SIZE
+from server.handoff_wire import OutgoingChunk, encode_chunk
+from server.malloc_tuning import keep_large_buffers
 
 RETRYABLE: frozenset[grpc.StatusCode] = frozenset(
     {
@@ -138,6 +140,9 @@ def _read_chunk(f: BinaryIO, size: int) -> tuple[bytes, int]:
     return data, zlib.crc32(data)
 
 
+UPLOAD_METHOD = "/sensorvault.v1.HandoffService/Upload"
+
+
 class HandoffClient:
     """Hands project files to the server at ``target`` (``HOST:PORT``)."""
 
@@ -161,6 +166,7 @@ class HandoffClient:
         self.rpc_timeout = rpc_timeout
         self._metadata = bearer_metadata(token)
         self._credentials = channel_credentials(tls_ca) if tls_ca is not None else None
+        keep_large_buffers()  # chunk buffers reused, not faulted in afresh (malloc_tuning)
 
     def _channel(self) -> grpc.aio.Channel:
         options = [
@@ -268,8 +274,15 @@ class HandoffClient:
             offset_box[0] = offset
             if progress is not None:
                 progress(offset, size)
-            call = stub.Upload(metadata=self._metadata)
-            header = handoff_pb2.UploadHeader(name=outcome.path.name, sha256=sha, size=size)
+            upload = channel.stream_unary(  # chunks encoded by hand: one copy less
+                UPLOAD_METHOD,
+                request_serializer=encode_chunk,
+                response_deserializer=handoff_pb2.UploadResponse.FromString,
+            )
+            call = upload(metadata=self._metadata)
+            header = handoff_pb2.UploadHeader(
+                name=outcome.path.name, sha256=sha, size=size
+            ).SerializeToString()
             try:
                 with open(outcome.path, "rb") as f:
                     reader = _ChunkReader(f, offset, size, self.chunk_size)
@@ -279,10 +292,9 @@ class HandoffClient:
                             data, crc = await reader.next()
                             if not data and offset < size:
                                 raise UsageError(f"{outcome.path}: file shrank during the handoff")
-                            msg = handoff_pb2.UploadChunk(offset=offset, data=data, crc32=crc)
-                            if index == 0:
-                                msg.header.CopyFrom(header)
-                            await call.write(msg)
+                            await call.write(
+                                OutgoingChunk(offset, data, crc, header if index == 0 else None)
+                            )
                             offset += len(data)
                             sent[0] += len(data)
                             index += 1

@@ -904,3 +904,35 @@ def test_abandoned_partial_uploads_are_removed_fresh_ones_kept(data: Path) -> No
     os.utime(keep, (1_000_000, 1_000_000))
     assert storage.remove_stale_parts(3600, time.time()) == [old.name]
     assert not old.exists() and new.exists() and keep.exists()
+
+
+def test_upload_bytes_that_do_not_parse_are_invalid_argument(recording: Path, data: Path) -> None:
+    """Upload's chunks go through the hand-written decoder: bad bytes end the call with
+    INVALID_ARGUMENT (DecodeGuard) and nothing is written."""
+
+    async def main() -> None:
+        async with serving(data) as srv:
+            async with grpc.aio.insecure_channel(srv.address) as ch:
+                upload = ch.stream_unary(
+                    "/sensorvault.v1.HandoffService/Upload",
+                    request_serializer=None,
+                    response_deserializer=handoff_pb2.UploadResponse.FromString,
+                )
+                good = chunks_of(recording)[0].SerializeToString()
+                for bad in (b"\x1a\xff\xff\x7f", b"\x80", b"\x0a\x05abc", b"\x1e"):
+                    with pytest.raises(grpc.aio.AioRpcError) as info:
+                        await upload(iter([bad]))
+                    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+                    assert "UploadChunk" in (info.value.details() or "") or "valid" in (
+                        info.value.details() or ""
+                    )
+                    with pytest.raises(grpc.aio.AioRpcError) as info:
+                        await upload(iter([good, bad]))  # a bad second chunk too
+                    assert info.value.code() in (
+                        grpc.StatusCode.INVALID_ARGUMENT,
+                        grpc.StatusCode.INTERNAL,  # a write into the stream the server closed
+                    )
+            assert await srv.projects() == []
+            assert not (data / recording.name).exists()
+
+    run(main)

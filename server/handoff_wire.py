@@ -1,0 +1,136 @@
+"""The protobuf wire format of ``UploadChunk``, by hand, with fewer copies of the payload.
+
+An ``UploadChunk`` carries megabytes of file data. protobuf's Python API copies them twice on
+each side (into the message and out of it); these helpers build and read exactly the same
+bytes with the data copied once when sending and not at all when receiving (the received
+chunk's ``data`` is a memoryview into the bytes gRPC handed over).
+
+:func:`encode_chunk` gives the bytes ``UploadChunk.SerializeToString`` gives (fields in
+number order, proto3 defaults omitted). :func:`decode_chunk` accepts every valid encoding
+the way protobuf parses it: fields in any order, the last value of a repeated scalar wins,
+repeated ``header`` occurrences merge, unknown fields are skipped; malformed bytes raise
+:class:`WireError` (a ``ValueError``). Pure functions: no I/O, no gRPC.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from server.api.v1 import handoff_pb2
+
+# UploadChunk field numbers (proto/server/api/v1/handoff.proto)
+FIELD_HEADER, FIELD_OFFSET, FIELD_DATA, FIELD_CRC32 = 1, 2, 3, 4
+WIRE_VARINT, WIRE_I64, WIRE_LEN, WIRE_I32 = 0, 1, 2, 5
+_TAG_HEADER = bytes([FIELD_HEADER << 3 | WIRE_LEN])
+_TAG_OFFSET = bytes([FIELD_OFFSET << 3 | WIRE_VARINT])
+_TAG_DATA = bytes([FIELD_DATA << 3 | WIRE_LEN])
+_TAG_CRC32 = bytes([FIELD_CRC32 << 3 | WIRE_VARINT])
+_U64 = (1 << 64) - 1
+
+
+class WireError(ValueError):
+    """Bytes that are not a valid UploadChunk encoding."""
+
+
+@dataclass(frozen=True, slots=True)
+class OutgoingChunk:
+    """One UploadChunk as the client sends it; ``header`` is the serialized UploadHeader of
+    the first message (None in the others)."""
+
+    offset: int
+    data: bytes
+    crc32: int
+    header: bytes | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class IncomingChunk:
+    """One received UploadChunk; ``data`` is a view into the received bytes."""
+
+    offset: int
+    data: memoryview
+    crc32: int
+    header: handoff_pb2.UploadHeader | None = None
+
+
+def varint(value: int) -> bytes:
+    if value < 0:
+        value &= _U64  # protobuf encodes negative int64 as ten bytes; not used here
+    out = bytearray()
+    while value > 0x7F:
+        out.append((value & 0x7F) | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
+def encode_chunk(chunk: OutgoingChunk) -> bytes:
+    parts: list[bytes] = []
+    if chunk.header is not None:
+        parts += (_TAG_HEADER, varint(len(chunk.header)), chunk.header)
+    if chunk.offset:
+        parts += (_TAG_OFFSET, varint(chunk.offset))
+    if chunk.data:
+        parts += (_TAG_DATA, varint(len(chunk.data)), chunk.data)
+    if chunk.crc32:
+        parts += (_TAG_CRC32, varint(chunk.crc32))
+    return b"".join(parts)
+
+
+def _read_varint(buf: memoryview, pos: int) -> tuple[int, int]:
+    result = shift = 0
+    end = len(buf)
+    while True:
+        if pos >= end:
+            raise WireError("truncated varint")
+        byte = buf[pos]
+        pos += 1
+        result |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            return result & _U64, pos
+        shift += 7
+        if shift >= 70:
+            raise WireError("varint longer than 10 bytes")
+
+
+def decode_chunk(raw: bytes) -> IncomingChunk:
+    buf = memoryview(raw)
+    pos, end = 0, len(buf)
+    offset = crc32 = 0
+    data = buf[0:0]
+    headers: list[memoryview] = []
+    while pos < end:
+        key, pos = _read_varint(buf, pos)
+        field, wire = key >> 3, key & 7
+        if field == 0:
+            raise WireError("field number 0")
+        if wire == WIRE_VARINT:
+            value, pos = _read_varint(buf, pos)
+            if field == FIELD_OFFSET:
+                offset = value
+            elif field == FIELD_CRC32:
+                crc32 = value & 0xFFFFFFFF  # uint32: protobuf keeps the low 32 bits
+        elif wire == WIRE_LEN:
+            length, pos = _read_varint(buf, pos)
+            if length > end - pos:
+                raise WireError("length-delimited field runs past the end")
+            value_view = buf[pos : pos + length]
+            pos += length
+            if field == FIELD_DATA:
+                data = value_view
+            elif field == FIELD_HEADER:
+                headers.append(value_view)
+        elif wire == WIRE_I64:
+            pos += 8
+        elif wire == WIRE_I32:
+            pos += 4
+        else:  # groups (3, 4) are not valid in proto3 messages; 6, 7 do not exist
+            raise WireError(f"unsupported wire type {wire}")
+        if pos > end:
+            raise WireError("fixed-size field runs past the end")
+    header = None
+    if headers:
+        header = handoff_pb2.UploadHeader()
+        for part in headers:  # repeated occurrences of a message field merge
+            header.MergeFromString(bytes(part))
+    return IncomingChunk(offset, data, crc32, header)
