@@ -3,20 +3,21 @@
 :class:`BagSource` reads with rosbags' ``AnyReader`` (ROS 1 chunks sliced without copies by
 :mod:`recorder.rosbag1_raw`) in a worker thread and hands one
 :class:`~recorder.envelope.Envelope` per message to the session's queue (a file source waits
-for room and never drops). Payloads stay raw: CDR for rosbag2, ROS 1 bytes for ``.bag``
-files, with the type name normalized to ROS 2 style and ``recv_ns`` = the bag's log time;
-only ROS 1 sensor_msgs/Image messages are parsed in the reading thread, into a message
-object whose pixels are a slice of the bag (``Encoding.OBJECT``). A supported type whose
-definition in the bag differs from the recorder's (another vision_msgs revision, a custom
-CameraInfo fork) is decoded with the bag's own definition and handed over as an
-already-built message object (``Encoding.OBJECT``).
+for room and never drops). The type name is normalized to ROS 2 style and ``recv_ns`` is the
+bag's log time. Messages of the supported types are decoded in the reading thread, so the
+writer thread only converts and writes, and handed over as message objects
+(``Encoding.OBJECT``): ROS 1 sensor_msgs/Image parsed by hand with its pixels a slice of the
+bag, the rest with the recorder's typestores -- or, for a supported type whose definition in
+the bag differs from the recorder's (another vision_msgs revision, a custom CameraInfo
+fork), with the bag's own definition. Messages of other types, and any that do not decode,
+stay raw (CDR for rosbag2, ROS 1 bytes for ``.bag`` files) for the router to count.
 """
 
 from __future__ import annotations
 
 import asyncio
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -25,7 +26,7 @@ from rosbags.highlevel import AnyReader
 
 from recorder import convert, ros_types, rosbag1_raw
 from recorder.envelope import Encoding, Envelope
-from recorder.errors import DecodeError, SourceError
+from recorder.errors import SourceError
 
 # Envelopes per hand-over from the reading thread to the event loop.
 _BATCH = 64
@@ -68,6 +69,22 @@ def _connection_matches(conn: Any, reader: AnyReader, msgtype: str) -> bool:
         except Exception:
             return False
     return digest == ros_types.ros1_md5(msgtype)
+
+
+def _decoder(conn: Any, reader: AnyReader, msgtype: str) -> Callable[[Any], object] | None:
+    """How the reading thread decodes a connection's messages (None: hand them on raw)."""
+    if not ros_types.is_supported(msgtype):
+        return None
+    if not _connection_matches(conn, reader, msgtype):  # the bag's own definition
+        typename = conn.msgtype
+        return lambda raw: reader.deserialize(raw, typename)
+    if reader.is2:
+        cdr = ros_types.TYPESTORE
+        return lambda raw: cdr.deserialize_cdr(raw, msgtype)
+    if msgtype == ros_types.IMAGE:
+        return convert.image_from_ros1_bytes
+    ros1 = ros_types.ROS1_TYPESTORE
+    return lambda raw: ros1.deserialize_ros1(raw, msgtype)
 
 
 def _ros1_messages(reader: AnyReader, conns: Sequence[Any]) -> Iterator[tuple[Any, int, Any]]:
@@ -174,22 +191,24 @@ class BagSource:
     def envelopes(self, stop: threading.Event | None = None) -> Iterator[Envelope]:
         """Every selected message as an Envelope, in log-time order (blocking; a thread).
 
-        ROS 1 bags are read by :mod:`recorder.rosbag1_raw` (chunks sliced without copies);
-        their sensor_msgs/Image messages are parsed here, in the reading thread, into
-        :class:`~recorder.convert.RawImageMsg` objects whose pixels are a slice of the bag
-        (``Encoding.OBJECT``); the other messages are handed on as their ROS 1 bytes.
+        Messages of the supported types are decoded here, in the reading thread (while the
+        writer thread waits in its disk writes), and handed on as message objects
+        (``Encoding.OBJECT``): ROS 1 sensor_msgs/Image by hand
+        (:func:`~recorder.convert.image_from_ros1_bytes`, the pixels a slice of the bag),
+        the rest with the recorder's typestores, or with the bag's own definitions where
+        they differ from the recorder's. A message that does not decode, and any message of
+        an unsupported type, is handed on raw (the router counts it bad / unsupported).
+        ROS 1 bags are read by :mod:`recorder.rosbag1_raw` (chunks sliced without copies).
         """
         reader = self._open()
         try:
             conns = [c for c in reader.connections if c.topic in self._selected]
             if not conns:
                 return
-            meta: dict[int, tuple[str, bool, bool]] = {}
+            meta: dict[int, tuple[str, Callable[[Any], object] | None]] = {}
             for c in conns:
                 msgtype = ros_types.normalize_msgtype(c.msgtype)
-                matches = _connection_matches(c, reader, msgtype)
-                fast_image = not reader.is2 and matches and msgtype == ros_types.IMAGE
-                meta[id(c)] = (msgtype, not matches, fast_image)
+                meta[id(c)] = (msgtype, _decoder(c, reader, msgtype))
             raw_encoding = Encoding.CDR if reader.is2 else Encoding.ROS1
             stream: Iterator[tuple[Any, int, Any]] = (
                 reader.messages(connections=conns) if reader.is2 else _ros1_messages(reader, conns)
@@ -198,23 +217,15 @@ class BagSource:
                 for conn, t_ns, raw in stream:
                     if stop is not None and stop.is_set():
                         return
-                    msgtype, as_object, fast_image = meta[id(conn)]
+                    msgtype, decode = meta[id(conn)]
                     payload: object = raw
                     encoding = raw_encoding
-                    if fast_image:
+                    if decode is not None:
                         try:
-                            payload = convert.image_from_ros1_bytes(raw)
-                            encoding = Encoding.OBJECT
-                        except DecodeError:
-                            payload = bytes(raw)  # rosbags decides (the router counts it bad)
-                    elif as_object:
-                        try:
-                            payload = reader.deserialize(raw, conn.msgtype)
+                            payload = decode(raw)
                             encoding = Encoding.OBJECT
                         except Exception:
-                            payload = bytes(raw)  # the router counts it as bad
-                    elif not isinstance(raw, bytes):
-                        payload = bytes(raw)
+                            pass  # handed on raw: the router finds it bad
                     yield Envelope(
                         topic=conn.topic,
                         msgtype=msgtype,

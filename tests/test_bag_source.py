@@ -68,9 +68,12 @@ def test_tilt_laser_bag_all_messages_in_log_order() -> None:
     assert stamps == sorted(stamps)
     assert src.start_ns <= stamps[0] and stamps[-1] < src.end_ns
     tf = [e for e in ingest.items if e.topic == "/tf"]
-    assert len(tf) == 711
-    assert all(e.encoding is Encoding.ROS1 and e.msgtype == rt.TF_MESSAGE for e in tf)
-    assert all(isinstance(e.payload, bytes) and e.nbytes == len(e.payload) for e in tf)
+    assert len(tf) == 711 and all(e.msgtype == rt.TF_MESSAGE and e.nbytes > 0 for e in tf)
+    # supported types arrive decoded (in the reading thread), the others raw
+    assert all(e.encoding is Encoding.OBJECT and e.payload.transforms for e in tf)
+    imu = [e for e in ingest.items if e.topic == "/imu_data"]
+    assert imu and all(e.encoding is Encoding.ROS1 for e in imu)
+    assert all(len(e.payload) == e.nbytes for e in imu)
 
 
 def test_luminar_topic_selection_and_routing() -> None:
@@ -128,7 +131,10 @@ def test_rosbag2_scene_through_router(tmp_path: Path, storage: str) -> None:
     ingest = FakeIngest()
     run(src, ingest)
     assert [(e.topic, e.recv_ns) for e in ingest.items] == [(r.topic, r.t_ns) for r in recs]
-    assert all(e.encoding is Encoding.CDR for e in ingest.items)
+    assert all(
+        e.encoding is (Encoding.OBJECT if rt.is_supported(e.msgtype) else Encoding.CDR)
+        for e in ingest.items
+    )
     sink = FakeSink()
     router = MessageRouter(sink)
     for e in ingest.items:
@@ -178,8 +184,10 @@ def test_ros1_bag_made_here(tmp_path: Path) -> None:
             )
             assert bytes(got.data) == bytes(want.data) and len(got.data) > 0
             images += 1
+        elif rt.is_supported(e.msgtype):
+            assert e.encoding is Encoding.OBJECT  # decoded in the reading thread
         else:
-            assert e.encoding is Encoding.ROS1 and isinstance(e.payload, bytes)
+            assert e.encoding is Encoding.ROS1 and len(e.payload) == e.nbytes
         router.route(e)
     counts = router.close()
     assert counts.bad == 0 and images == 3
@@ -253,7 +261,9 @@ def test_other_vision_msgs_revision_is_decoded_as_object(tmp_path: Path) -> None
     assert {s.topic: s.as_object for s in src.topics()} == expect
     ingest = FakeIngest()
     run(src, ingest)
-    assert [e.encoding for e in ingest.items] == [Encoding.CDR, Encoding.CDR, Encoding.OBJECT]
+    assert [e.encoding for e in ingest.items] == [Encoding.OBJECT] * 3
+    # the detections were decoded with the bag's own (Foxy) definition
+    assert ingest.items[2].payload.detections[0].results[0].id == "tree"
     sink = FakeSink()
     router = MessageRouter(sink)
     for e in ingest.items:
@@ -410,3 +420,32 @@ def test_truncated_ros1_chunk_is_source_error(tmp_path: Path) -> None:
         owner.chunks[first] = info._replace(datasize=10)  # the index claims a tiny chunk
         with pytest.raises(SourceError, match="truncated"):
             list(rosbag1_raw.messages(owner, owner.connections))
+
+
+def test_undecodable_messages_stay_raw_and_count_bad(tmp_path: Path) -> None:
+    from rosbags.rosbag1 import Writer as Writer1
+
+    img = bm.image_msg(bm.T0, "cam", ros1=True)
+    good = bytes(rt.ROS1_TYPESTORE.serialize_ros1(img, rt.IMAGE))
+    info = bm.camera_info_msg(bm.T0, "cam", ros1=True)
+    good_info = bytes(rt.ROS1_TYPESTORE.serialize_ros1(info, rt.CAMERA_INFO))
+    path = tmp_path / "bad.bag"
+    with Writer1(path) as w:
+        c_img = w.add_connection("/cam/image_raw", rt.IMAGE, typestore=rt.ROS1_TYPESTORE)
+        c_info = w.add_connection("/cam/camera_info", rt.CAMERA_INFO, typestore=rt.ROS1_TYPESTORE)
+        w.write(c_info, bm.T0, good_info[:-3])  # truncated
+        w.write(c_info, bm.T0 + 1, good_info)
+        w.write(c_img, bm.T0 + 2, good[:-1])  # one pixel byte short
+        w.write(c_img, bm.T0 + 3, good + b"\0")  # one byte too many
+        w.write(c_img, bm.T0 + 4, good)
+    ingest = FakeIngest()
+    assert run(BagSource(path), ingest) == 5
+    assert [e.encoding for e in ingest.items] == [
+        Encoding.ROS1, Encoding.OBJECT, Encoding.ROS1, Encoding.ROS1, Encoding.OBJECT
+    ]  # fmt: skip
+    sink = FakeSink()
+    router = MessageRouter(sink)
+    for e in ingest.items:
+        router.route(e)
+    counts = router.close()
+    assert counts.bad == 3 and counts.written == 2 and len(sink.images) == 1
