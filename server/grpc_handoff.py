@@ -52,7 +52,10 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
             self._service.status, request.sha256, int(request.size), request.name
         )
         msg = handoff_pb2.UploadStatusResponse(
-            received_bytes=st.received_bytes, complete=st.complete, project_uuid=st.project_uuid
+            received_bytes=st.received_bytes,
+            complete=st.complete,
+            project_uuid=st.project_uuid,
+            project_exists=st.project_exists,
         )
         if st.rejection is not None:
             code = status_for(st.rejection)
@@ -70,6 +73,7 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
         header: UploadHeader | None = None
         # One chunk is written (in a worker thread) while the next one is received.
         pending: asyncio.Future[None] | None = None
+        trailer_sha256 = ""  # the digest sent with the last chunk (header without one)
         try:
             async for chunk in request_iterator:
                 if session is None:
@@ -83,6 +87,8 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
                     session = await asyncio.to_thread(
                         self._service.begin, header, int(chunk.offset)
                     )
+                if chunk.sha256:
+                    trailer_sha256 = chunk.sha256
                 if pending is not None:
                     await pending
                 pending = asyncio.ensure_future(
@@ -92,10 +98,10 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
                 raise InvalidArgument("empty upload: no UploadChunk was sent")
             if pending is not None:
                 await pending
-            return _response(await asyncio.to_thread(session.commit))
+            return _response(await asyncio.to_thread(session.commit, trailer_sha256))
         except ServerError as err:
             if header is not None:
-                self._service.record_rejection(header.sha256, header.size, err)
+                self._service.record_rejection(header, err)
             raise
         finally:
             if pending is not None and not pending.done():

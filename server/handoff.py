@@ -1,17 +1,22 @@
 """Receiving handed-off project files: upload sessions, verification, atomic placement.
 
-One upload is one ``<uuid>.h5`` project file, known by the sha256 of its whole content and
-its size. The flow on the server::
+One upload is one ``<uuid>.h5`` project file of a given size, verified by the sha256 of its
+whole content. An upload is known by its *key*: the sha256 when the header declares it, or
+else the project uuid of its name -- the client then hashes while it streams and sends the
+digest with its last chunk (no pass over the whole file before the first byte is sent). The
+flow on the server::
 
-    status(sha256, size)     -> bytes already held for this upload (resume point), or
-                                "complete" when this exact file is already served
+    status(sha256, size[, name]) -> bytes already held for this upload (resume point), or
+                                "complete" when this exact file is already served;
+                                without a digest: "project exists" when a project of this
+                                name is served (ask again with the digest)
     begin(header, offset)    -> UploadSession (offset = the resume point, or less)
     session.write(off, data, crc32) ... in offset order
-    session.commit()         -> HandoffResult (verified, in place, loaded and indexed)
+    session.commit(sha256)   -> HandoffResult (verified, in place, loaded and indexed)
 
 Guarantees:
 
-- What arrives is appended to ``DATA/.incoming/<sha256>-<size>.part``; the loader only loads
+- What arrives is appended to ``DATA/.incoming/<key>-<size>.part``; the loader only loads
   ``<uuid>.h5`` files in DATA itself, so nothing half-received is ever served.
 - A chunk whose crc32 does not match, or a whole file whose sha256 does not match, rejects
   the upload (``UploadCorrupted``) and discards the partial file.
@@ -84,7 +89,7 @@ class UploadCorrupted(LoadFailed):
 @dataclass(frozen=True, slots=True)
 class UploadHeader:
     name: str  # declared file name, `<uuid>.h5`
-    sha256: str  # lowercase hex digest of the whole file
+    sha256: str  # lowercase hex digest of the whole file; "" = sent with the last chunk
     size: int  # bytes
 
 
@@ -94,6 +99,7 @@ class UploadStatus:
     complete: bool = False
     project_uuid: str = ""
     rejection: Exception | None = None  # why the last session of this upload was rejected
+    project_exists: bool = False  # asked without a digest: a project of this name is served
 
 
 def validate_digest(sha256: str, size: int) -> None:
@@ -117,9 +123,32 @@ def project_uuid_of_name(name: str) -> str:
     return uuid
 
 
+def validate_key(key: str, size: int) -> None:
+    """An upload key is a sha256 hex digest or a canonical project uuid."""
+    if _SHA256_RE.fullmatch(key):
+        validate_digest(key, size)
+        return
+    try:
+        canonical = layout.canonical_uuid(key)
+    except ValueError:
+        canonical = ""
+    if canonical != key:
+        raise InvalidArgument(f"sha256 must be 64 lowercase hex digits, got {key[:80]!r}")
+    if size <= 0:
+        raise InvalidArgument(f"file size must be positive, got {size}")
+
+
+def upload_key(header: UploadHeader, project_uuid: str) -> str:
+    """The digest when the header declares it, else the project uuid (digest comes last)."""
+    return header.sha256 or project_uuid
+
+
 def validate_header(header: UploadHeader, max_upload_bytes: int) -> str:
-    """Checks an upload header; returns the project uuid."""
-    validate_digest(header.sha256, header.size)
+    """Checks an upload header (its sha256 may be empty: sent last); returns the project uuid."""
+    if header.sha256:
+        validate_digest(header.sha256, header.size)
+    elif header.size <= 0:
+        raise InvalidArgument(f"file size must be positive, got {header.size}")
     if header.size > max_upload_bytes:
         raise ResourceExhausted(
             f"upload of {header.size} bytes exceeds the server's limit of {max_upload_bytes} bytes"
@@ -207,9 +236,10 @@ class IncomingStorage:
             )
         return path
 
-    def part_path(self, sha256: str, size: int) -> Path:
-        validate_digest(sha256, size)
-        return self._inside(self.incoming / f"{sha256}-{size}{PART_SUFFIX}", self.incoming)
+    def part_path(self, key: str, size: int) -> Path:
+        """The partial file of the upload ``key`` (a sha256 or a project uuid) and ``size``."""
+        validate_key(key, size)
+        return self._inside(self.incoming / f"{key}-{size}{PART_SUFFIX}", self.incoming)
 
     def done_path(self, sha256: str) -> Path:
         validate_digest(sha256, 1)
@@ -218,9 +248,9 @@ class IncomingStorage:
     def final_path(self, project_uuid: str) -> Path:
         return self._inside(self.data_dir / layout.file_name(project_uuid), self.data_dir)
 
-    def held(self, sha256: str, size: int) -> int:
+    def held(self, key: str, size: int) -> int:
         try:
-            return self.part_path(sha256, size).stat().st_size
+            return self.part_path(key, size).stat().st_size
         except FileNotFoundError:
             return 0
 
@@ -230,21 +260,21 @@ class IncomingStorage:
         if needed > free:
             raise ResourceExhausted(f"upload needs {needed} more bytes, the disk has {free} free")
 
-    def open_at(self, sha256: str, size: int, offset: int) -> BinaryIO:
+    def open_at(self, key: str, size: int, offset: int) -> BinaryIO:
         """The partial file, truncated to ``offset`` and positioned there for appending."""
         self.incoming.mkdir(parents=True, exist_ok=True)
-        path = self.part_path(sha256, size)
+        path = self.part_path(key, size)
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         f = os.fdopen(fd, "r+b")
         f.truncate(offset)
         f.seek(offset)
         return f
 
-    def hash_prefix(self, sha256: str, size: int, length: int) -> hashlib._Hash:
+    def hash_prefix(self, key: str, size: int, length: int) -> hashlib._Hash:
         """A sha256 object fed with the first ``length`` bytes of the partial file."""
         digest = hashlib.sha256()
         if length:
-            with open(self.part_path(sha256, size), "rb") as f:
+            with open(self.part_path(key, size), "rb") as f:
                 remaining = length
                 while remaining:
                     block = f.read(min(_HASH_BLOCK, remaining))
@@ -254,20 +284,20 @@ class IncomingStorage:
                     remaining -= len(block)
         return digest
 
-    def discard(self, sha256: str, size: int) -> None:
-        self.part_path(sha256, size).unlink(missing_ok=True)
+    def discard(self, key: str, size: int) -> None:
+        self.part_path(key, size).unlink(missing_ok=True)
 
     @staticmethod
     def file_sha256(path: Path) -> str:
         with open(path, "rb") as f:
             return hashlib.file_digest(f, "sha256").hexdigest()
 
-    def place(self, sha256: str, size: int, project_uuid: str) -> bool:
+    def place(self, key: str, size: int, project_uuid: str) -> bool:
         """Moves the complete partial file to ``DATA/<uuid>.h5`` atomically, never overwriting.
 
         Returns False (and leaves everything as it was) when ``DATA/<uuid>.h5`` exists.
         """
-        part = self.part_path(sha256, size)
+        part = self.part_path(key, size)
         final = self.final_path(project_uuid)
         with open(part, "rb") as f:
             os.fsync(f.fileno())
@@ -356,12 +386,22 @@ class HandoffService:
         """Drops abandoned partial uploads (none is in a session: call before serving)."""
         return self.storage.remove_stale_parts(max_age_s, time.time())
 
-    def _slot(self, sha256: str, size: int) -> _Slot:
+    def _slot(self, key: str, size: int) -> _Slot:
         with self._slots_lock:
-            return self._slots.setdefault((sha256, size), _Slot())
+            return self._slots.setdefault((key, size), _Slot())
 
     def status(self, sha256: str, size: int, name: str = "") -> UploadStatus:
-        """How much of an upload the server holds; with ``name``, the header is checked too."""
+        """How much of an upload the server holds; with ``name``, the header is checked too.
+
+        Without ``sha256`` (``name`` required), the upload known by its name and size.
+        """
+        if not sha256:
+            if not name:
+                raise InvalidArgument("an upload status needs the file's sha256 or its name")
+            project_uuid = validate_header(UploadHeader(name, "", size), self.max_upload_bytes)
+            if self.storage.final_path(project_uuid).exists():
+                return UploadStatus(received_bytes=0, project_exists=True)
+            return self._held(project_uuid, size)
         validate_digest(sha256, size)
         done = self.storage.done_uuid(sha256)
         if name:
@@ -372,37 +412,51 @@ class HandoffService:
                 self._check_target(header, project_uuid)
         if done is not None:
             return UploadStatus(received_bytes=size, complete=True, project_uuid=done)
+        return self._held(sha256, size)
+
+    def _held(self, key: str, size: int) -> UploadStatus:
         with self._slots_lock:
-            rejection = self._rejections.get((sha256, size))
-        held = min(self.storage.held(sha256, size), size)
+            rejection = self._rejections.get((key, size))
+        held = min(self.storage.held(key, size), size)
         return UploadStatus(received_bytes=held, rejection=rejection)
 
-    def record_rejection(self, sha256: str, size: int, err: Exception) -> None:
+    def record_rejection(self, header: UploadHeader, err: Exception) -> None:
         """Remembers why a session of this upload was rejected (reported by :meth:`status`)."""
+        try:
+            key = upload_key(header, validate_header(header, self.max_upload_bytes))
+        except ServerError:
+            return  # a header that never made an upload: nothing to report under its key
         with self._slots_lock:
-            self._rejections[(sha256, size)] = err
+            self._rejections[(key, header.size)] = err
             while len(self._rejections) > 1024:  # bounded: oldest first
                 del self._rejections[next(iter(self._rejections))]
 
     def begin(self, header: UploadHeader, offset: int) -> UploadSession:
         """Starts (or resumes at ``offset``) an upload; a previous session of it is superseded."""
         project_uuid = validate_header(header, self.max_upload_bytes)
-        slot = self._slot(header.sha256, header.size)
+        key = upload_key(header, project_uuid)
+        slot = self._slot(key, header.size)
         with self._slots_lock:
-            self._rejections.pop((header.sha256, header.size), None)
+            self._rejections.pop((key, header.size), None)
         with slot.lock:
             slot.generation += 1
-            held = min(self.storage.held(header.sha256, header.size), header.size)
+            held = min(self.storage.held(key, header.size), header.size)
             if offset > held:
                 raise FailedPrecondition(
                     f"cannot resume at byte {offset}: the server holds {held} bytes of this upload"
                 )
-            self._check_target(header, project_uuid)
+            if header.sha256:
+                self._check_target(header, project_uuid)
+            elif self.storage.final_path(project_uuid).exists():
+                raise FailedPrecondition(
+                    f"project {project_uuid} is already on the server: ask GetUploadStatus "
+                    "with the file's sha256 whether it is this file"
+                )
             self.storage.check_space(header.size - offset)
-            hasher = self.storage.hash_prefix(header.sha256, header.size, offset)
-            f = self.storage.open_at(header.sha256, header.size, offset)
+            hasher = self.storage.hash_prefix(key, header.size, offset)
+            f = self.storage.open_at(key, header.size, offset)
             return UploadSession(
-                self, slot, slot.generation, header, project_uuid, offset, f, hasher
+                self, slot, slot.generation, header, project_uuid, key, offset, f, hasher
             )
 
     def _check_target(self, header: UploadHeader, project_uuid: str) -> None:
@@ -415,26 +469,29 @@ class HandoffService:
                 f"project {project_uuid} already exists on the server with different content"
             )
 
-    def _finish(self, header: UploadHeader, project_uuid: str, received: int) -> HandoffResult:
-        """Verifies the complete partial file, places it, loads it (called with the slot lock)."""
+    def _finish(
+        self, header: UploadHeader, key: str, project_uuid: str, received: int
+    ) -> HandoffResult:
+        """Verifies the complete partial file, places it, loads it (called with the slot lock);
+        ``header.sha256`` is the digest the received bytes matched."""
         sha, size = header.sha256, header.size
-        part = self.storage.part_path(sha, size)
+        part = self.storage.part_path(key, size)
         try:
             self.verify(part)
         except Exception as err:
-            self.storage.discard(sha, size)
+            self.storage.discard(key, size)
             raise InvalidArgument(
                 f"{header.name} is not a readable project in the layout: {err}"
             ) from err
         final = self.storage.final_path(project_uuid)
         with self._place_lock:
-            placed = self.storage.place(sha, size, project_uuid)
+            placed = self.storage.place(key, size, project_uuid)
             if not placed:
                 same = (
                     self.storage.done_uuid(sha) == project_uuid
                     or self.storage.file_sha256(final) == sha
                 )
-                self.storage.discard(sha, size)
+                self.storage.discard(key, size)
                 if not same:
                     raise AlreadyExists(
                         f"project {project_uuid} already exists on the server with different "
@@ -449,7 +506,7 @@ class HandoffService:
     def already_present(self, header: UploadHeader) -> HandoffResult | None:
         """The result for an upload whose exact file is already served, else None."""
         project_uuid = validate_header(header, self.max_upload_bytes)
-        if self.storage.done_uuid(header.sha256) != project_uuid:
+        if not header.sha256 or self.storage.done_uuid(header.sha256) != project_uuid:
             return None
         final = self.storage.final_path(project_uuid)
         with self._place_lock:
@@ -469,6 +526,7 @@ class UploadSession:
         generation: int,
         header: UploadHeader,
         project_uuid: str,
+        key: str,
         offset: int,
         f: BinaryIO,
         hasher: hashlib._Hash,
@@ -478,6 +536,7 @@ class UploadSession:
         self._generation = generation
         self.header = header
         self.project_uuid = project_uuid
+        self.key = key
         self.start_offset = offset
         self.offset = offset
         self._f: BinaryIO | None = f
@@ -497,7 +556,7 @@ class UploadSession:
 
     def _reject(self) -> None:
         self.close()
-        self._service.storage.discard(self.header.sha256, self.header.size)
+        self._service.storage.discard(self.key, self.header.size)
 
     def write(self, offset: int, data: bytes | memoryview, crc32: int) -> None:
         """Appends one chunk; its sha256 update runs beside its crc32 check and file write."""
@@ -528,22 +587,36 @@ class UploadSession:
             hashing.result()
             self.offset = end
 
-    def commit(self) -> HandoffResult:
+    def commit(self, sha256: str = "") -> HandoffResult:
+        """Verifies and places the upload; ``sha256``: the digest sent with the last chunk
+        (required when the header had none, else empty or equal to the header's)."""
+        name, size, declared = self.header.name, self.header.size, self.header.sha256
         with self._slot.lock:
             self._own()
             self.close()
-            if self.offset != self.header.size:
+            if self.offset != size:
+                raise InvalidArgument(f"upload of {name} ended at byte {self.offset} of {size}")
+            if sha256 and declared and sha256 != declared:
                 raise InvalidArgument(
-                    f"upload of {self.header.name} ended at byte {self.offset} of "
-                    f"{self.header.size}"
+                    f"{name}: the last chunk's sha256 differs from the one in the header"
                 )
-            if self._hasher.hexdigest() != self.header.sha256:
-                self._service.storage.discard(self.header.sha256, self.header.size)
+            digest = declared or sha256
+            if not digest:
+                raise InvalidArgument(
+                    f"upload of {name} ended without the file's sha256 (in the header or the "
+                    "last chunk)"
+                )
+            validate_digest(digest, size)
+            if self._hasher.hexdigest() != digest:
+                self._service.storage.discard(self.key, size)
                 raise UploadCorrupted(
-                    f"{self.header.name}: sha256 of the received bytes differs from the declared "
+                    f"{name}: sha256 of the received bytes differs from the declared "
                     "digest; upload discarded"
                 )
-            return self._service._finish(self.header, self.project_uuid, self.received_bytes)
+            header = UploadHeader(name, digest, size)
+            return self._service._finish(
+                header, self.key, self.project_uuid, self.received_bytes
+            )
 
     def close(self) -> None:
         """Closes the partial file, keeping it for a later resume."""

@@ -197,13 +197,12 @@ class HandoffClient:
         if not path.is_file():
             raise UsageError(f"{path}: not a file")
         started = time.perf_counter()
-        sha = await asyncio.to_thread(file_sha256, path)
         size = path.stat().st_size
-        outcome = HandoffOutcome(path, project_uuid, size, sha)
-        outcome.hash_seconds = time.perf_counter() - started
+        outcome = HandoffOutcome(path, project_uuid, size, "")  # sha256: known at the end
         delays = self.backoff.delays()
         bounded = 0
         follow_up = False
+        restarted = False
         while True:
             sent = [0]
             offset = [0]
@@ -213,6 +212,13 @@ class HandoffClient:
                 outcome.attempts.append(Attempt(offset[0], sent[0], err.code().name))
                 code = err.code()
                 follow_up = code is grpc.StatusCode.INTERNAL
+                if code is grpc.StatusCode.DATA_LOSS and offset[0] > 0 and not restarted:
+                    # A resumed upload whose whole-file digest did not match: the file changed
+                    # since the server's part was sent (same name and size). The server
+                    # discarded that part; start once more from byte 0.
+                    restarted = True
+                    outcome.sha256 = ""
+                    continue
                 if code not in RETRYABLE:
                     raise HandoffFailed(f"{path.name}: {code.name}: {err.details()}", code) from err
                 bounded = bounded + 1 if code in BOUNDED and sent[0] == 0 else 0
@@ -253,25 +259,42 @@ class HandoffClient:
         chunk_hook: ChunkHook | None,
         follow_up: bool,
     ) -> handoff_pb2.UploadResponse:
-        size, sha = outcome.size, outcome.sha256
+        size, name = outcome.size, outcome.path.name
         async with self._channel() as channel:
             stub = handoff_pb2_grpc.HandoffServiceStub(channel)
-            status = await stub.GetUploadStatus(
-                handoff_pb2.UploadStatusRequest(sha256=sha, size=size, name=outcome.path.name),
-                metadata=self._metadata,
-                timeout=self.rpc_timeout,
-            )
+
+            async def upload_status(sha256: str) -> handoff_pb2.UploadStatusResponse:
+                return await stub.GetUploadStatus(
+                    handoff_pb2.UploadStatusRequest(sha256=sha256, size=size, name=name),
+                    metadata=self._metadata,
+                    timeout=self.rpc_timeout,
+                )
+
+            # Known by name and size: the digest is computed while streaming and sent last.
+            status = await upload_status("")
             if follow_up and status.rejected_code:
                 # The previous stream broke while the server was rejecting it: say why.
                 code = grpc.StatusCode.__members__.get(
                     status.rejected_code, grpc.StatusCode.INTERNAL
                 )
                 if code not in RETRYABLE:
-                    raise HandoffFailed(
-                        f"{outcome.path.name}: {code.name}: {status.rejected}", code
-                    )
+                    raise HandoffFailed(f"{name}: {code.name}: {status.rejected}", code)
+            by_digest = status.project_exists
+            if by_digest:
+                # A project of this name is served: is it this very file? Only the digest
+                # tells (ALREADY_EXISTS when it is another); upload by digest from here on.
+                if not outcome.sha256:
+                    t0 = time.perf_counter()
+                    outcome.sha256 = await asyncio.to_thread(file_sha256, outcome.path)
+                    outcome.hash_seconds += time.perf_counter() - t0
+                status = await upload_status(outcome.sha256)
             offset = size if status.complete else min(int(status.received_bytes), size)
             offset_box[0] = offset
+            hasher = None
+            if not by_digest:
+                t0 = time.perf_counter()  # resuming: the digest covers what the server holds
+                hasher = await asyncio.to_thread(_hash_prefix, outcome.path, offset)
+                outcome.hash_seconds += time.perf_counter() - t0
             if progress is not None:
                 progress(offset, size)
             upload = channel.stream_unary(  # chunks encoded by hand: one copy less
@@ -281,19 +304,23 @@ class HandoffClient:
             )
             call = upload(metadata=self._metadata)
             header = handoff_pb2.UploadHeader(
-                name=outcome.path.name, sha256=sha, size=size
+                name=name, sha256=outcome.sha256 if by_digest else "", size=size
             ).SerializeToString()
             try:
                 with open(outcome.path, "rb") as f:
-                    reader = _ChunkReader(f, offset, size, self.chunk_size)
+                    reader = _ChunkReader(f, offset, size, self.chunk_size, hasher)
                     try:
                         index = 0
                         while True:
-                            data, crc = await reader.next()
+                            data, crc, digest = await reader.next()
                             if not data and offset < size:
                                 raise UsageError(f"{outcome.path}: file shrank during the handoff")
+                            if digest:
+                                outcome.sha256 = digest
                             await call.write(
-                                OutgoingChunk(offset, data, crc, header if index == 0 else None)
+                                OutgoingChunk(
+                                    offset, data, crc, header if index == 0 else None, digest
+                                )
                             )
                             offset += len(data)
                             sent[0] += len(data)
@@ -317,25 +344,59 @@ class HandoffClient:
             return await call
 
 
-class _ChunkReader:
-    """Reads a file's chunks (with their crc32) one ahead, in a worker thread."""
+def _hash_prefix(path: Path, length: int) -> hashlib._Hash:
+    """A sha256 object fed with the first ``length`` bytes of ``path``."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        block = bytearray(1 << 20)
+        view = memoryview(block)
+        left = length
+        while left:
+            n = f.readinto(view[: min(len(block), left)])
+            if not n:
+                raise UsageError(f"{path}: file shrank during the handoff")
+            digest.update(view[:n])
+            left -= n
+    return digest
 
-    def __init__(self, f: BinaryIO, offset: int, size: int, chunk_size: int) -> None:
+
+class _ChunkReader:
+    """Reads a file's chunks (with their crc32) one ahead, in a worker thread; with
+    ``hasher`` (the sha256 of everything before ``offset``) it also hashes each chunk there,
+    in order, and gives the whole file's hex digest with the last chunk ("" before)."""
+
+    def __init__(
+        self,
+        f: BinaryIO,
+        offset: int,
+        size: int,
+        chunk_size: int,
+        hasher: hashlib._Hash | None = None,
+    ) -> None:
         f.seek(offset)
         self._f = f
         self._left = size - offset
         self._chunk = chunk_size
-        self._ahead: asyncio.Future[tuple[bytes, int]] = self._read()
+        self._hasher = hasher
+        self._ahead: asyncio.Future[tuple[bytes, int, str]] = self._read()
 
-    def _read(self) -> asyncio.Future[tuple[bytes, int]]:
+    def _read(self) -> asyncio.Future[tuple[bytes, int, str]]:
         n = min(self._chunk, self._left)
         self._left -= n
-        return asyncio.ensure_future(asyncio.to_thread(_read_chunk, self._f, n))
+        last = self._left == 0
+        return asyncio.ensure_future(asyncio.to_thread(self._read_chunk, n, last))
 
-    async def next(self) -> tuple[bytes, int]:
-        data, crc = await self._ahead
+    def _read_chunk(self, n: int, last: bool) -> tuple[bytes, int, str]:
+        data, crc = _read_chunk(self._f, n)
+        if self._hasher is None:
+            return data, crc, ""
+        self._hasher.update(data)
+        return data, crc, self._hasher.hexdigest() if last else ""
+
+    async def next(self) -> tuple[bytes, int, str]:
+        chunk = await self._ahead
         self._ahead = self._read()
-        return data, crc
+        return chunk
 
     async def aclose(self) -> None:
         """Waits for the read in flight (the file closes after this)."""

@@ -19,12 +19,13 @@ from dataclasses import dataclass
 from server.api.v1 import handoff_pb2
 
 # UploadChunk field numbers (proto/server/api/v1/handoff.proto)
-FIELD_HEADER, FIELD_OFFSET, FIELD_DATA, FIELD_CRC32 = 1, 2, 3, 4
+FIELD_HEADER, FIELD_OFFSET, FIELD_DATA, FIELD_CRC32, FIELD_SHA256 = 1, 2, 3, 4, 5
 WIRE_VARINT, WIRE_I64, WIRE_LEN, WIRE_I32 = 0, 1, 2, 5
 _TAG_HEADER = bytes([FIELD_HEADER << 3 | WIRE_LEN])
 _TAG_OFFSET = bytes([FIELD_OFFSET << 3 | WIRE_VARINT])
 _TAG_DATA = bytes([FIELD_DATA << 3 | WIRE_LEN])
 _TAG_CRC32 = bytes([FIELD_CRC32 << 3 | WIRE_VARINT])
+_TAG_SHA256 = bytes([FIELD_SHA256 << 3 | WIRE_LEN])
 _U64 = (1 << 64) - 1
 
 
@@ -35,12 +36,14 @@ class WireError(ValueError):
 @dataclass(frozen=True, slots=True)
 class OutgoingChunk:
     """One UploadChunk as the client sends it; ``header`` is the serialized UploadHeader of
-    the first message (None in the others)."""
+    the first message (None in the others); ``sha256`` the file's digest in the last message
+    of an upload whose header had none."""
 
     offset: int
     data: bytes
     crc32: int
     header: bytes | None = None
+    sha256: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,6 +54,7 @@ class IncomingChunk:
     data: memoryview
     crc32: int
     header: handoff_pb2.UploadHeader | None = None
+    sha256: str = ""
 
 
 def varint(value: int) -> bytes:
@@ -74,6 +78,9 @@ def encode_chunk(chunk: OutgoingChunk) -> bytes:
         parts += (_TAG_DATA, varint(len(chunk.data)), chunk.data)
     if chunk.crc32:
         parts += (_TAG_CRC32, varint(chunk.crc32))
+    if chunk.sha256:
+        text = chunk.sha256.encode()
+        parts += (_TAG_SHA256, varint(len(text)), text)
     return b"".join(parts)
 
 
@@ -93,24 +100,62 @@ def _read_varint(buf: memoryview, pos: int) -> tuple[int, int]:
             raise WireError("varint longer than 10 bytes")
 
 
+_MAX_FIELD = (1 << 29) - 1  # protobuf's largest field number
+_MAX_GROUP_DEPTH = 100
+
+
+def _read_key(buf: memoryview, pos: int) -> tuple[int, int, int]:
+    key, pos = _read_varint(buf, pos)
+    field, wire = key >> 3, key & 7
+    if field == 0 or field > _MAX_FIELD:
+        raise WireError(f"field number {field} out of range")
+    return field, wire, pos
+
+
+def _skip(buf: memoryview, pos: int, field: int, wire: int, depth: int = 0) -> int:
+    """The position after an (unknown) field's value whose key was just read."""
+    if wire == WIRE_VARINT:
+        return _read_varint(buf, pos)[1]
+    if wire == WIRE_I64:
+        pos += 8
+    elif wire == WIRE_I32:
+        pos += 4
+    elif wire == WIRE_LEN:
+        length, pos = _read_varint(buf, pos)
+        pos += length
+    elif wire == 3:  # start of a (deprecated) group: fields up to its end-group key
+        if depth >= _MAX_GROUP_DEPTH:
+            raise WireError("groups nested too deeply")
+        while True:
+            inner, inner_wire, pos = _read_key(buf, pos)
+            if inner_wire == 4:
+                if inner != field:
+                    raise WireError("end of a group that was not started")
+                return pos
+            pos = _skip(buf, pos, inner, inner_wire, depth + 1)
+    else:  # an end-group key outside its group, or wire types 6, 7 (do not exist)
+        raise WireError(f"unexpected wire type {wire}")
+    if pos > len(buf):
+        raise WireError("field runs past the end")
+    return pos
+
+
 def decode_chunk(raw: bytes) -> IncomingChunk:
     buf = memoryview(raw)
     pos, end = 0, len(buf)
     offset = crc32 = 0
     data = buf[0:0]
     headers: list[memoryview] = []
+    sha256 = ""
     while pos < end:
-        key, pos = _read_varint(buf, pos)
-        field, wire = key >> 3, key & 7
-        if field == 0:
-            raise WireError("field number 0")
-        if wire == WIRE_VARINT:
+        field, wire, pos = _read_key(buf, pos)
+        if wire == WIRE_VARINT and field in (FIELD_OFFSET, FIELD_CRC32):
             value, pos = _read_varint(buf, pos)
             if field == FIELD_OFFSET:
                 offset = value
-            elif field == FIELD_CRC32:
+            else:
                 crc32 = value & 0xFFFFFFFF  # uint32: protobuf keeps the low 32 bits
-        elif wire == WIRE_LEN:
+        elif wire == WIRE_LEN and field in (FIELD_DATA, FIELD_HEADER, FIELD_SHA256):
             length, pos = _read_varint(buf, pos)
             if length > end - pos:
                 raise WireError("length-delimited field runs past the end")
@@ -120,17 +165,16 @@ def decode_chunk(raw: bytes) -> IncomingChunk:
                 data = value_view
             elif field == FIELD_HEADER:
                 headers.append(value_view)
-        elif wire == WIRE_I64:
-            pos += 8
-        elif wire == WIRE_I32:
-            pos += 4
-        else:  # groups (3, 4) are not valid in proto3 messages; 6, 7 do not exist
-            raise WireError(f"unsupported wire type {wire}")
-        if pos > end:
-            raise WireError("fixed-size field runs past the end")
+            else:
+                try:
+                    sha256 = str(value_view, "utf-8")
+                except UnicodeDecodeError as err:  # protobuf refuses invalid UTF-8 strings
+                    raise WireError("sha256 is not valid UTF-8") from err
+        else:  # unknown field, or a known number with another wire type: skipped
+            pos = _skip(buf, pos, field, wire)
     header = None
     if headers:
         header = handoff_pb2.UploadHeader()
         for part in headers:  # repeated occurrences of a message field merge
             header.MergeFromString(bytes(part))
-    return IncomingChunk(offset, data, crc32, header)
+    return IncomingChunk(offset, data, crc32, header, sha256)

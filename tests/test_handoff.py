@@ -30,6 +30,7 @@ import pytest
 
 from recorder import layout
 from recorder.errors import UsageError
+from recorder.h5reader import ProjectReader
 from recorder.h5writer import ProjectWriter
 from recorder.model import CameraIntrinsics, Header, Image, Transform
 from server import app
@@ -157,10 +158,11 @@ class Server:
             )
         return list(resp.projects)
 
-    async def held(self, sha: str, size: int) -> int:
+    async def held(self, sha: str, size: int, name: str = "") -> int:
+        """Bytes held of the upload known by ``sha`` (or, with ``sha=""``, by ``name``)."""
         async with grpc.aio.insecure_channel(self.address) as ch:
             st = await handoff_pb2_grpc.HandoffServiceStub(ch).GetUploadStatus(
-                handoff_pb2.UploadStatusRequest(sha256=sha, size=size),
+                handoff_pb2.UploadStatusRequest(sha256=sha, size=size, name=name),
                 metadata=_md(self.token),
             )
         return int(st.received_bytes)
@@ -217,8 +219,10 @@ async def rejected(
     async with grpc.aio.insecure_channel(address) as ch:
         stub = handoff_pb2_grpc.HandoffServiceStub(ch)
         try:
-            st = await stub.GetUploadStatus(
-                handoff_pb2.UploadStatusRequest(sha256=h.sha256, size=h.size)
+            st = await stub.GetUploadStatus(  # a digest-last upload is known by its name
+                handoff_pb2.UploadStatusRequest(
+                    sha256=h.sha256, size=h.size, name="" if h.sha256 else h.name
+                )
             )
         except grpc.aio.AioRpcError as err:
             return err.code(), err.details() or ""
@@ -283,7 +287,7 @@ def test_full_upload_is_loaded_indexed_and_served(recording: Path, data: Path) -
 
 def test_client_cut_mid_upload_resumes_with_only_the_rest(recording: Path, data: Path) -> None:
     size = recording.stat().st_size
-    sha = file_sha256(recording)
+    name = recording.name  # the client's upload is known by name and size (digest sent last)
 
     class Cut(Exception):
         pass
@@ -293,14 +297,14 @@ def test_client_cut_mid_upload_resumes_with_only_the_rest(recording: Path, data:
 
             async def cut_after_three(offset: int, index: int) -> None:
                 if index == 3:
-                    while await srv.held(sha, size) < offset:
+                    while await srv.held("", size, name) < offset:
                         await asyncio.sleep(0.01)
                     raise Cut  # the client dies: its stream is cancelled
 
             client = HandoffClient(srv.address, chunk_size=CHUNK, backoff=FAST)
             with pytest.raises(Cut):
                 await client.handoff(recording, chunk_hook=cut_after_three)
-            assert await srv.held(sha, size) == 3 * CHUNK
+            assert await srv.held("", size, name) == 3 * CHUNK
             assert await srv.projects() == []  # nothing half-received is served
             assert not (data / recording.name).exists()
 
@@ -315,7 +319,7 @@ def test_client_cut_mid_upload_resumes_with_only_the_rest(recording: Path, data:
 
 def test_server_stopped_and_restarted_mid_upload_resumes(recording: Path, data: Path) -> None:
     size = recording.stat().st_size
-    sha = file_sha256(recording)
+    name, key = recording.name, recording.name[: -len(layout.FILE_SUFFIX)]  # key: the uuid
     storage = IncomingStorage(data)
     held_at_restart: list[int] = []
 
@@ -326,12 +330,12 @@ def test_server_stopped_and_restarted_mid_upload_resumes(recording: Path, data: 
         async def restart_later() -> None:
             await srv.stop()
             await asyncio.sleep(0.6)  # unreachable for a while: the client backs off
-            held_at_restart.append(storage.held(sha, size))
+            held_at_restart.append(storage.held(key, size))
             await srv.start()  # same port, fresh vault over the same folder
 
         async def stop_after_three(offset: int, index: int) -> None:
             if index == 3 and not tasks:  # once: the resumed attempt also has a third chunk
-                while await srv.held(sha, size) < offset:
+                while await srv.held("", size, name) < offset:
                     await asyncio.sleep(0.01)
                 tasks.append(asyncio.create_task(restart_later()))
                 await asyncio.sleep(0)
@@ -670,8 +674,7 @@ def test_killed_client_process_resumes_without_resending(tmp_path: Path, data: P
     robot.mkdir()
     big = write_project(robot, images=40, width=640, height=480, seed=3)  # ~35 MiB
     size = big.stat().st_size
-    sha = file_sha256(big)
-    part = data / INCOMING_DIR / f"{sha}-{size}{PART_SUFFIX}"
+    part = data / INCOMING_DIR / f"{big.name[: -len(layout.FILE_SUFFIX)]}-{size}{PART_SUFFIX}"
     with serve_process(data) as address:
         env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
         proc = subprocess.Popen(
@@ -691,7 +694,7 @@ def test_killed_client_process_resumes_without_resending(tmp_path: Path, data: P
         async def held_now() -> int:
             async with grpc.aio.insecure_channel(address) as ch:
                 st = await handoff_pb2_grpc.HandoffServiceStub(ch).GetUploadStatus(
-                    handoff_pb2.UploadStatusRequest(sha256=sha, size=size)
+                    handoff_pb2.UploadStatusRequest(size=size, name=big.name)
                 )
             return int(st.received_bytes)
 
@@ -936,3 +939,125 @@ def test_upload_bytes_that_do_not_parse_are_invalid_argument(recording: Path, da
             assert not (data / recording.name).exists()
 
     run(main)
+
+
+# ---------------------------------------------------------------- digest sent last
+
+
+def _uuid_of(path: Path) -> str:
+    return path.name[: -len(layout.FILE_SUFFIX)]
+
+
+def digest_last_chunks(path: Path, sha: str | None = None) -> list[handoff_pb2.UploadChunk]:
+    """The chunks a client sends when it hashes while streaming: a header without sha256,
+    the digest (``sha``, default the true one) in the last chunk."""
+    chunks = chunks_of(path, sha="")
+    chunks[-1].sha256 = file_sha256(path) if sha is None else sha
+    return chunks
+
+
+def test_digest_sent_last_is_verified_and_keyed_by_name(recording: Path, data: Path) -> None:
+    size = recording.stat().st_size
+
+    async def main() -> None:
+        async with serving(data) as srv:
+            # a wrong digest in the last chunk: DATA_LOSS, the partial discarded
+            code, details = await rejected(
+                srv.address, digest_last_chunks(recording, hashlib.sha256(b"x").hexdigest())
+            )
+            assert code == grpc.StatusCode.DATA_LOSS and "sha256" in details
+            assert parts(data) == [] and await srv.projects() == []
+            # no digest at all: refused, but the bytes stay for a resume that sends it
+            code, details = await rejected(srv.address, chunks_of(recording, sha=""))
+            assert code == grpc.StatusCode.INVALID_ARGUMENT and "sha256" in details
+            assert [p.name for p in parts(data)] == [f"{_uuid_of(recording)}-{size}.part"]
+            assert await srv.held("", size, recording.name) == size
+            # a last-chunk digest that contradicts the header's
+            chunks = chunks_of(recording)
+            chunks[-1].sha256 = hashlib.sha256(b"y").hexdigest()
+            code, _ = await rejected(srv.address, chunks)
+            assert code == grpc.StatusCode.INVALID_ARGUMENT
+            assert await srv.projects() == []
+            sha_part = f"{file_sha256(recording)}-{size}.part"  # kept, like any refused commit
+            assert sorted(p.name for p in parts(data)) == sorted(
+                [sha_part, f"{_uuid_of(recording)}-{size}.part"]
+            )
+            # the resume sends only the digest: one message, no data
+            tail = handoff_pb2.UploadChunk(offset=size, sha256=file_sha256(recording))
+            tail.header.CopyFrom(chunks_of(recording, sha="")[0].header)
+            resp = await raw_upload(srv.address, [tail])
+            assert resp.received_bytes == 0 and not resp.already_present
+            assert [p.uuid for p in await srv.projects()] == [_uuid_of(recording)]
+            assert (data / recording.name).read_bytes() == recording.read_bytes()
+            assert [p.name for p in parts(data)] == [sha_part]  # the name-keyed one is placed
+            # now served: asked by name, the server says so (the client then sends the digest)
+            async with grpc.aio.insecure_channel(srv.address) as ch:
+                stub = handoff_pb2_grpc.HandoffServiceStub(ch)
+                st = await stub.GetUploadStatus(
+                    handoff_pb2.UploadStatusRequest(size=size, name=recording.name)
+                )
+                assert st.project_exists and not st.complete and st.received_bytes == 0
+                st = await stub.GetUploadStatus(
+                    handoff_pb2.UploadStatusRequest(
+                        sha256=file_sha256(recording), size=size, name=recording.name
+                    )
+                )
+                assert st.complete and st.project_uuid == _uuid_of(recording)
+                with pytest.raises(grpc.aio.AioRpcError) as info:  # neither digest nor name
+                    await stub.GetUploadStatus(handoff_pb2.UploadStatusRequest(size=size))
+                assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            # a digest-last upload of a served project is refused before any byte is written
+            code, _ = await rejected(srv.address, digest_last_chunks(recording))
+            assert code == grpc.StatusCode.FAILED_PRECONDITION
+            assert [p.name for p in parts(data)] == [sha_part]
+
+    run(main)
+
+
+def test_file_changed_between_attempts_restarts_from_zero(recording: Path, data: Path) -> None:
+    """Same name and size, other bytes (the prefix the server holds is stale): the resumed
+    upload's digest does not match, the server discards its part, the client starts over
+    once, and the server ends up with exactly the file as it is now."""
+    size = recording.stat().st_size
+    blob = bytearray(recording.read_bytes())
+    with ProjectReader(recording) as reader:
+        first_image = _text(reader.index_tables().images[layout.COL_UUID].tolist()[0])
+        pixels = bytes(reader.read_image(first_image, with_data=True).data)
+    at = bytes(blob).find(pixels[:256])
+    assert 0 < at < 3 * CHUNK - 300  # pixel bytes inside what the server will hold
+
+    class Cut(Exception):
+        pass
+
+    async def main() -> None:
+        async with serving(data) as srv:
+
+            async def cut_after_three(offset: int, index: int) -> None:
+                if index == 3:
+                    while await srv.held("", size, recording.name) < offset:
+                        await asyncio.sleep(0.01)
+                    raise Cut
+
+            with pytest.raises(Cut):
+                await HandoffClient(srv.address, chunk_size=CHUNK).handoff(
+                    recording, chunk_hook=cut_after_three
+                )
+            blob[at + 100] ^= 0xFF  # one pixel changes; still a valid project, same size
+            recording.write_bytes(bytes(blob))
+            out = await HandoffClient(srv.address, chunk_size=CHUNK, backoff=FAST).handoff(
+                recording
+            )
+            assert [(a.offset, a.error) for a in out.attempts] == [
+                (3 * CHUNK, "DATA_LOSS"),
+                (0, ""),
+            ]
+            assert out.sha256 == hashlib.sha256(blob).hexdigest()
+            assert (data / recording.name).read_bytes() == bytes(blob)
+            assert [p.uuid for p in await srv.projects()] == [out.project_uuid]
+            assert parts(data) == []
+
+    run(main)
+
+
+def _text(value: object) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)

@@ -41,24 +41,30 @@ HEADERS = st.one_of(
 
 def _as_tuple(c: IncomingChunk) -> tuple[object, ...]:
     header = None if c.header is None else c.header.SerializeToString()
-    return (c.offset, bytes(c.data), c.crc32, header)
+    return (c.offset, bytes(c.data), c.crc32, header, c.sha256)
 
 
 def _pb_tuple(m: handoff_pb2.UploadChunk) -> tuple[object, ...]:
     header = m.header.SerializeToString() if m.HasField("header") else None
-    return (m.offset, m.data, m.crc32, header)
+    return (m.offset, m.data, m.crc32, header, m.sha256)
 
 
 @settings(max_examples=300, deadline=None)
-@given(header=HEADERS, offset=U64, data=st.binary(max_size=300), crc=U32)
+@given(
+    header=HEADERS,
+    offset=U64,
+    data=st.binary(max_size=300),
+    crc=U32,
+    sha=st.sampled_from(["", "f" * 64]) | st.text(max_size=5),
+)
 def test_encode_is_protobufs_encoding_and_decode_reads_it(
-    header: handoff_pb2.UploadHeader | None, offset: int, data: bytes, crc: int
+    header: handoff_pb2.UploadHeader | None, offset: int, data: bytes, crc: int, sha: str
 ) -> None:
-    msg = handoff_pb2.UploadChunk(offset=offset, data=data, crc32=crc)
+    msg = handoff_pb2.UploadChunk(offset=offset, data=data, crc32=crc, sha256=sha)
     if header is not None:
         msg.header.CopyFrom(header)
     hb = None if header is None else header.SerializeToString()
-    wire = encode_chunk(OutgoingChunk(offset, data, crc, hb))
+    wire = encode_chunk(OutgoingChunk(offset, data, crc, hb, sha))
     assert wire == msg.SerializeToString()
     assert _as_tuple(decode_chunk(wire)) == _pb_tuple(msg)
 
@@ -77,7 +83,7 @@ def test_decode_matches_protobuf_on_reordered_repeated_and_unknown_fields(seed: 
     rng = random.Random(seed)
     pieces: list[bytes] = []
     for _ in range(rng.randint(0, 8)):
-        kind = rng.randrange(7)
+        kind = rng.randrange(8)
         if kind == 0:
             pieces.append(_field(2, 0, varint(rng.getrandbits(rng.choice([7, 32, 64])))))
         elif kind == 1:
@@ -101,6 +107,8 @@ def test_decode_matches_protobuf_on_reordered_repeated_and_unknown_fields(seed: 
             )
         elif kind == 5:  # a known field number with another wire type: an unknown field
             pieces.append(_len(2, rng.randbytes(3)))
+        elif kind == 6:
+            pieces.append(_len(5, rng.choice(["", "ab", "a" * 64, "\u00e9"]).encode()))
         else:
             pieces.append(_field(3, 0, varint(5)))
     wire = b"".join(pieces)
@@ -123,6 +131,7 @@ def test_decode_matches_protobuf_on_reordered_repeated_and_unknown_fields(seed: 
         b"\x00\x01",  # field number 0
         b"\x10" + b"\xff" * 10 + b"\x01",  # varint longer than 10 bytes
         b"\x0a\x02\x0a\x80",  # header whose own bytes are malformed
+        b"\x2a\x02\xc3\x28",  # sha256 that is not UTF-8
     ],
 )
 def test_malformed_bytes_raise_like_protobuf(wire: bytes) -> None:
@@ -130,6 +139,56 @@ def test_malformed_bytes_raise_like_protobuf(wire: bytes) -> None:
         handoff_pb2.UploadChunk.FromString(wire)
     with pytest.raises((WireError, DecodeError)):
         decode_chunk(wire)
+
+
+def _parse_both(wire: bytes) -> tuple[object, object]:
+    try:
+        theirs: object = _pb_tuple(handoff_pb2.UploadChunk.FromString(wire))
+    except DecodeError:
+        theirs = "refused"
+    try:
+        ours: object = _as_tuple(decode_chunk(wire))
+    except (WireError, DecodeError):
+        ours = "refused"
+    return theirs, ours
+
+
+@settings(max_examples=400, deadline=None)
+@given(blob=st.binary(max_size=24))
+def test_random_bytes_parse_or_fail_exactly_like_protobuf(blob: bytes) -> None:
+    theirs, ours = _parse_both(blob)
+    assert ours == theirs
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    fields=st.lists(
+        st.tuples(
+            st.sampled_from([1, 2, 3, 4, 5, 6, 1000, 2**29 - 1, 2**29, 2**32 + 1]),
+            st.integers(0, 7),
+            st.binary(max_size=6),
+        ),
+        min_size=1,
+        max_size=5,
+    )
+)
+def test_keys_of_any_field_number_and_wire_type_like_protobuf(
+    fields: list[tuple[int, int, bytes]],
+) -> None:
+    """Groups (wire types 3/4) are skipped as protobuf skips them; field numbers beyond
+    2**29-1 and wire types 6/7 are refused."""
+    wire = b"".join(varint(number << 3 | kind) + tail for number, kind, tail in fields)
+    theirs, ours = _parse_both(wire)
+    assert ours == theirs
+
+
+def test_unknown_groups_are_skipped() -> None:
+    wire = _field(7, 3, _field(1, 0, b"\x05") + _field(8, 3, b"") + _field(8, 4, b"")) + _field(
+        7, 4, b""
+    )
+    wire += _field(2, 0, varint(42))
+    theirs, ours = _parse_both(wire)
+    assert ours == theirs and isinstance(ours, tuple) and ours[0] == 42
 
 
 def test_decoded_data_is_a_view_into_the_received_bytes() -> None:

@@ -17,18 +17,20 @@ class UploadStatusRequest(_message.Message):
     def __init__(self, sha256: _Optional[str] = ..., size: _Optional[int] = ..., name: _Optional[str] = ...) -> None: ...
 
 class UploadStatusResponse(_message.Message):
-    __slots__ = ("received_bytes", "complete", "project_uuid", "rejected_code", "rejected")
+    __slots__ = ("received_bytes", "complete", "project_uuid", "rejected_code", "rejected", "project_exists")
     RECEIVED_BYTES_FIELD_NUMBER: _ClassVar[int]
     COMPLETE_FIELD_NUMBER: _ClassVar[int]
     PROJECT_UUID_FIELD_NUMBER: _ClassVar[int]
     REJECTED_CODE_FIELD_NUMBER: _ClassVar[int]
     REJECTED_FIELD_NUMBER: _ClassVar[int]
+    PROJECT_EXISTS_FIELD_NUMBER: _ClassVar[int]
     received_bytes: int
     complete: bool
     project_uuid: str
     rejected_code: str
     rejected: str
-    def __init__(self, received_bytes: _Optional[int] = ..., complete: _Optional[bool] = ..., project_uuid: _Optional[str] = ..., rejected_code: _Optional[str] = ..., rejected: _Optional[str] = ...) -> None: ...
+    project_exists: bool
+    def __init__(self, received_bytes: _Optional[int] = ..., complete: _Optional[bool] = ..., project_uuid: _Optional[str] = ..., rejected_code: _Optional[str] = ..., rejected: _Optional[str] = ..., project_exists: _Optional[bool] = ...) -> None: ...
 
 class UploadHeader(_message.Message):
     __slots__ = ("name", "sha256", "size")
@@ -41,16 +43,18 @@ class UploadHeader(_message.Message):
     def __init__(self, name: _Optional[str] = ..., sha256: _Optional[str] = ..., size: _Optional[int] = ...) -> None: ...
 
 class UploadChunk(_message.Message):
-    __slots__ = ("header", "offset", "data", "crc32")
+    __slots__ = ("header", "offset", "data", "crc32", "sha256")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     OFFSET_FIELD_NUMBER: _ClassVar[int]
     DATA_FIELD_NUMBER: _ClassVar[int]
     CRC32_FIELD_NUMBER: _ClassVar[int]
+    SHA256_FIELD_NUMBER: _ClassVar[int]
     header: UploadHeader
     offset: int
     data: bytes
     crc32: int
-    def __init__(self, header: _Optional[_Union[UploadHeader, _Mapping]] = ..., offset: _Optional[int] = ..., data: _Optional[bytes] = ..., crc32: _Optional[int] = ...) -> None: ...
+    sha256: str
+    def __init__(self, header: _Optional[_Union[UploadHeader, _Mapping]] = ..., offset: _Optional[int] = ..., data: _Optional[bytes] = ..., crc32: _Optional[int] = ..., sha256: _Optional[str] = ...) -> None: ...
 
 class UploadResponse(_message.Message):
     __slots__ = ("project", "already_present", "received_bytes")
