@@ -16,7 +16,9 @@ stay raw (CDR for rosbag2, ROS 1 bytes for ``.bag`` files) for the router to cou
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
+import weakref
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,6 +71,12 @@ def _connection_matches(conn: Any, reader: AnyReader, msgtype: str) -> bool:
         except Exception:
             return False
     return digest == ros_types.ros1_md5(msgtype)
+
+
+def _close_all(readers: list[AnyReader]) -> None:
+    while readers:
+        with contextlib.suppress(Exception):
+            readers.pop().close()
 
 
 def _decoder(conn: Any, reader: AnyReader, msgtype: str) -> Callable[[Any], object] | None:
@@ -140,8 +148,13 @@ class BagSource:
                 )
             if reader.message_count:
                 self._start_ns, self._end_ns = reader.start_time, reader.end_time
-        finally:
+        except BaseException:
             reader.close()
+            raise
+        # Kept open for the first envelopes() (opening reads the whole bag index again);
+        # closed when this source is dropped without reading.
+        self._kept: list[AnyReader] = [reader]
+        weakref.finalize(self, _close_all, self._kept)
         known = {s.topic for s in self._summary}
         if topics is not None:
             wanted = [t if t.startswith("/") else "/" + t for t in topics]
@@ -200,7 +213,7 @@ class BagSource:
         an unsupported type, is handed on raw (the router counts it bad / unsupported).
         ROS 1 bags are read by :mod:`recorder.rosbag1_raw` (chunks sliced without copies).
         """
-        reader = self._open()
+        reader = self._kept.pop() if self._kept else self._open()
         try:
             conns = [c for c in reader.connections if c.topic in self._selected]
             if not conns:
