@@ -191,7 +191,7 @@ def run(
                 else:
                     stdout = _run([*tool, str(out)])
                 t1 = time.perf_counter()
-                if tool is not None:
+                if tool is not None and name != NO_FSYNC:  # (stubbed: deleted unsynced)
                     _fsync_tree(out)
                 t2 = time.perf_counter()
                 secs[name].append(t1 - t0)
