@@ -85,11 +85,8 @@ def _split(blob: bytes, n: int) -> list[str]:
 def _labels_num(labels: Sequence[Label]) -> bytes:
     if not labels:
         return b""
-    arr = np.empty(len(labels), _LABEL_NUM)
-    arr["confidence"] = [lb.confidence for lb in labels]
-    arr["id"] = [lb.id_datumaro for lb in labels]
-    arr["instance"] = [lb.instance_id_datumaro for lb in labels]
-    return arr.tobytes()
+    values = [v for lb in labels for v in (lb.confidence, lb.id_datumaro, lb.instance_id_datumaro)]
+    return struct.pack("<" + "fii" * len(labels), *values)  # == _LABEL_NUM records
 
 
 def _label_texts(labels: Sequence[Label]) -> list[str]:
@@ -125,7 +122,7 @@ def image_record(img: Image, offset: int | None, nbytes: int) -> bytes:
 def pointcloud_record(pc: PointCloud, offset: int | None, nbytes: int) -> bytes:
     h = pc.header
     labels = pc.labels
-    bbox = [float(v) for v in np.asarray(pc.boundingbox, np.float32).reshape(-1)[:6]]
+    bbox = np.asarray(pc.boundingbox, np.float32).reshape(-1)[:6].tolist()
     bbox += [0.0] * (6 - len(bbox))
     fixed = _PC.pack(
         K_POINTCLOUD, int(h.stamp_ns), int(h.seq) & _U32, int(pc.height) & _U32,
@@ -133,12 +130,10 @@ def pointcloud_record(pc: PointCloud, offset: int | None, nbytes: int) -> bytes:
         bool(pc.is_bigendian), bool(pc.is_dense), *bbox, _offset(offset), int(nbytes),
         len(pc.fields), len(labels), 0,
     )  # fmt: skip
-    fields = np.empty(len(pc.fields), _FIELD_NUM)
-    fields["offset"] = [f.offset & _U32 for f in pc.fields]
-    fields["datatype"] = [f.datatype & 0xFF for f in pc.fields]
-    fields["count"] = [f.count & _U32 for f in pc.fields]
+    values = [v for f in pc.fields for v in (f.offset & _U32, f.datatype & 0xFF, f.count & _U32)]
+    fields = struct.pack("<" + "IBI" * len(pc.fields), *values)  # == _FIELD_NUM records
     texts = [pc.uuid, h.frame_id, *(f.name for f in pc.fields), *_label_texts(labels)]
-    return frame(fixed + fields.tobytes() + _labels_num(labels) + _strings(texts))
+    return frame(fixed + fields + _labels_num(labels) + _strings(texts))
 
 
 def intrinsics_record(ci: CameraIntrinsics) -> bytes:

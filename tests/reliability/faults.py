@@ -333,6 +333,7 @@ def recorder_kills(
     endpoint = f"tcp/{LOOPBACK}:{free_port()}"
     flushed_total = kept_total = lost = files = cuts = 0
     problems: list[str] = []
+    journal: dict[str, int] = {}  # what recover did with the journal, per file
     with Procs() as procs:
         sim = procs.start(
             cli("simulate", "--listen", endpoint, *SIM_FLAGS, "--duration", "100000")
@@ -361,7 +362,7 @@ def recorder_kills(
                 path = Path(path_text)
                 copies = _power_cuts(path, rng, truncations, work / f"cut{i}")
                 for target in [path, *copies]:
-                    kept = _recover_and_count(target, problems)
+                    kept = _recover_and_count(target, problems, journal)
                     files += 1
                     cuts += target is not path
                     flushed_total += count
@@ -374,7 +375,9 @@ def recorder_kills(
         "last flush each",
         kills,
         f"{files} files ({cuts} truncated) recovered, opened by h5py+h5dump; "
-        f"{kept_total} msgs kept >= {flushed_total} flushed; problems {len(problems)}",
+        f"{kept_total} msgs kept >= {flushed_total} flushed; journal "
+        + ", ".join(f"{k} {v}" for k, v in sorted(journal.items()))
+        + f"; problems {len(problems)}",
         lost + len(problems),
         {"problems": problems},
     )
@@ -402,12 +405,19 @@ def _power_cuts(path: Path, rng: random.Random, n: int, folder: Path) -> list[Pa
     return copies
 
 
-def _recover_and_count(path: Path, problems: list[str]) -> int:
+def _recover_and_count(
+    path: Path, problems: list[str], journal: dict[str, int] | None = None
+) -> int:
+    """Recover ``path`` with the CLI, then count what reads; ``journal`` counts what recover
+    did with the writer's journal ("verified" / "rebuilt" / "none")."""
     done = subprocess.run(cli("recover", path, "--json"), capture_output=True, text=True,
                           timeout=120, env=clean_env())  # fmt: skip
     if done.returncode != 0 or "Traceback" in done.stderr:
         problems.append(f"recover {path.name}: {done.stderr.strip()[-300:]}")
         return 0
+    if journal is not None:
+        mode = str(json.loads(done.stdout).get("journal") or "none")
+        journal[mode] = journal.get(mode, 0) + 1
     try:
         with h5py.File(path, "r") as f:
             f.attrs.get(layout.ATTR_PROJECT_NAME)
