@@ -5,7 +5,8 @@ Usage: ``python scripts/bench_handoff.py [--mib 200] [--chunk-mib 4] [--repeat 3
 
 Writes a recorder project of about ``--mib`` MiB (random rgb8 images) into a temp folder
 (on the cache dir, so reading it costs the same in every mode), then, ``--repeat`` times,
-interleaved (floors, then socket copy and handoff per mode, and again):
+interleaved (floors, then socket copy and handoff per mode -- in alternating order -- and
+again):
 
 * handoff: ``sensorvault serve`` runs as a separate process on 127.0.0.1 with an empty data
   folder; :class:`server.handoff_client.HandoffClient` streams the file (sha256 first, chunks
@@ -134,9 +135,10 @@ def make_project(folder: Path, mib: int) -> Path:
     return path
 
 
-def socket_copy(path: Path, workdir: Path) -> float:
+def socket_copy(path: Path, workdir: Path, cpu: list[float] | None = None) -> float:
     """Seconds to send ``path`` over a loopback TCP socket to a receiver process that writes
-    it into ``workdir`` and fsyncs it before acknowledging."""
+    it into ``workdir`` and fsyncs it before acknowledging; ``cpu`` gets the CPU seconds of
+    sender and receiver appended."""
     out = workdir / "copy.bin"
     proc = subprocess.Popen(
         [sys.executable, "-c", RECEIVER, str(out)], stdout=subprocess.PIPE, text=True
@@ -145,12 +147,15 @@ def socket_copy(path: Path, workdir: Path) -> float:
         assert proc.stdout is not None
         port = int(proc.stdout.readline())
         size = path.stat().st_size
+        receiver_cpu0, sender_cpu0 = _proc_cpu(proc.pid), _own_cpu()
         started = time.perf_counter()
         with socket.create_connection(("127.0.0.1", port)) as s, open(path, "rb") as f:
             s.sendall(size.to_bytes(8, "big"))
             s.sendfile(f)
             ack = s.recv(1)
         seconds = time.perf_counter() - started
+        if cpu is not None:
+            cpu += [_own_cpu() - sender_cpu0, _proc_cpu(proc.pid) - receiver_cpu0]
         if ack != b"k":
             raise RuntimeError("socket copy incomplete")
         return seconds
@@ -313,16 +318,24 @@ def main() -> int:
               f"{os.cpu_count()} cores; modes: "
               + ", ".join(f"{m} -> {dirs[m]}" for m in modes), flush=True)
         sock: dict[str, list[float]] = {m: [] for m in modes}
+        sock_cpu: dict[str, list[list[float]]] = {m: [] for m in modes}
         hand: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
         floor: list[float] = []
         floor_default: list[float] = []
-        for _ in range(args.repeat):
+        for i in range(args.repeat):
             floor.append(grpc_floor(path, chunk))
             if not args.no_untuned_floor:
                 floor_default.append(grpc_floor_untuned(path, chunk))
             for m in modes:
-                sock[m].append(socket_copy(path, work[m]))
-                hand[m].append(handoff_once(path, work[m], chunk))
+                # A B, then B A: neither transfer always finds the disk's burst budget spent
+                cpu: list[float] = []
+                if i % 2 == 0:
+                    sock[m].append(socket_copy(path, work[m], cpu))
+                    hand[m].append(handoff_once(path, work[m], chunk))
+                else:
+                    hand[m].append(handoff_once(path, work[m], chunk))
+                    sock[m].append(socket_copy(path, work[m], cpu))
+                sock_cpu[m].append(cpu)
         print("MiB/s: median (min-max)")
         f = Spread.of([mib / s for s in floor])
         print(f"gRPC floor (same chunks to a servicer that drops them): {f.text()}")
@@ -342,7 +355,9 @@ def main() -> int:
             print("  handoff parts, s: " + ", ".join(
                 f"{k} {part[k].text(3)}" for k in ("hash", "stream", "finish")))
             print(f"  handoff CPU s: client {part['client_cpu'].text(2)}, "
-                  f"server {part['server_cpu'].text(2)}")
+                  f"server {part['server_cpu'].text(2)}; socket copy CPU s: sender "
+                  f"{Spread.of([c[0] for c in sock_cpu[m]]).text(2)}, receiver "
+                  f"{Spread.of([c[1] for c in sock_cpu[m]]).text(2)}")
             print(f"  ratio handoff / socket copy (medians): end to end "
                   f"{h.median / s.median:.2f}, streaming only {st.median / s.median:.2f}; "
                   f"floor / socket copy {f.median / s.median:.2f}")
