@@ -8,6 +8,7 @@ worker threads, so the event loop keeps serving queries during an upload.
 from __future__ import annotations
 
 import asyncio
+import importlib
 import logging
 from collections.abc import AsyncIterator, Callable
 
@@ -144,6 +145,7 @@ def handoff_services(
 
     def hook(server: grpc.aio.Server, vault: Vault) -> list[str]:
         keep_large_buffers()  # received chunks reuse heap memory (see server.malloc_tuning)
+        importlib.import_module("server.upload_check")  # at start, not in the first upload
         service = HandoffService(vault.data_dir, vault, max_upload_bytes=max_upload_bytes)
         for name in service.remove_stale():
             log.info("removed abandoned partial upload %s", name)
