@@ -9,8 +9,9 @@ interleaved (floors, then socket copy and handoff per mode -- in alternating ord
 again):
 
 * handoff: ``sensorvault serve`` runs as a separate process on 127.0.0.1 with an empty data
-  folder; :class:`server.handoff_client.HandoffClient` streams the file (sha256 first, chunks
-  with crc32; the server hashes, fsyncs, verifies the project, places it and indexes it);
+  folder; :class:`server.handoff_client.HandoffClient` streams the file (chunks with crc32,
+  the sha256 computed while streaming and sent last; the server hashes, fsyncs, verifies
+  the project, places it and indexes it);
 * socket copy: a separate receiver process writes what arrives on a loopback TCP socket to a
   file in a temp folder, fsyncs and acknowledges with one byte; the sender uses
   ``socket.sendfile``;
@@ -350,7 +351,7 @@ def main() -> int:
             part = {k: Spread.of([x[k] for x in hand[m]]) for k in hand[m][0]}
             print(f"[{m}] {what}")
             print(f"  plain socket copy (sendfile -> recv_into+write+fsync): {s.text()}")
-            print(f"  handoff end to end (sha256 + stream + verify/place/index): {h.text()}")
+            print(f"  handoff end to end (stream + sha256 + verify/place/index): {h.text()}")
             print(f"  handoff streaming part only: {st.text()}")
             print("  handoff parts, s: " + ", ".join(
                 f"{k} {part[k].text(3)}" for k in ("hash", "stream", "finish")))

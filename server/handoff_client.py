@@ -1,12 +1,21 @@
 """Client side of the handoff: stream a project file to a server, resuming and retrying.
 
-:meth:`HandoffClient.handoff` computes the file's sha256 first, then per attempt: opens a
-channel, asks ``GetUploadStatus`` how many bytes the server already holds of this upload,
-and streams the rest in ``chunk_size`` pieces (each with its crc32; the first one carries
-the header and the resume offset). While the server is unreachable (UNAVAILABLE and the
-other transient codes in :data:`RETRYABLE`) it waits with capped exponential backoff and
-tries again -- a robot in the field keeps trying until it reaches its base station. Any
-other status ends the handoff with :class:`HandoffFailed`.
+:meth:`HandoffClient.handoff`, per attempt: opens a channel, asks ``GetUploadStatus`` how
+many bytes the server already holds of this upload (known by the file's name and size), and
+streams the rest in ``chunk_size`` pieces, each with its crc32; the first one carries the
+header and the resume offset. The file's sha256 is computed while streaming, in the thread
+that reads the chunks (after hashing the part the server already holds, on a resume), and
+sent with the last chunk -- no pass over the whole file before the first byte goes out. When
+the server already serves a project of that name, the client hashes the file first and asks
+again with the digest: the same file is "already present", another one ALREADY_EXISTS. A
+resumed upload whose digest does not match (the file changed since the first part was sent)
+starts once more from byte 0.
+
+While the server is unreachable (UNAVAILABLE and the other transient codes in
+:data:`RETRYABLE`) it waits with capped exponential backoff and tries again -- a robot in the
+field keeps trying until it reaches its base station. Any other status ends the handoff with
+:class:`HandoffFailed`. Chunks are encoded by :mod:`server.handoff_wire` (one copy of the
+payload) and the process keeps chunk-sized buffers (:mod:`server.malloc_tuning`).
 """
 
 from __future__ import annotations
@@ -88,7 +97,7 @@ class HandoffOutcome:
     size: int
     sha256: str
     seconds: float = 0.0
-    hash_seconds: float = 0.0
+    hash_seconds: float = 0.0  # hashing before streaming (a resume's prefix, a served name)
     already_present: bool = False
     summary: meta_pb2.ProjectSummary | None = None
     attempts: list[Attempt] = field(default_factory=list)
