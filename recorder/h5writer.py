@@ -1014,6 +1014,7 @@ class ProjectWriter:
             self._guard("summary at close", lambda: self._close_locked(stats))
 
     def _close_locked(self, stats: dict[str, Any] | None) -> None:
+        self._jpending.extend(self._journal_tf())  # journaled by the flush below
         self._write_pending_packed()
         self._write_pending_tf()
         summary = self._f.require_group(L.GROUP_SUMMARY)
