@@ -12,6 +12,7 @@ a flag that is given wins over the file. Example::
     max_duration = 300              # split every 300 s of receive time (bags: log time)
     flush_interval = 1.0            # seconds between HDF5 flushes
     queue_size = "512M"             # ingest queue bound, bytes
+    pack_below = "256KiB"           # images smaller than this go to the packed store; 0 = off
     topics = ["/camera0/image_raw"] # absent or empty: every topic
     default_max_viewing_distance = 10.0
 
@@ -38,7 +39,11 @@ a flag that is given wins over the file. Example::
 A camera is named by the namespace of its CameraInfo topic (``camera0`` for
 ``/camera0/camera_info``) or by its frame id. Cameras without an entry use
 ``default_max_viewing_distance``, which defaults to
-``layout.DEFAULT_MAX_VIEWING_DISTANCE`` (10 m). Unknown keys, wrong types and negative values
+``layout.DEFAULT_MAX_VIEWING_DISTANCE`` (10 m). ``pack_below`` defaults to
+``layout.DEFAULT_PACK_BELOW`` (256 KiB): images without labels strictly smaller than it are
+stored in the packed small-image store (fast, read by sensorvault's server and reader, not by
+SEEREP); larger ones get SEEREP's group per message; ``0`` gives every image its SEEREP group.
+Unknown keys, wrong types and negative values
 raise :class:`~recorder.errors.ConfigError` naming the key.
 """
 
@@ -66,11 +71,12 @@ _BINARY = {"": 1, "K": 1024, "M": 1024**2, "G": 1024**3, "T": 1024**4}
 _DECIMAL = {"": 1, "K": 1000, "M": 1000**2, "G": 1000**3, "T": 1000**4}
 
 
-def parse_size(value: str | int) -> int:
+def parse_size(value: str | int, *, allow_zero: bool = False) -> int:
     """Bytes from ``500M``, ``2G``, ``1.5GiB``, ``800MB`` or a plain integer.
 
     ``K/M/G/T`` and ``KiB/MiB/...`` are powers of 1024; ``KB/MB/...`` powers of 1000.
-    Raises ValueError for anything else or a non-positive size.
+    Raises ValueError for anything else or a non-positive size (0 passes with
+    ``allow_zero``).
     """
     if isinstance(value, bool):
         raise ValueError(f"not a size: {value!r}")
@@ -83,9 +89,14 @@ def parse_size(value: str | int) -> int:
         number, unit, suffix = m.group(1), m.group(2).upper(), (m.group(3) or "")
         table = _DECIMAL if suffix.upper() == "B" and unit else _BINARY
         n = int(float(number) * table[unit])
-    if n <= 0:
-        raise ValueError(f"size must be positive, got {value!r}")
+    if n < 0 or (n == 0 and not allow_zero):
+        raise ValueError(f"size must be {'>= 0' if allow_zero else 'positive'}, got {value!r}")
     return n
+
+
+def parse_pack_below(value: str | int) -> int:
+    """The ``pack_below`` threshold: a size such as ``256KiB`` or ``0`` (packing off)."""
+    return parse_size(value, allow_zero=True)
 
 
 def parse_viewing_distance(value: str) -> tuple[str, float]:
@@ -133,6 +144,8 @@ class RecordConfig:
     max_duration: float | None = None
     flush_interval: float = DEFAULT_FLUSH_INTERVAL_S
     queue_size: int = DEFAULT_QUEUE_BYTES
+    # images without labels strictly smaller than this go to the packed store; 0 = off
+    pack_below: int = layout.DEFAULT_PACK_BELOW
     topics: list[str] = field(default_factory=list)  # empty: every topic
     default_max_viewing_distance: float = layout.DEFAULT_MAX_VIEWING_DISTANCE
     cameras: dict[str, float] = field(default_factory=dict)  # camera -> max viewing distance
@@ -197,6 +210,15 @@ def _size(v: Any, key: str, origin: str) -> int:
         raise _bad(key, origin, str(err)) from None
 
 
+def _pack_below(v: Any, key: str, origin: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int | str):
+        raise _bad(key, origin, f"expected a size such as 256KiB, 0 or an integer, got {v!r}")
+    try:
+        return parse_pack_below(v)
+    except ValueError as err:
+        raise _bad(key, origin, str(err)) from None
+
+
 def _str_list(v: Any, key: str, origin: str) -> list[str]:
     if isinstance(v, str):
         return [v]
@@ -245,6 +267,7 @@ _TOP_KEYS = {
     "max_duration",
     "flush_interval",
     "queue_size",
+    "pack_below",
     "topics",
     "default_max_viewing_distance",
     "cameras",
@@ -295,6 +318,8 @@ def config_from_mapping(
             cfg.flush_interval = _number(v, key, origin)
         elif key == "queue_size":
             cfg.queue_size = _size(v, key, origin)
+        elif key == "pack_below":
+            cfg.pack_below = _pack_below(v, key, origin)
         elif key == "topics":
             cfg.topics = [_topic(t, key, origin) for t in _str_list(v, key, origin)]
         elif key == "default_max_viewing_distance":

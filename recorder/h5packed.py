@@ -85,6 +85,14 @@ def append_block(f: h5py.File, block: PackedBlock) -> None:
     _append(_extendible(grp, L.PACKED_INDEX, L.PACKED_IMAGE_DTYPE), block.rows)
 
 
+def append_superseded(f: h5py.File, uuids: Sequence[bytes]) -> None:
+    """List packed images that moved to their SEEREP group (``layout.PACKED_SUPERSEDED``)."""
+    if uuids:
+        grp = f.require_group(L.PACKED_IMAGES)
+        _append(_extendible(grp, L.PACKED_SUPERSEDED, L.UUID_DTYPE),
+                np.array(uuids, dtype=L.UUID_DTYPE))
+
+
 def _text(value: object) -> str:
     return value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
 
@@ -105,6 +113,7 @@ class PackedImages:
         try:
             raw = np.asarray(grp[L.PACKED_INDEX][()])
             strings = grp[L.PACKED_STRINGS][()] if L.PACKED_STRINGS in grp else []
+            gone = grp[L.PACKED_SUPERSEDED][()] if L.PACKED_SUPERSEDED in grp else []
         except (OSError, RuntimeError, KeyError, ValueError) as err:
             raise LayoutError(f"{f.filename}: unreadable packed image index: {err}") from err
         if raw.dtype.names != L.PACKED_IMAGE_DTYPE.names:
@@ -113,6 +122,8 @@ class PackedImages:
         for name in L.PACKED_STRING_FIELDS:
             if raw.size and int(raw[name].max()) >= len(self.strings):
                 raise LayoutError(f"{f.filename}: packed image index refers to a missing string")
+        if len(gone):  # moved to their SEEREP group (labels added later)
+            raw = raw[~np.isin(raw[L.COL_UUID], np.asarray(gone, dtype=L.UUID_DTYPE))]
         self.rows = raw
         uuids = raw[L.COL_UUID].tolist()
         self._pos = {u.decode("ascii", "replace"): i for i, u in enumerate(uuids)}

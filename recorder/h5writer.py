@@ -51,10 +51,11 @@ import h5py
 import numpy as np
 from h5py import h5a, h5d, h5f, h5g, h5p, h5s, h5t
 
+from recorder import h5capi as C
 from recorder import layout as L
 from recorder.errors import DiskFullError, LayoutError, WriterError
 from recorder.h5lock import H5_LOCK
-from recorder.h5packed import append_block
+from recorder.h5packed import PackedImages, append_block, append_superseded
 from recorder.journal import (
     JournalAppender,
     block_record,
@@ -64,7 +65,7 @@ from recorder.journal import (
     pointcloud_record,
     tf_record,
 )
-from recorder.model import CameraIntrinsics, Image, Label, PointCloud, Transform
+from recorder.model import CameraIntrinsics, Header, Image, Label, PointCloud, Transform
 from recorder.packing import PackBuffer, should_pack, summary_rows
 from recorder.superblock import clear_status_flags, read_superblock
 
@@ -169,12 +170,34 @@ _DCPL = _untimed(h5p.DATASET_CREATE)  # contiguous (the default), no filters, no
 _GCPL = _untimed(h5p.GROUP_CREATE)
 
 
+# the per-message calls go straight to libhdf5 (recorder.h5capi) when it is found
+_FAST: bool = C.LIB is not None
+_N_STAMP_SECONDS: Final = L.ATTR_STAMP_SECONDS.encode()
+_N_STAMP_NANOS: Final = L.ATTR_STAMP_NANOS.encode()
+_N_FRAME_ID: Final = L.ATTR_FRAME_ID.encode()
+_N_HEADER_SEQ: Final = L.ATTR_HEADER_SEQ.encode()
+_N_HEIGHT: Final = L.ATTR_HEIGHT.encode()
+_N_WIDTH: Final = L.ATTR_WIDTH.encode()
+_N_STEP: Final = L.ATTR_STEP.encode()
+_N_ENCODING: Final = L.ATTR_ENCODING.encode()
+_N_IS_BIGENDIAN: Final = L.ATTR_IS_BIGENDIAN.encode()
+_N_INTRINSICS: Final = L.ATTR_CAMERA_INTRINSICS_UUID.encode()
+_N_FORMAT: Final = L.ATTR_FORMAT.encode()
+
+
 def _raw_dataset(gid: Any, name: str, data: np.ndarray) -> int | None:
     """A contiguous, unfiltered uint8 1-D dataset holding ``data``; returns the file offset
-    of its raw bytes (None when empty), which the journal records."""
-    space = h5s.create_simple((data.size,))
-    dset = h5d.create(gid, name.encode(), _Types.U8, space, dcpl=_DCPL)
-    if data.size:
+    of its raw bytes (None when empty), which the journal records.
+
+    The space is allocated when the bytes are written (H5Dwrite, straight from ``data``), so
+    a message's raw bytes follow its metadata in the file, as before. (Allocating at creation
+    and writing with pwrite saves ~30 us more per message, but puts the group's symbol-table
+    node behind the raw bytes.)"""
+    n = int(data.size)
+    if _FAST:
+        return C.raw_dataset(gid.id, name.encode(), n, _DCPL.id, data.ctypes.data if n else 0)
+    dset = h5d.create(gid, name.encode(), _Types.U8, h5s.create_simple((n,)), dcpl=_DCPL)
+    if n:
         dset.write(h5s.ALL, h5s.ALL, data)
         return dset.get_offset()
     return None
@@ -182,6 +205,13 @@ def _raw_dataset(gid: Any, name: str, data: np.ndarray) -> int | None:
 
 def _header_attrs(gid: Any, stamp_ns: int, frame_id: str, seq: int) -> None:
     sec, nsec = L.ns_to_stamp(stamp_ns)
+    if _FAST:
+        loc, attr = gid.id, C.scalar_attr
+        attr(loc, _N_STAMP_SECONDS, C.I64, sec)
+        attr(loc, _N_STAMP_NANOS, C.I32, nsec)
+        attr(loc, _N_FRAME_ID, C.STR, L.normalize_frame(frame_id).encode())
+        attr(loc, _N_HEADER_SEQ, C.U32, int(seq) & 0xFFFFFFFF)
+        return
     _a_i64(gid, L.ATTR_STAMP_SECONDS, sec)
     _a_i32(gid, L.ATTR_STAMP_NANOS, nsec)
     _a_str(gid, L.ATTR_FRAME_ID, L.normalize_frame(frame_id))
@@ -380,6 +410,66 @@ def _label_texts(labels: Iterable[Label]) -> list[str]:
     return [t for lb in labels for t in (lb.category, lb.name, lb.instance_uuid)]
 
 
+def _image_body(gid: Any, img: Image, data: np.ndarray) -> int | None:
+    """The attributes and raw dataset of an image group; returns the raw bytes' offset."""
+    h = img.header
+    _header_attrs(gid, h.stamp_ns, h.frame_id, h.seq)
+    if _FAST:
+        loc, attr = gid.id, C.scalar_attr
+        attr(loc, _N_HEIGHT, C.U32, int(img.height) & 0xFFFFFFFF)
+        attr(loc, _N_WIDTH, C.U32, int(img.width) & 0xFFFFFFFF)
+        attr(loc, _N_STEP, C.U32, int(img.step) & 0xFFFFFFFF)
+        attr(loc, _N_ENCODING, C.STR, img.encoding.encode())
+        attr(loc, _N_IS_BIGENDIAN, C.BOOL, 1 if img.is_bigendian else 0)
+        attr(loc, _N_INTRINSICS, C.STR, img.camera_intrinsics_uuid.encode())
+        if img.compressed_format:
+            attr(loc, _N_FORMAT, C.STR, img.compressed_format.encode())
+    else:
+        _a_u32(gid, L.ATTR_HEIGHT, img.height)
+        _a_u32(gid, L.ATTR_WIDTH, img.width)
+        _a_u32(gid, L.ATTR_STEP, img.step)
+        _a_str(gid, L.ATTR_ENCODING, img.encoding)
+        _a_bool(gid, L.ATTR_IS_BIGENDIAN, img.is_bigendian)
+        _a_str(gid, L.ATTR_CAMERA_INTRINSICS_UUID, img.camera_intrinsics_uuid)
+        if img.compressed_format:
+            _a_str(gid, L.ATTR_FORMAT, img.compressed_format)
+    return _raw_dataset(gid, L.DATASET_RAWDATA, data)
+
+
+def _packed_as_image(uid: str, row: dict[str, Any], strings: Sequence[str], data: Any) -> Image:
+    """The Image of a packed index row (``layout.PACKED_IMAGE_DTYPE`` fields by name)."""
+    stamp_ns = int(row[L.COL_STAMP_SECONDS]) * 1_000_000_000 + int(row[L.COL_STAMP_NANOS])
+    return Image(
+        uuid=uid,
+        header=Header(stamp_ns, strings[int(row[L.COL_FRAME_ID])], int(row[L.COL_HEADER_SEQ])),
+        height=int(row[L.COL_HEIGHT]),
+        width=int(row[L.COL_WIDTH]),
+        encoding=strings[int(row[L.COL_ENCODING])],
+        is_bigendian=bool(row[L.COL_IS_BIGENDIAN]),
+        step=int(row[L.COL_STEP]),
+        data=data,
+        camera_intrinsics_uuid=strings[int(row[L.COL_CAMERA_INTRINSICS_UUID])],
+        compressed_format=strings[int(row[L.COL_FORMAT])],
+    )
+
+
+def _unpack_in_file(f: h5py.File, uid: str) -> bool:
+    """Move packed image ``uid`` of a closed file into its SEEREP group (payload copied, uuid
+    listed as superseded); False when the file has no such packed image."""
+    packed = PackedImages(f)
+    if uid not in packed:
+        return False
+    row = packed.row(uid)
+    assert row.dtype.names is not None
+    fields = {name: row[name] for name in row.dtype.names}
+    data = packed.payload(uid)
+    img = _packed_as_image(uid, fields, packed.strings, data)
+    gid = h5g.create(f[L.GROUP_IMAGES].id, uid.encode(), gcpl=_GCPL)
+    _image_body(gid, img, data)
+    append_superseded(f, [uid.encode()])
+    return True
+
+
 # ---------------------------------------------------------------- the writer
 @dataclass(slots=True)
 class _TfSeries:
@@ -451,6 +541,8 @@ class ProjectWriter:
         self._pack = PackBuffer()
         self._packed_rows: list[np.ndarray] = []  # index rows of the blocks written
         self._packed_count = 0
+        self._superseded: list[bytes] = []  # packed images moved to a group, not yet listed
+        self._gone: set[bytes] = set()  # every packed image moved to a group after its block
         try:
             self._project_uuid = L.canonical_uuid(project_uuid)
         except ValueError as err:
@@ -757,21 +849,48 @@ class ProjectWriter:
         if block is not None:
             append_block(self._f, block)
             self._packed_rows.append(block.rows)
+        if self._superseded:
+            append_superseded(self._f, self._superseded)
+            self._superseded = []
+
+    def _unpack_image(self, uid: str) -> None:
+        """Move a packed image into its SEEREP group (so labels can be added to it): a
+        pending one leaves the buffer; one whose block is in the file already is copied and
+        its uuid listed as superseded (``layout.PACKED_SUPERSEDED``)."""
+        key = uid.encode()
+        taken = self._pack.remove(key)
+        if taken is not None:
+            row, part = taken
+            data = _as_u8(part)
+        else:
+            found = None
+            for rows in self._packed_rows:
+                hit = np.flatnonzero(rows[L.COL_UUID] == key)
+                if hit.size:
+                    found = rows[int(hit[0])]
+                    break
+            if found is None:
+                raise WriterError(f"{self._path}: packed image {uid} not found")
+            row = tuple(found.item())
+            blob = self._f[L.PACKED_IMAGES][L.packed_blob_name(int(found[L.COL_BLOCK]))]
+            start = int(found[L.COL_OFFSET])
+            data = np.asarray(blob[start : start + int(found[L.COL_NBYTES])], dtype=np.uint8)
+            self._superseded.append(key)
+            self._gone.add(key)
+        names = L.PACKED_IMAGE_DTYPE.names
+        assert names is not None
+        img = _packed_as_image(uid, dict(zip(names, row, strict=True)), self._pack.strings, data)
+        del self._kinds[uid]
+        self._packed_count -= 1
+        self._write_image(img, data)
+        if self._journal is not None:
+            self._jpending.append(image_record(img, self._raw_at, int(data.size)))
 
     def _write_image(self, img: Image, data: np.ndarray) -> None:
         uid = L.canonical_uuid(img.uuid)
         gid = self._new_data_group(L.GROUP_IMAGES, uid, KIND_IMAGE)
         h = img.header
-        _header_attrs(gid, h.stamp_ns, h.frame_id, h.seq)
-        _a_u32(gid, L.ATTR_HEIGHT, img.height)
-        _a_u32(gid, L.ATTR_WIDTH, img.width)
-        _a_u32(gid, L.ATTR_STEP, img.step)
-        _a_str(gid, L.ATTR_ENCODING, img.encoding)
-        _a_bool(gid, L.ATTR_IS_BIGENDIAN, img.is_bigendian)
-        _a_str(gid, L.ATTR_CAMERA_INTRINSICS_UUID, img.camera_intrinsics_uuid)
-        if img.compressed_format:
-            _a_str(gid, L.ATTR_FORMAT, img.compressed_format)
-        self._raw_at = _raw_dataset(gid, L.DATASET_RAWDATA, data)
+        self._raw_at = _image_body(gid, img, data)
         intr = img.camera_intrinsics_uuid
         self._image_rows.append(
             (
@@ -922,12 +1041,9 @@ class ProjectWriter:
         with H5_LOCK:
             self._ensure_open()
             uid = L.canonical_uuid(data_uuid)
-            if self._kinds.get(uid) == _KIND_PACKED_IMAGE:
-                raise WriterError(
-                    f"{self._path}: image {uid} is in the packed small-image store, which has "
-                    f"no label datasets; write it with its labels (never packed) or without "
-                    f"pack_below"
-                )
+            if self._kinds.get(uid) == _KIND_PACKED_IMAGE and kind == KIND_IMAGE and labels:
+                # labels live in SEEREP's label datasets: the image moves to its group
+                self._guard("labels", lambda: self._unpack_image(uid))
             if self._kinds.get(uid) != kind:
                 raise WriterError(f"{self._path}: no {kind} {uid} in this file")
             self._guard("labels", lambda: self._add_labels_locked(uid, kind, labels))
@@ -1027,6 +1143,8 @@ class ProjectWriter:
             table = rows_to_table(rows, dtype)
             if name == L.SUMMARY_IMAGES and self._packed_rows:
                 packed = summary_rows(np.concatenate(self._packed_rows), self._pack.strings)
+                if self._gone:  # moved to their groups (rows above)
+                    packed = packed[~np.isin(packed[L.COL_UUID], list(self._gone))]
                 table = np.concatenate([table, packed])
             write_summary_table(summary, name, table)
         attrs = self._f.attrs
@@ -1120,7 +1238,12 @@ def add_labels_to_file(
         except OSError as err:
             raise LayoutError(f"{path}: cannot open for writing: {err}") from err
         try:
-            kind = find_data_kind(f, uid)
+            try:
+                kind = find_data_kind(f, uid)
+            except LayoutError:  # a packed small image: labels need its SEEREP group
+                if not (labels and _unpack_in_file(f, uid)):
+                    raise
+                kind = KIND_IMAGE
             group = f[_KIND_GROUP[kind]][uid]
             moves = stage_labels(group, labels)
             summary: h5py.Group | None = None

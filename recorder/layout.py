@@ -359,8 +359,9 @@ def ns_to_stamp(ns: int) -> tuple[int, int]:
 
 
 # ---------------------------------------------------------------- packed small images
-# The recorder's optional small-message layout (``ProjectWriter(pack_below=N)``, record/import
-# ``--pack-below``). SEEREP's one-group-per-message layout costs libhdf5 ~150-400 us per
+# The recorder's small-message layout (``ProjectWriter(pack_below=N)``, record/import
+# ``--pack-below``, config ``pack_below``; default DEFAULT_PACK_BELOW = 256 KiB, 0 = off).
+# SEEREP's one-group-per-message layout costs libhdf5 ~150-400 us per
 # message (group + dataset + 10 attributes), far more than writing a 10 KiB payload. Images
 # without labels whose payload is smaller than N bytes are therefore buffered and written many
 # at a time into one packed store; larger images keep SEEREP's layout::
@@ -371,7 +372,14 @@ def ns_to_stamp(ns: int) -> tuple[int, int]:
 #                                             row per image (its header and image fields, and
 #                                             where its payload lies: block, offset, nbytes)
 #     /sensorvault/packed/images/strings      str[k], chunked, extendible: the index's strings
+#     /sensorvault/packed/images/superseded   UUID_DTYPE[j], chunked, extendible (optional):
+#                                             packed images that got labels after their block
+#                                             was written and now live in their SEEREP group
+#                                             /images/<uuid> (readers skip their index rows)
 #
+# Labels need SEEREP's label datasets, so an image that gets labels (a detection arriving
+# after its image) moves to a group: still pending, it leaves the buffer; already in a block,
+# its payload is copied into the group and its uuid listed in ``superseded``.
 # Packed images appear in the summary image table like any other, so the server indexes them
 # unchanged; ``recorder.h5reader.ProjectReader`` reads both layouts (``read_image`` by uuid,
 # ``scan_tables`` without a summary). SEEREP itself does not see packed images. Rows and
@@ -383,7 +391,11 @@ PACKED_BLOB_PREFIX: Final = "blob_"
 PACKED_INDEX: Final = "index"
 PACKED_INDEX_CHUNK: Final = 1024  # rows per chunk of ``index`` (and of ``strings``)
 PACKED_BLOCK_BYTES: Final = 8 << 20  # pending payload bytes that trigger a block write
-DEFAULT_PACK_BELOW: Final = 0  # off: every image gets its SEEREP group
+PACKED_SUPERSEDED: Final = "superseded"
+# Images strictly smaller than this are packed by default; 256 KiB and up (VGA mono8
+# 300 KiB, VGA rgb8 900 KiB, HD) keep their SEEREP group, so SEEREP itself reads them.
+# 0 = every image gets its SEEREP group (sub-datasets exported for SEEREP use that).
+DEFAULT_PACK_BELOW: Final = 256 * 1024
 
 # Strings of the index (frame ids, encodings, intrinsics uuids, formats) are stored once each
 # in the ``strings`` dataset (variable-length UTF-8, extendible); the index holds their

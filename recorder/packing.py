@@ -133,6 +133,23 @@ class PackBuffer:
             )
         )
 
+    def remove(self, uuid: bytes) -> tuple[tuple[Any, ...], bytes | np.ndarray] | None:
+        """Take one pending image out again (its index row and payload; None when it is not
+        pending): the writer moves an image that gets labels into a SEEREP group. Later
+        images of the pending block move up; the string table keeps its codes."""
+        for i, row in enumerate(self._rows):
+            if row[0] != uuid:
+                continue
+            part = self._parts.pop(i)
+            del self._rows[i]
+            size = view(part).nbytes
+            for j in range(i, len(self._rows)):
+                r = self._rows[j]
+                self._rows[j] = (r[0], r[1], r[2] - size, *r[3:])
+            self._n -= size
+            return row, part
+        return None
+
     def take(self) -> PackedBlock | None:
         """Everything pending as one block (None when empty); the buffer starts over."""
         if not self._rows:

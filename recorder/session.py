@@ -308,6 +308,7 @@ class RecordingSession:
             frame_id=self.config.project_frame,
             mission=self.mission,
             part=part,
+            pack_below=self.config.pack_below,
         )
         fp = FilePart(path, project_uuid, part, self.stats.snapshot())
         self.files.append(fp)

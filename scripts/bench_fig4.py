@@ -10,9 +10,14 @@ afterwards. Messages (bytes / Image records) are built before the clock starts.
 Writers: plain ``write()`` of the bytes (the limit), Python mcap with Zstd (its default),
 uncompressed chunked, uncompressed unchunked, the rosbags rosbag2 writer (MCAP storage), and
 ours: :class:`recorder.h5writer.ProjectWriter` writing Image messages, in its default mode
-(SEEREP's group per message) and with ``pack_below=1 MiB`` (``ours packed``: images below 1 MiB
-buffered into the packed small-image store, ``recorder.layout``; 1 MiB and up keep their
-group).
+(``ours``: what ``sensorvault record`` / ``import`` use, ``layout.DEFAULT_PACK_BELOW`` = 256 KiB:
+smaller images go to the packed small-image store, larger ones get SEEREP's group) and with
+``pack_below=0`` (``ours SEEREP only``: a group per message at every size).
+
+Usage::
+
+    python scripts/bench_fig4.py [--runs 10] [--total 250M] [--sizes 10K,600K,1M]
+                                 [--writers "write(),mcap chunked,ours"] [--out DIR]
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from bench_report import Plot, Series, Spread, Table
+from bench_report import Plot, Series, Spread, Table, markdown, save_table
 
 from recorder import layout
 from recorder.h5writer import ProjectWriter
@@ -163,16 +168,16 @@ def rosbags_mcap(folder: Path, msgs: Messages, _: list[Image]) -> tuple[float, f
     return busy, clock() - t_run
 
 
-PACK_BELOW = MIB  # the packed variant: images below 1 MiB go to the packed store
+def _ours(pack_below: int | None) -> Writer:
+    """Our writer; ``pack_below`` None = its default (the one record and import use)."""
+    kw: dict[str, Any] = {} if pack_below is None else {"pack_below": pack_below}
 
-
-def _ours(pack_below: int) -> Writer:
     def run(folder: Path, _: Messages, images: list[Image]) -> tuple[float, float]:
         clock = time.perf_counter
         t_run = clock()
         pid = str(uuid_mod.uuid4())
         w = ProjectWriter(folder / layout.file_name(pid), project_uuid=pid, name="bench",
-                          frame_id="map", pack_below=pack_below)
+                          frame_id="map", **kw)
         busy = 0.0
         for img in images:
             t = clock()
@@ -190,9 +195,10 @@ WRITERS: dict[str, Writer] = {
     "mcap chunked": _mcap("NONE", True),
     "mcap unchunked": _mcap("NONE", False),
     "rosbags mcap": rosbags_mcap,
-    "ours": _ours(0),
-    "ours packed": _ours(PACK_BELOW),
+    "ours": _ours(None),
+    "ours SEEREP only": _ours(0),
 }
+OURS = ("ours", "ours SEEREP only")
 
 
 def size_label(size: int) -> str:
@@ -205,7 +211,9 @@ def run(
     runs: int = 10,
     workdir: Path | None = None,
     log: Callable[[str], None] = print,
+    writers: dict[str, Writer] | None = None,
 ) -> tuple[list[Table], list[Plot]]:
+    chosen = WRITERS if writers is None else writers
     source = recording_bytes()
     base = Path(tempfile.mkdtemp(prefix="bench_fig4_", dir=workdir))
     write_s: dict[tuple[int, str], list[float]] = {}
@@ -215,7 +223,7 @@ def run(
             msgs = slices(source, size, total)
             images = images_of(msgs)
             for r in range(runs):
-                for name, writer in WRITERS.items():
+                for name, writer in chosen.items():
                     folder = base / f"{r}_{len(write_s)}"
                     folder.mkdir()
                     try:
@@ -225,13 +233,13 @@ def run(
                     write_s.setdefault((size, name), []).append(busy)
                     run_s.setdefault((size, name), []).append(whole)
             med = {n: Spread.of([total / s / GIB for s in write_s[(size, n)]]).median
-                   for n in WRITERS}
+                   for n in chosen}
             log(f"  fig4 {size_label(size):>7}: " + "  ".join(
                 f"{n} {v:.2f}" for n, v in med.items()) + " GiB/s")
             del msgs, images
     finally:
         shutil.rmtree(base, ignore_errors=True)
-    return _tables(sizes, total, runs, write_s, run_s)
+    return _tables(sizes, total, runs, write_s, run_s, list(chosen))
 
 
 def _tables(
@@ -240,6 +248,7 @@ def _tables(
     runs: int,
     write_s: dict[tuple[int, str], list[float]],
     run_s: dict[tuple[int, str], list[float]],
+    names: list[str],
 ) -> tuple[list[Table], list[Plot]]:
     detail = Table(
         "fig4_write_throughput",
@@ -255,10 +264,10 @@ def _tables(
         ["size", "writer", "GiB/s", "/ mcap chunked (>= 1)",
          "/ write() (>= 0.9 from 600 KiB)", "/ mcap zstd (>= 3)", "met"],
     )
-    series: dict[str, Series] = {n: Series(n, [], [], [], []) for n in WRITERS}
+    series: dict[str, Series] = {n: Series(n, [], [], [], []) for n in names}
     for size in sizes:
         gib: dict[str, float] = {}
-        for name in WRITERS:
+        for name in names:
             w = write_s[(size, name)]
             sp = Spread.of([total / s / GIB for s in w])
             rs = Spread.of(run_s[(size, name)])
@@ -272,7 +281,8 @@ def _tables(
             assert s.lo is not None and s.hi is not None
             s.lo.append(sp.p25)
             s.hi.append(sp.p75)
-        for name in ("ours", "ours packed"):
+        peers = ("mcap chunked", "write()", "mcap zstd")
+        for name in (n for n in OURS if n in gib and all(p in gib for p in peers)):
             o = gib[name]
             r_chunk, r_raw = o / gib["mcap chunked"], o / gib["write()"]
             r_zstd = o / gib["mcap zstd"]
@@ -302,7 +312,7 @@ def _tables(
         xticks=[(s / KIB, size_label(s)) for s in sizes],
     )
     run_series = []
-    for name in WRITERS:
+    for name in names:
         rs_y = [total / Spread.of(run_s[(size, name)]).median / GIB for size in sizes]
         run_series.append(Series(name, [s / KIB for s in sizes], rs_y))
     plot_run = Plot(
@@ -318,3 +328,42 @@ def _tables(
 
 def describe() -> dict[str, Any]:
     return {"writers": list(WRITERS), "sizes": [size_label(s) for s in SIZES]}
+
+
+def _size_arg(text: str) -> int:
+    from recorder.config import parse_size
+
+    return parse_size(text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(description="Fig. 4 write throughput, writers interleaved")
+    p.add_argument("--runs", type=int, default=10, help="interleaved runs per size (10)")
+    p.add_argument("--total", type=_size_arg, default=TOTAL, help="bytes per run (250M)")
+    p.add_argument("--sizes", default=",".join(f"{s // KIB}K" for s in SIZES),
+                   help="message sizes, comma separated (10K,...,10M)")
+    p.add_argument("--writers", default=",".join(WRITERS),
+                   help=f"writers, comma separated (all: {', '.join(WRITERS)})")
+    p.add_argument("--dir", type=Path, default=None, help="work directory (temp files)")
+    p.add_argument("--out", type=Path, default=None, help="also save CSV + markdown here")
+    args = p.parse_args(argv)
+    names = [n.strip() for n in args.writers.split(",") if n.strip()]
+    unknown = [n for n in names if n not in WRITERS]
+    if unknown:
+        p.error(f"unknown writer(s) {unknown}; known: {', '.join(WRITERS)}")
+    sizes = tuple(_size_arg(t) for t in args.sizes.split(","))
+    tables, _ = run(sizes=sizes, total=args.total, runs=args.runs, workdir=args.dir,
+                    writers={n: WRITERS[n] for n in names})
+    for table in tables:
+        print(f"\n### {table.title}\n\n{markdown(table)}")
+        if args.out is not None:
+            save_table(table, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -74,7 +74,8 @@ def test_kill_9_then_recover(tmp_path: Path) -> None:
 
     with h5py.File(path, "r") as f:
         assert bool(f.attrs[layout.ATTR_RECOVERED])
-        assert len(f[layout.GROUP_IMAGES]) > 0
+        # small images (the default): the packed store; SEEREP's groups from 256 KiB
+        assert len(f[layout.GROUP_IMAGES]) + len(f[layout.PACKED_IMAGES][layout.PACKED_INDEX]) > 0
 
     # What survived is the first N images of the deterministic stream, bit for bit.
     robot = SyntheticRobot(
@@ -83,7 +84,8 @@ def test_kill_9_then_recover(tmp_path: Path) -> None:
         )
     )
     with ProjectReader(path) as reader:
-        images = [reader.read_image(u) for u in reader.image_uuids()]
+        uuids = reader.image_uuids() + reader.packed_image_uuids()
+        images = [reader.read_image(u) for u in uuids]
         assert len(reader.intrinsics_uuids()) == CAMERAS
     got = sorted(
         (img.header.stamp_ns, int(img.header.frame_id.split("_")[-1]), img) for img in images

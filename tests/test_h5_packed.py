@@ -169,19 +169,21 @@ def test_many_small_images_span_several_blocks(tmp_path: Path) -> None:
         assert len([k for k in f[L.PACKED_IMAGES] if k.startswith(L.PACKED_BLOB_PREFIX)]) >= 3
 
 
-def test_labels_for_a_packed_image_are_refused_without_change(tmp_path: Path) -> None:
+def test_labels_for_a_packed_image_move_it_to_its_group(tmp_path: Path) -> None:
     pid = str(uuid_mod.uuid4())
     img = _image(1, 10)
     with ProjectWriter(tmp_path / L.file_name(pid), project_uuid=pid, name="p", frame_id="map",
                        pack_below=100) as w:
         w.write_image(img)
-        with pytest.raises(WriterError, match="packed"):
-            w.add_labels(img.uuid, KIND_IMAGE, [Label("objects", "car")])
+        w.add_labels(img.uuid, KIND_IMAGE, [Label("objects", "car")])
         with pytest.raises(WriterError, match="already written"):
             w.write_image(img)
     with ProjectReader(tmp_path / L.file_name(pid)) as r:
-        assert r.read_image(img.uuid).labels == []
-        assert len(r.index_tables().labels) == 0
+        assert r.packed_image_uuids() == [] and r.image_uuids() == [img.uuid]
+        got = r.read_image(img.uuid)
+        _same(got, _normalized(img))
+        assert [lb.name for lb in got.labels] == ["car"]
+        assert len(r.index_tables().labels) == 1
 
 
 def test_server_loads_and_serves_packed_images(tmp_path: Path) -> None:

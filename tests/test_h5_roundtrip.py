@@ -43,7 +43,9 @@ def new_path(tmp_path: Path) -> tuple[Path, str]:
 
 
 def make_writer(tmp_path: Path, **kw: Any) -> ProjectWriter:
+    """A writer of SEEREP's layout only (the packed small-image store: test_h5_packed.py)."""
     path, pid = new_path(tmp_path)
+    kw.setdefault("pack_below", 0)
     return ProjectWriter(path, project_uuid=pid, name="proj", frame_id="/map", **kw)
 
 
@@ -407,7 +409,8 @@ def test_writer_refuses_bad_use(tmp_path: Path) -> None:
     with pytest.raises(WriterError, match="not a UUID"):
         ProjectWriter(tmp_path / "y.h5", project_uuid="nope", name="x", frame_id="m")
     w2 = ProjectWriter(
-        tmp_path / f"{uuid.uuid4()}.h5", project_uuid=w.project_uuid, name="x", frame_id="m"
+        tmp_path / f"{uuid.uuid4()}.h5", project_uuid=w.project_uuid, name="x", frame_id="m",
+        pack_below=0,
     )
     with pytest.raises(WriterError, match="cannot write image"):
         w2.write_image(image(ci.uuid, uuid="not-a-uuid"))

@@ -1,6 +1,7 @@
 """What ProjectWriter puts on disk, checked against seerep-hdf5-layout.md with PLAIN h5py.
 
-Names and types are copied from the spec page on purpose, not imported from
+Names and types are copied from the spec page (and, for the packed small-image store of the
+default mode, from its description in recorder/layout.py) on purpose, not imported from
 recorder.layout, so a wrong constant there fails here. Debian's libhdf5 1.10 tools (the line
 SEEREP is built with) must read every file; the test fails when they are missing.
 """
@@ -88,7 +89,8 @@ def written(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, obje
         boundingbox=np.array([0, 1, 2, 3, 4, 5], dtype=np.float32),
         labels=[Label("ground", "road")],
     )
-    w = ProjectWriter(path, project_uuid=pid, name="spec project", frame_id="/map")
+    # pack_below=0: SEEREP's layout for every image, whatever its size
+    w = ProjectWriter(path, project_uuid=pid, name="spec project", frame_id="/map", pack_below=0)
     w.write_intrinsics(ci)
     w.write_image(img)
     w.write_image(jpeg)
@@ -312,3 +314,105 @@ def test_libhdf5_1_10_tools_read_the_file(written: dict[str, object]) -> None:
     assert full.returncode == 0, full.stderr
     assert "spec project" in full.stdout
     assert "1700000123" in full.stdout
+
+
+# ---------------------------------------------------------------- the default mode
+KIB = 1024
+INDEX_FIELDS = [  # recorder/layout.py, packed small images: PACKED_IMAGE_DTYPE
+    ("uuid", "S36"),
+    ("block", "<u4"),
+    ("offset", "<u8"),
+    ("nbytes", "<u8"),
+    ("stamp_seconds", "<i8"),
+    ("stamp_nanos", "<i4"),
+    ("header_seq", "<u4"),
+    ("height", "<u4"),
+    ("width", "<u4"),
+    ("step", "<u4"),
+    ("is_bigendian", "|b1"),
+    ("frame_id", "<u4"),
+    ("encoding", "<u4"),
+    ("camera_intrinsics_uuid", "<u4"),
+    ("format", "<u4"),
+]
+
+
+def _plain_image(i: int, size: int, **kw: object) -> Image:
+    return Image(
+        uuid=str(uuid.uuid4()),
+        header=Header(STAMP + i, "/camera", i),
+        height=1,
+        width=size,
+        encoding="mono8",
+        is_bigendian=False,
+        step=size,
+        data=bytes((i + j) % 256 for j in range(size)),
+        **kw,  # type: ignore[arg-type]
+    )
+
+
+@pytest.fixture(scope="module")
+def default_mode(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
+    """A file of the writer's default: small images packed, 256 KiB and up in groups."""
+    path = tmp_path_factory.mktemp("spec_default") / f"{uuid.uuid4()}.h5"
+    small = [_plain_image(i, 10 * KIB) for i in range(3)]
+    jpeg = _plain_image(3, 100, compressed_format="jpeg")
+    large = _plain_image(4, 256 * KIB)  # the threshold itself keeps its group
+    labelled = _plain_image(5, 10 * KIB, labels=[Label("objects", "car")])
+    w = ProjectWriter(path, project_uuid=path.stem, name="default", frame_id="map")
+    for img in small[:2]:
+        w.write_image(img)
+    w.flush()  # block 0
+    for img in (small[2], jpeg, large, labelled):
+        w.write_image(img)
+    w.close()  # block 1
+    return {"path": path, "packed": [*small, jpeg], "groups": [large, labelled]}
+
+
+def test_default_mode_packs_small_images_into_the_documented_store(
+    default_mode: dict[str, object],
+) -> None:
+    packed, groups = default_mode["packed"], default_mode["groups"]
+    assert isinstance(packed, list) and isinstance(groups, list)
+    with h5py.File(default_mode["path"], "r") as f:  # type: ignore[arg-type]
+        assert sorted(f["images"]) == sorted(img.uuid for img in groups)
+        for img in groups:
+            check_raw_dataset(f[f"images/{img.uuid}/rawdata"], len(img.data))
+        store = f["sensorvault/packed/images"]
+        assert sorted(store) == ["blob_000000", "blob_000001", "index", "strings"]
+        index = store["index"]
+        assert index.dtype == np.dtype(INDEX_FIELDS)
+        assert index.ndim == 1 and index.maxshape == (None,) and index.chunks is not None
+        strings = store["strings"]
+        assert is_vlen_utf8(strings.id.get_type()) and strings.maxshape == (None,)
+        text = [v.decode() for v in strings[()]]
+        rows = index[()]
+        assert [r["uuid"].decode() for r in rows] == [img.uuid for img in packed]
+        for row, img in zip(rows, packed, strict=True):
+            blob = store[f"blob_{int(row['block']):06d}"]
+            check_raw_dataset(blob, blob.shape[0])
+            start, n = int(row["offset"]), int(row["nbytes"])
+            assert n == len(img.data) and blob[start : start + n].tobytes() == img.data
+            assert (int(row["stamp_seconds"]), int(row["stamp_nanos"])) == divmod(
+                img.header.stamp_ns, 10**9
+            )
+            assert int(row["header_seq"]) == img.header.seq
+            assert (int(row["height"]), int(row["width"]), int(row["step"])) == (
+                img.height, img.width, img.step
+            )
+            assert not row["is_bigendian"]
+            assert text[row["frame_id"]] == "camera"  # leading '/' stripped
+            assert text[row["encoding"]] == "mono8"
+            assert text[row["camera_intrinsics_uuid"]] == ""
+            assert text[row["format"]] == img.compressed_format
+        assert [int(r["block"]) for r in rows] == [0, 0, 1, 1]
+
+
+def test_libhdf5_1_10_tools_read_the_default_mode_file(default_mode: dict[str, object]) -> None:
+    path = str(default_mode["path"])
+    ls = subprocess.run([_tool("h5ls"), "-r", path], capture_output=True, text=True, timeout=60)
+    assert ls.returncode == 0, ls.stderr
+    assert "/sensorvault/packed/images/blob_000001" in ls.stdout
+    full = subprocess.run([_tool("h5dump"), path], capture_output=True, text=True, timeout=60)
+    assert full.returncode == 0, full.stderr
+    assert 'DATASET "index"' in full.stdout and '"mono8"' in full.stdout

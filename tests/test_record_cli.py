@@ -37,10 +37,15 @@ def record_json(*args: str | Path) -> dict[str, Any]:
     return result
 
 
+def all_images(reader: ProjectReader) -> list[str]:
+    """Every image: SEEREP groups and (small images, the default) the packed store."""
+    return sorted(reader.image_uuids() + reader.packed_image_uuids())
+
+
 def images_per_frame(path: Path) -> Counter[str]:
     with ProjectReader(path) as reader:
         return Counter(
-            reader.read_image(u, with_data=False).header.frame_id for u in reader.image_uuids()
+            reader.read_image(u, with_data=False).header.frame_id for u in all_images(reader)
         )
 
 
@@ -75,13 +80,13 @@ def test_three_cameras_15hz_for_10s_records_450_images(tmp_path: Path) -> None:
     with ProjectReader(path) as reader:
         info = reader.info()
         assert info.closed_cleanly and info.name == "lero" and info.frame_id == "map"
-        assert len(reader.image_uuids()) == 450
+        assert len(all_images(reader)) == 450
         # files[].records counts stored records (every tf row), messages counts ROS messages
         tf_rows = sum(len(s.stamps_ns) for s in reader.index_tables().transforms)
         assert "messages" not in entry
         assert entry["records"] == 450 + len(reader.intrinsics_uuids()) + tf_rows
         assert result["messages"] == sum(t["written"] for t in result["topics"].values())
-        img = reader.read_image(reader.image_uuids()[0])
+        img = reader.read_image(all_images(reader)[0])
         assert (img.height, img.width, img.encoding) == (480, 640, "rgb8")
         assert np.asarray(img.data).size == 480 * 640 * 3
         distances = {
@@ -114,11 +119,11 @@ def _check_mission(files: list[dict[str, Any]]) -> tuple[int, set[str]]:
             uuids.add(info.uuid)
             summary = reader.index_tables()
             assert summary.from_summary_tables
-            assert len(summary.images) == len(reader.image_uuids())
+            assert len(summary.images) == len(all_images(reader))
             total += len(summary.images)
             intr = set(reader.intrinsics_uuids())
             assert intr  # replayed into every part
-            for u in reader.image_uuids():
+            for u in all_images(reader):
                 assert reader.read_image(u, with_data=False).camera_intrinsics_uuid in intr
             assert any(s.static for s in reader.transforms())  # tf_static replayed too
     assert len(uuids) == len(files)
@@ -216,7 +221,7 @@ def test_sigterm_mid_recording_closes_cleanly(tmp_path: Path) -> None:
     with ProjectReader(entry["path"]) as reader:
         info = reader.info()
         assert info.closed_cleanly
-        n = len(reader.image_uuids())
+        n = len(all_images(reader))
     assert n == result["topics"]["/camera_0/image_raw"]["written"] * 2 > 0
 
 
@@ -282,7 +287,7 @@ def test_config_file_drives_a_recording(tmp_path: Path) -> None:
         assert reader.info().name == "flag"  # the flag wins over the file
         (ci,) = reader.intrinsics_uuids()
         assert reader.read_intrinsics(ci).max_viewing_distance == 3.0
-        assert len(reader.image_uuids()) == 15
+        assert len(all_images(reader)) == 15
 
 
 def test_progress_lines_go_to_stderr_json_to_stdout(tmp_path: Path) -> None:
@@ -374,7 +379,7 @@ def test_record_zenoh_from_a_simulated_robot(tmp_path: Path) -> None:
     (entry,) = result["files"]
     with ProjectReader(entry["path"]) as reader:
         assert reader.info().closed_cleanly
-        assert len(reader.image_uuids()) == (
+        assert len(all_images(reader)) == (
             published["/camera_0/image_raw"]["messages"]
             + published["/camera_1/image_raw"]["messages"]
         )
@@ -421,7 +426,7 @@ def test_disk_full_stops_with_the_file_closed(tmp_path: Path) -> None:
     with ProjectReader(path) as reader:
         info = reader.info()
         assert info.closed_cleanly
-        n = len(reader.image_uuids())
+        n = len(all_images(reader))
         assert n > 0
         counts = info.stats["/camera_0/image_raw"]
     assert counts["written"] == n
@@ -473,7 +478,7 @@ def test_detection_categories_from_the_config(tmp_path: Path) -> None:
     (entry,) = result["files"]
     categories: dict[str, set[str]] = {}
     with ProjectReader(entry["path"]) as reader:
-        for u in reader.image_uuids():
+        for u in all_images(reader):
             img = reader.read_image(u, with_data=False)
             categories.setdefault(img.header.frame_id, set()).update(
                 lb.category for lb in img.labels

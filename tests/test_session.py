@@ -34,12 +34,14 @@ class FakeWriter:
         frame_id: str,
         mission: str,
         part: int,
+        pack_below: int = 0,
         fail_after: int | None = None,
         delay_s: float = 0.0,
         gate: threading.Event | None = None,
     ) -> None:
         self.path, self.project_uuid, self.name = path, project_uuid, name
         self.frame_id, self.mission, self.part = frame_id, mission, part
+        self.pack_below = pack_below
         self.records: list[Any] = []
         self.flushes = 0
         self.closed_with: dict[str, dict[str, int]] | None = None

@@ -29,11 +29,13 @@ from recorder.config import (
     DEFAULT_ZENOH_CONNECT,
     RecordConfig,
     load_config,
+    parse_pack_below,
     parse_size,
     parse_viewing_distance,
 )
 from recorder.display import StatusDisplay, choose_mode
 from recorder.errors import UsageError
+from recorder.layout import DEFAULT_PACK_BELOW
 from recorder.session import RecordingSession, Source
 
 MIB = 1024 * 1024
@@ -43,6 +45,13 @@ MIB = 1024 * 1024
 def _size_arg(text: str) -> int:
     try:
         return parse_size(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _pack_below_arg(text: str) -> int:
+    try:
+        return parse_pack_below(text)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
 
@@ -112,6 +121,14 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         "--queue-size", type=_size_arg, metavar="B", help="ingest queue bound (default 512M)"
     )
     parser.add_argument(
+        "--pack-below",
+        type=_pack_below_arg,
+        metavar="B",
+        help=f"images without labels smaller than B bytes go to the packed small-image store "
+        f"(fast; read by sensorvault, not by SEEREP); larger ones get SEEREP's group per "
+        f"message; 0 = SEEREP's layout for every image (default {DEFAULT_PACK_BELOW // 1024}KiB)",
+    )
+    parser.add_argument(
         "--max-viewing-distance",
         action="append",
         type=_viewing_distance_arg,
@@ -139,6 +156,7 @@ def common_flags(args: argparse.Namespace) -> dict[str, Any]:
         ("max_duration", "max_duration"),
         ("flush_interval", "flush_interval"),
         ("queue_size", "queue_size"),
+        ("pack_below", "pack_below"),
         ("progress", "progress"),
     ):
         value = getattr(args, attr, None)

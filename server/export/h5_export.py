@@ -49,6 +49,7 @@ class H5Export:
             project_uuid=self.project_uuid,
             name=f"{src.name or 'project'} (sub-dataset of {src.uuid})",
             frame_id=src.frame_id,
+            pack_below=0,  # pure SEEREP layout: a stock SEEREP loads the sub-dataset
         )
         self._created = True
         rows = 0

@@ -133,5 +133,6 @@ def test_a_nul_in_a_text_field_refuses_that_message_only(tmp_path: Path) -> None
                 call()
         w.write_image(Image(str(uuid.uuid4()), Header(2, "cam"), 4, 4, "mono8", False, 4, pixels))
     with ProjectReader(path) as r:
-        assert r.info().closed_cleanly and len(r.image_uuids()) == 1
+        assert r.info().closed_cleanly
+        assert len(r.image_uuids()) + len(r.packed_image_uuids()) == 1  # 16 B: packed
         assert r.pointcloud_uuids() == [] and r.transforms() == []

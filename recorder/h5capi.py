@@ -1,0 +1,168 @@
+"""Direct libhdf5 calls (ctypes) for the writer's per-message hot path.
+
+A message in SEEREP's layout is a group, ~10 scalar attributes and a raw dataset. Through
+h5py's low-level API each attribute costs an ``AttrID`` (weakref-registered, closed at
+garbage collection), a dataspace object and, for strings, a numpy object array converted in
+Python. This module calls the same libhdf5 functions of the library h5py itself loaded
+(found in ``/proc/self/maps``, its version checked against h5py's), with plain integer
+handles and reusable ctypes buffers, so the files are identical and the Python part of an
+attribute is a few calls. :data:`LIB` is None when the library cannot be found that way;
+the writer then uses h5py.
+
+Every function raises :class:`H5CallError` (a RuntimeError) when libhdf5 reports a failure
+and closes what it opened. Call under :data:`recorder.h5lock.H5_LOCK`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+from typing import Any, Final
+
+import h5py
+from h5py import h5t
+
+from recorder import layout as L
+
+_HID = ctypes.c_int64
+_HERR = ctypes.c_int
+_P_DEFAULT: Final = 0  # H5P_DEFAULT
+_S_SCALAR: Final = 0  # H5S_SCALAR (H5S_class_t)
+_HADDR_UNDEF: Final = (1 << 64) - 1
+
+
+class H5CallError(RuntimeError):
+    """A libhdf5 function called through ctypes reported a failure."""
+
+
+def _find_library() -> Any:
+    """The libhdf5 that h5py loaded, or None (not found, or a different version)."""
+    try:
+        with open("/proc/self/maps", encoding="utf-8", errors="replace") as fh:
+            paths = {line.split()[-1] for line in fh if "libhdf5" in line and "/" in line}
+    except OSError:
+        return None
+    for path in sorted(paths):
+        base = os.path.basename(path)
+        if not base.startswith("libhdf5") or base.startswith("libhdf5_") or ".so" not in base:
+            continue
+        try:
+            lib = ctypes.CDLL(path)
+            major, minor, release = ctypes.c_uint(), ctypes.c_uint(), ctypes.c_uint()
+            if lib.H5get_libversion(
+                ctypes.byref(major), ctypes.byref(minor), ctypes.byref(release)
+            ) < 0:
+                continue
+        except (OSError, AttributeError):
+            continue
+        if (major.value, minor.value, release.value) != h5py.version.hdf5_version_tuple[:3]:
+            continue
+        return lib
+    return None
+
+
+def _declare(lib: Any) -> None:
+    for name, res, args in (
+        ("H5Gcreate2", _HID, [_HID, ctypes.c_char_p, _HID, _HID, _HID]),
+        ("H5Gclose", _HERR, [_HID]),
+        ("H5Acreate2", _HID, [_HID, ctypes.c_char_p, _HID, _HID, _HID, _HID]),
+        ("H5Awrite", _HERR, [_HID, _HID, ctypes.c_void_p]),
+        ("H5Aclose", _HERR, [_HID]),
+        ("H5Screate", _HID, [ctypes.c_int]),
+        ("H5Screate_simple", _HID, [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]),
+        ("H5Sclose", _HERR, [_HID]),
+        ("H5Dcreate2", _HID, [_HID, ctypes.c_char_p, _HID, _HID, _HID, _HID, _HID]),
+        ("H5Dget_offset", ctypes.c_uint64, [_HID]),
+        ("H5Dwrite", _HERR, [_HID, _HID, _HID, _HID, _HID, ctypes.c_void_p]),
+        ("H5Dclose", _HERR, [_HID]),
+    ):
+        fn = getattr(lib, name)
+        fn.restype = res
+        fn.argtypes = args
+
+
+LIB: Any = _find_library()
+if LIB is not None:
+    try:
+        _declare(LIB)
+        _SCALAR_SPACE: int = int(LIB.H5Screate(_S_SCALAR))
+        if _SCALAR_SPACE < 0:
+            raise H5CallError("H5Screate failed")
+    except (AttributeError, H5CallError):
+        LIB = None
+
+# file types (h5py's TypeIDs stay alive as module attributes; their ids are what we pass)
+_T_I64 = h5t.STD_I64LE
+_T_I32 = h5t.STD_I32LE
+_T_U32 = h5t.STD_U32LE
+_T_U8 = h5t.STD_U8LE
+_T_F64 = h5t.IEEE_F64LE
+_T_STR = h5t.py_create(L.STR_DTYPE, logical=True)
+_T_BOOL = h5t.py_create(L.BOOL_DTYPE, logical=True)
+I64: Final = int(_T_I64.id)
+I32: Final = int(_T_I32.id)
+U32: Final = int(_T_U32.id)
+U8: Final = int(_T_U8.id)
+F64: Final = int(_T_F64.id)
+STR: Final = int(_T_STR.id)
+BOOL: Final = int(_T_BOOL.id)
+
+# one reusable buffer per memory type (calls are serialized by H5_LOCK)
+_BUF: Final[dict[int, Any]] = {
+    I64: ctypes.c_int64(),
+    I32: ctypes.c_int32(),
+    U32: ctypes.c_uint32(),
+    F64: ctypes.c_double(),
+    BOOL: ctypes.c_int8(),  # HDF5 enum FALSE/TRUE over int8, as h5py writes numpy bools
+    STR: ctypes.c_char_p(),  # variable-length string: a char* per element
+}
+_REF: Final = {tid: ctypes.addressof(buf) for tid, buf in _BUF.items()}
+
+
+def scalar_attr(loc: int, name: bytes, tid: int, value: int | float | bytes) -> None:
+    """Create scalar attribute ``name`` of file type ``tid`` (one of the constants above) on
+    object ``loc`` and write ``value`` (an int, a float for F64, UTF-8 bytes for STR)."""
+    _BUF[tid].value = value
+    aid = LIB.H5Acreate2(loc, name, tid, _SCALAR_SPACE, _P_DEFAULT, _P_DEFAULT)
+    if aid < 0:
+        raise H5CallError(f"cannot create attribute {name.decode(errors='replace')!r}")
+    try:
+        if LIB.H5Awrite(aid, tid, _REF[tid]) < 0:
+            raise H5CallError(f"cannot write attribute {name.decode(errors='replace')!r}")
+    finally:
+        LIB.H5Aclose(aid)
+
+
+def create_group(loc: int, name: bytes, gcpl: int) -> int:
+    """A new group ``name`` under ``loc``; returns its handle (close with close_group)."""
+    gid = int(LIB.H5Gcreate2(loc, name, _P_DEFAULT, gcpl, _P_DEFAULT))
+    if gid < 0:
+        raise H5CallError(f"cannot create group {name.decode(errors='replace')!r}")
+    return gid
+
+
+def close_group(gid: int) -> None:
+    LIB.H5Gclose(gid)
+
+
+def raw_dataset(loc: int, name: bytes, nbytes: int, dcpl: int, data: int = 0) -> int | None:
+    """A 1-D uint8 dataset of ``nbytes`` under ``loc``, created with ``dcpl`` (contiguous);
+    with ``data`` (the address of ``nbytes`` bytes) they are written with H5Dwrite. Returns
+    the file offset of the raw bytes (None when the dataset has no file space)."""
+    dims = ctypes.c_uint64(nbytes)
+    space = int(LIB.H5Screate_simple(1, ctypes.byref(dims), None))
+    if space < 0:
+        raise H5CallError(f"cannot create a dataspace of {nbytes} bytes")
+    try:
+        did = int(LIB.H5Dcreate2(loc, name, U8, space, _P_DEFAULT, dcpl, _P_DEFAULT))
+    finally:
+        LIB.H5Sclose(space)
+    if did < 0:
+        raise H5CallError(f"cannot create dataset {name.decode(errors='replace')!r}")
+    try:
+        if data and nbytes and LIB.H5Dwrite(did, U8, 0, 0, _P_DEFAULT, data) < 0:  # H5S_ALL
+            raise H5CallError(f"cannot write dataset {name.decode(errors='replace')!r}")
+        offset = int(LIB.H5Dget_offset(did))
+    finally:
+        LIB.H5Dclose(did)
+    return None if offset == _HADDR_UNDEF or nbytes == 0 else offset

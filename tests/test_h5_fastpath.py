@@ -1,0 +1,110 @@
+"""The writer's direct libhdf5 path (recorder.h5capi) writes the same file as h5py's API."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import uuid as uuid_mod
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from recorder import h5capi, layout
+from recorder import h5writer as W
+from recorder.model import Header, Image, Label, PointCloud, PointField
+
+KIB = 1024
+
+
+def _messages() -> tuple[list[Image], PointCloud]:
+    images = [
+        Image(
+            uuid=str(uuid_mod.UUID(int=i + 1)),
+            header=Header(1_700_000_000 * 10**9 + i * 7, "/cam é", 2**32 + i),  # seq wraps
+            height=1,
+            width=size,
+            encoding="mono8",
+            is_bigendian=bool(i % 2),
+            step=size,
+            data=bytes((i + j) % 256 for j in range(size)),
+            camera_intrinsics_uuid=str(uuid_mod.UUID(int=99)) if i else "",
+            compressed_format="png" if i == 2 else "",
+            labels=[Label("objects", "car")] if i == 3 else [],
+        )
+        for i, size in enumerate((0, 300 * KIB, 17, 5, 600 * KIB))
+    ]
+    pts = np.arange(30, dtype=np.float32)
+    pc = PointCloud(
+        uuid=str(uuid_mod.UUID(int=50)),
+        header=Header(1_700_000_000 * 10**9, "lidar", 3),
+        height=1,
+        width=10,
+        fields=[PointField("x", 0, 7, 1), PointField("y", 4, 7, 1), PointField("z", 8, 7, 1)],
+        is_bigendian=False,
+        point_step=12,
+        row_step=120,
+        data=pts.tobytes(),
+        is_dense=True,
+        boundingbox=np.zeros(6, np.float32),
+    )
+    return images, pc
+
+
+def _write(path: Path) -> None:
+    images, pc = _messages()
+    with W.ProjectWriter(path, project_uuid=str(uuid_mod.UUID(int=7)), name="p",
+                         frame_id="map", pack_below=0) as w:  # fmt: skip
+        for img in images:
+            w.write_image(img)
+        w.write_pointcloud(pc)
+
+
+def _dump(path: Path) -> str:
+    exe = shutil.which("h5dump")
+    assert exe is not None, "h5dump (Debian hdf5-tools) must be installed"
+    out = subprocess.run([exe, "-p", "-H", str(path)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    text = out.stdout.replace(str(path), "FILE")
+    # the only difference allowed: the wall-clock root attributes
+    return re.sub(r'(ATTRIBUTE "sensorvault_(started|closed)_ns".*?\n\s*\}\n)', "", text,
+                  flags=re.S)  # fmt: skip
+
+
+def test_direct_calls_write_what_h5py_writes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    assert h5capi.LIB is not None  # h5py's libhdf5 is found in this process
+    assert W._FAST
+    fast = tmp_path / "fast" / layout.file_name(str(uuid_mod.UUID(int=7)))
+    slow = tmp_path / "slow" / layout.file_name(str(uuid_mod.UUID(int=7)))
+    fast.parent.mkdir()
+    slow.parent.mkdir()
+    _write(fast)
+    monkeypatch.setattr(W, "_FAST", False)
+    _write(slow)
+    assert _dump(fast) == _dump(slow)
+    images, pc = _messages()
+    for path in (fast, slow):
+        with h5py.File(path, "r") as f:
+            for img in images:
+                g = f[f"{layout.GROUP_IMAGES}/{img.uuid}"]
+                assert g[layout.DATASET_RAWDATA][()].tobytes() == img.data
+                assert g.attrs[layout.ATTR_FRAME_ID] == "cam é"
+                assert int(g.attrs[layout.ATTR_HEADER_SEQ]) == img.header.seq & 0xFFFFFFFF
+                assert bool(g.attrs[layout.ATTR_IS_BIGENDIAN]) == img.is_bigendian
+                assert (layout.ATTR_FORMAT in g.attrs) == bool(img.compressed_format)
+            g = f[f"{layout.GROUP_POINTCLOUDS}/{pc.uuid}"]
+            assert g[layout.DATASET_POINTS][()].tobytes() == pc.data
+
+
+def test_a_failing_libhdf5_call_raises_and_the_writer_reports_it(tmp_path: Path) -> None:
+    path = tmp_path / "x.h5"
+    with h5py.File(path, "w") as f:
+        gid = f.create_group("g").id
+        h5capi.scalar_attr(gid.id, b"a", h5capi.I64, 5)
+        with pytest.raises(h5capi.H5CallError, match="'a'"):
+            h5capi.scalar_attr(gid.id, b"a", h5capi.I64, 6)  # exists already
+        assert int(f["g"].attrs["a"]) == 5
