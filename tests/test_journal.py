@@ -8,6 +8,8 @@ import hashlib
 import random
 import shutil
 import subprocess
+import sys
+import textwrap
 import uuid
 from pathlib import Path
 
@@ -384,6 +386,63 @@ def test_recover_command_says_rebuilt(tmp_path: Path, capsys: pytest.CaptureFixt
     assert cli_main(["recover", str(with_j)]) == 0
     out = capsys.readouterr().out
     assert "rebuilt from its journal" in out and "damaged original kept as" in out
+
+
+# ---------------------------------------------------------------- a real torn flush
+TORN_WRITER = textwrap.dedent(
+    """
+    import os, resource, signal, sys, uuid
+    import numpy as np
+    from recorder.h5writer import ProjectWriter
+    from recorder.model import Header, Image
+    path, n1, n2 = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    w = ProjectWriter(path, project_uuid=os.path.basename(path)[:-3], name="efbig",
+                      frame_id="map", pack_below=0, disk_reserve=None)
+    rng = np.random.default_rng(0)
+    for i in range(n1):
+        w.write_image(Image(str(uuid.UUID(int=i + 1)), Header(i, "cam"), 10, 100, "mono8",
+                            False, 100, rng.integers(0, 256, 1000, dtype=np.uint8)))
+    w.flush()
+    for i in range(n2):  # no raw data: the next flush writes only metadata
+        w.write_image(Image(str(uuid.UUID(int=10**6 + i)), Header(i, "cam"), 0, 0, "mono8",
+                            False, 0, b""))
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    size = os.path.getsize(path)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (size, size))
+    try:
+        w.flush()  # libhdf5 rewrites /images' B-tree in place, the new nodes fail (EFBIG)
+    except Exception as err:
+        print("flush failed:", type(err).__name__, flush=True)
+    os._exit(0)
+    """
+)
+
+
+def test_a_real_flush_torn_by_libhdf5_keeps_every_flushed_image(tmp_path: Path) -> None:
+    """No byte simulation: libhdf5 itself tears the flush. The file size limit is the file's
+    size, so inside H5Fflush the in-place rewrites (below it) land and the writes of new
+    metadata (beyond it) fail: /images then reads "addr overflow", as after a kill there."""
+    n1 = 30
+    (tmp_path / "w").mkdir()
+    path = tmp_path / "w" / f"{uuid.uuid4()}.h5"
+    script = tmp_path / "torn_writer.py"
+    script.write_text(TORN_WRITER)
+    done = subprocess.run([sys.executable, str(script), str(path), str(n1), "300"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert "flush failed" in done.stdout, done.stderr[-500:]
+    rng = np.random.default_rng(0)
+    want = {str(uuid.UUID(int=i + 1)): rng.integers(0, 256, 1000, np.uint8) for i in range(n1)}
+    bare = tmp_path / "bare" / path.name
+    bare.parent.mkdir()
+    shutil.copy(path, bare)
+    with pytest.raises(RecoverError, match="/images"):  # before: every flushed image lost
+        recover(bare)
+    result = recover(path)
+    assert result.journal == "rebuilt" and result.images == n1
+    with ProjectReader(path) as r:
+        for u, data in want.items():
+            assert np.array_equal(np.asarray(r.read_image(u, True).data), data)
+    assert h5dump_ok(path)
 
 
 # ---------------------------------------------------------------- handoff --watch

@@ -320,7 +320,12 @@ def _flushes(lines: Sequence[str]) -> dict[str, int]:
 
 
 def recorder_kills(
-    work: Path, kills: int, seed: int, truncations: int = 2, moment: str = "random"
+    work: Path,
+    kills: int,
+    seed: int,
+    truncations: int = 2,
+    moment: str = "random",
+    flush_s: tuple[float, float] = (0.1, 0.5),
 ) -> Outcome:
     """``kill -9`` of a live Zenoh recording at ``kills`` seeded moments; every file is
     recovered (and ``truncations`` power-cut copies per kill, cut at random offsets past the
@@ -328,6 +333,8 @@ def recorder_kills(
 
     ``moment``: ``random`` (anywhere, also inside a flush) or ``after_flush`` (at a seeded
     time, then right after the next flush line: between two flushes, the writer's promise).
+    ``flush_s``: the range of the seeded ``--flush-interval``; a short one (tens of ms) makes
+    the recorder spend a large part of its time inside flushes, so random kills land there.
     """
     rng = random.Random(seed)
     endpoint = f"tcp/{LOOPBACK}:{free_port()}"
@@ -343,7 +350,7 @@ def recorder_kills(
             rec = procs.start(
                 cli(
                     "record", "--source", "zenoh", "--connect", endpoint, "--all", "--out", out,
-                    "--flush-interval", f"{rng.uniform(0.1, 0.5):.2f}", "--progress", "--json",
+                    "--flush-interval", f"{rng.uniform(*flush_s):.3f}", "--progress", "--json",
                 )
             )  # fmt: skip
             first = rec.err.wait(lambda s: bool(FLUSH_RE.search(s)) and " 0 msgs" not in s, 60)
@@ -371,8 +378,8 @@ def recorder_kills(
         procs.stop(sim)
     return Outcome(
         "recorder kill -9 (live zenoh) + power cut",
-        f"kill -9 at seeded moments ({moment}), {truncations} random truncations past the "
-        "last flush each",
+        f"kill -9 at seeded moments ({moment}, flush every {flush_s[0]:g}-{flush_s[1]:g} s), "
+        f"{truncations} random truncations past the last flush each",
         kills,
         f"{files} files ({cuts} truncated) recovered, opened by h5py+h5dump; "
         f"{kept_total} msgs kept >= {flushed_total} flushed; journal "
