@@ -11,11 +11,13 @@ lost (0 expected) -- and exits 1 when anything was lost.
     python scripts/soak.py --seed 7 --work /tmp/soak --keep
 
 Cases (the numbers of issue 6): kill (1: kill -9 of a live Zenoh recording x20 at random
-moments -- also inside a flush -- and x10 right after a flush, each with power-cut
-truncations), diskfull (2: recording and handoff), server (3: kill -9 during handoff, label
-writes, load), badinput (4: garbage CDR over Zenoh, bad HDF5 uploads, random protobuf
-requests, random bytes on the port), load (5: 32 clients + handoffs for 60 s against >= 1M
-data). Security (6) is fully covered by the quick suite (tests/reliability/test_rel_security).
+moments, x20 at random moments of a recorder that flushes every 5-20 ms (so many kills land
+inside a flush; the writer's journal lets recover rebuild a torn one) and x10 right after a
+flush, each with power-cut truncations), diskfull (2: recording and handoff), server (3:
+kill -9 during handoff, label writes, load), badinput (4: garbage CDR over Zenoh, bad HDF5
+uploads, random protobuf requests, random bytes on the port), load (5: 32 clients + handoffs
+for 60 s against >= 1M data). Security (6) is fully covered by the quick suite
+(tests/reliability/test_rel_security).
 """
 
 from __future__ import annotations
@@ -82,6 +84,9 @@ def cases(n: dict[str, Any], seed: int) -> dict[str, list[Callable[[Path], Any]]
     return {
         "kill": [
             lambda w: faults.recorder_kills(w, n["kills"], seed, truncations=2),
+            lambda w: faults.recorder_kills(
+                w, n["kills"], seed + 2, truncations=1, flush_s=(0.005, 0.02)
+            ),
             lambda w: faults.recorder_kills(
                 w, max(1, n["kills"] // 2), seed + 1, truncations=2, moment="after_flush"
             ),
