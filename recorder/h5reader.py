@@ -23,6 +23,7 @@ from recorder import layout as L
 from recorder.errors import LayoutError
 from recorder.h5lock import H5_LOCK
 from recorder.h5packed import PackedImages
+from recorder.h5summary import read_table
 from recorder.h5writer import KIND_IMAGE, KIND_POINTCLOUD, label_rows, read_category
 from recorder.model import (
     CameraIntrinsics,
@@ -496,13 +497,15 @@ class ProjectReader:
     # ------------------------------------------------------------ index tables
     def index_tables(self) -> Summary:
         """The server's index input: from the summary group if present, else by scanning."""
+        coded: dict[str, Any] = {}
         try:
             info = self.info()
             transforms = self.transforms()
             with H5_LOCK:
-                tables = self._summary_tables() if self.has_summary() else None
+                tables = self._summary_tables(coded) if self.has_summary() else None
                 from_summary = tables is not None
                 if tables is None:
+                    coded.clear()
                     tables = self.scan_tables()
         except (OSError, RuntimeError, KeyError, ValueError, TypeError) as err:
             raise LayoutError(
@@ -517,9 +520,14 @@ class ProjectReader:
             labels=labels,
             transforms=transforms,
             from_summary_tables=from_summary,
+            coded=coded,
         )
 
-    def _summary_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    def _summary_tables(
+        self, coded: dict[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """The four tables (either summary format); None (scan instead) when one is missing,
+        unreadable, or an older/foreign table. ``coded`` gets the string columns' codes."""
         grp = self._f[L.GROUP_SUMMARY]
         out = []
         for name, dtype in (
@@ -529,13 +537,13 @@ class ProjectReader:
             (L.SUMMARY_LABELS, L.SUMMARY_LABEL_DTYPE),
         ):
             try:
-                raw = np.asarray(grp[name][()])
+                got = read_table(grp, name, dtype)
             except (OSError, KeyError, RuntimeError):
                 return None
-            table = _normalize_table(raw, dtype)
-            if table is None:
-                return None  # an older/foreign summary: scan instead
-            out.append(table)
+            if got is None:
+                return None
+            out.append(got[0])
+            coded.update({f"{name}.{col}": c for col, c in got[1].items()})
         return out[0], out[1], out[2], out[3]
 
     def scan_tables(
@@ -663,24 +671,3 @@ def _table(rows: list[tuple[Any, ...]], dtype: np.dtype) -> np.ndarray:
     for i, row in enumerate(rows):
         table[i] = row
     return table
-
-
-def _normalize_table(raw: np.ndarray, dtype: np.dtype) -> np.ndarray | None:
-    """``raw`` in exactly ``dtype`` with str (not bytes) in string fields; None if a field
-    is missing."""
-    if raw.dtype.names is None or dtype.names is None:
-        return None
-    if any(n not in raw.dtype.names for n in dtype.names):
-        return None
-    out = np.empty(raw.shape[0] if raw.ndim else 0, dtype=dtype)
-    for name in dtype.names:
-        ftype = dtype.fields[name][0] if dtype.fields else None
-        col = raw[name]
-        if ftype is not None and ftype.kind == "O":
-            seen: dict[object, str] = {}  # summary strings repeat a lot: decode each once
-            out[name] = [
-                seen[v] if v in seen else seen.setdefault(v, _decode(v)) for v in col.tolist()
-            ]
-        else:
-            out[name] = col
-    return out

@@ -380,17 +380,18 @@ def label_rows(data_uuid: str, kind: str, labels: Iterable[Label]) -> list[tuple
 
 
 def write_summary_table(parent: h5py.Group, name: str, table: np.ndarray) -> None:
-    """(Re)write one summary table: the new one under a temp name first, then swap links."""
-    tmp = _TMP_PREFIX + name
-    if tmp in parent:
-        del parent[tmp]
-    parent.create_dataset(tmp, data=table, maxshape=(None,), chunks=True if table.size else None)
-    if name in parent:
-        del parent[name]
-    parent.move(tmp, name)
+    """(Re)write one summary table from in-memory rows, dictionary-coded (summary format 2,
+    ``recorder.h5summary``): new datasets under temp names first, then the links swapped."""
+    from recorder.h5summary import write_table
+
+    write_table(parent, name, table)
 
 
 def rows_to_table(rows: list[tuple[Any, ...]], dtype: np.dtype) -> np.ndarray:
+    try:  # one C pass; rows with odd shapes (a bbox of the wrong length) go row by row
+        return np.array(rows, dtype=dtype).reshape(len(rows))
+    except (ValueError, TypeError):
+        pass
     table = np.empty(len(rows), dtype=dtype)
     for i, row in enumerate(rows):
         table[i] = row
@@ -1250,18 +1251,18 @@ def add_labels_to_file(
             if L.GROUP_SUMMARY in f and L.SUMMARY_LABELS in f[L.GROUP_SUMMARY]:
                 summary = f[L.GROUP_SUMMARY]
                 new = rows_to_table(label_rows(uid, kind, labels), L.SUMMARY_LABEL_DTYPE)
-                if _append_rows(summary[L.SUMMARY_LABELS], new):
+                from recorder.h5summary import append_rows, read_table
+
+                if append_rows(summary, L.SUMMARY_LABELS, new):
                     summary = None  # appended in place, nothing to swap
-                else:
-                    old = np.asarray(summary[L.SUMMARY_LABELS][()])
-                    table = np.concatenate([old.astype(L.SUMMARY_LABEL_DTYPE), new])
-                    tmp = _TMP_PREFIX + L.SUMMARY_LABELS
-                    if tmp in summary:
-                        del summary[tmp]
-                    summary.create_dataset(tmp, data=table, maxshape=(None,), chunks=True)
+                else:  # fixed size or unreadable: rewritten (coded, resizable) below
+                    got = read_table(summary, L.SUMMARY_LABELS, L.SUMMARY_LABEL_DTYPE)
+                    if got is None:
+                        raise WriterError(f"{path}: unreadable summary labels table")
+                    pending = np.concatenate([got[0], new])
             commit_staged(group, moves)
             if summary is not None:
-                commit_staged(summary, [(_TMP_PREFIX + L.SUMMARY_LABELS, L.SUMMARY_LABELS)])
+                write_summary_table(summary, L.SUMMARY_LABELS, pending)
         except BaseException as err:
             discard_changes(f)
             if sb is not None and sb.status_flags == 0:

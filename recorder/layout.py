@@ -24,7 +24,7 @@ import os
 import re
 import uuid as uuid_mod
 from pathlib import Path
-from typing import Final
+from typing import Any, Final
 
 import h5py
 import numpy as np
@@ -257,6 +257,40 @@ SUMMARY_LABEL_DTYPE: Final = np.dtype(
 )
 SUMMARY_KIND_IMAGE: Final = 0
 SUMMARY_KIND_POINTCLOUD: Final = 1
+
+# On disk (summary format 2, ``recorder.summary_codec``) every string column of a summary
+# table is dictionary-coded, so the server loads it with one vectorised read: the compound
+# dataset holds DTYPE_SUMMARY_CODE codes in place of the column (``summary_disk_dtype``), and
+# ``<table>_strings`` (``summary_strings_name``: 1-D, variable-length UTF-8, chunked,
+# resizable) holds the distinct strings of all string columns of that table; a code is a
+# position in it. Rows and strings are only ever appended. The in-memory tables
+# (``recorder.model.Summary``) keep the dtypes above. Format 1 (string columns stored as
+# variable-length strings, no ``_strings`` dataset) still loads.
+SUMMARY_STRINGS_SUFFIX: Final = "_strings"
+DTYPE_SUMMARY_CODE: Final = np.dtype(np.uint32)
+# int64 attribute on a coded table and on its string table, equal when they belong together
+# (a table whose string table was replaced without it is not trusted: the reader scans).
+ATTR_SUMMARY_STRINGS_ID: Final = "sensorvault_strings_id"
+
+
+def summary_strings_name(table: str) -> str:
+    """The string table of summary table ``table`` (``images`` -> ``images_strings``)."""
+    return table + SUMMARY_STRINGS_SUFFIX
+
+
+def summary_string_columns(dtype: np.dtype) -> tuple[str, ...]:
+    """Names of the variable-length string columns of an in-memory summary dtype."""
+    fields: dict[str, Any] = dict(dtype.fields or {})
+    return tuple(n for n in dtype.names or () if fields[n][0].kind == "O")
+
+
+def summary_disk_dtype(dtype: np.dtype) -> np.dtype:
+    """The on-disk (format 2) dtype of an in-memory summary dtype: strings become codes."""
+    fields: dict[str, Any] = dict(dtype.fields or {})
+    return np.dtype([
+        (n, DTYPE_SUMMARY_CODE if fields[n][0].kind == "O" else fields[n][0])
+        for n in dtype.names or ()
+    ])
 
 # ---------------------------------------------------------------- helpers (pure)
 _CATEGORY_OK = re.compile(r"[^A-Za-z0-9_.\-]")

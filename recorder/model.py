@@ -8,6 +8,7 @@ Plain dataclasses, independent of ROS message classes, HDF5 and the wire. Conver
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -170,3 +171,7 @@ class Summary:
     labels: np.ndarray
     transforms: list[TransformSeries]
     from_summary_tables: bool
+    # Codes of string columns as read from a dictionary-coded summary ("<table>.<column>"
+    # -> recorder.summary_codec.Coded); they describe the tables' rows exactly as read, so
+    # whoever replaces a table must drop its entries. Empty: factorize the strings.
+    coded: dict[str, Any] = field(default_factory=dict)

@@ -6,10 +6,10 @@ row"):
 
 * spatial: every datum's extent in the project frame (an image's view pyramid from K, width,
   height and ``max_viewing_distance``; a cloud's bounding box corners), transformed with the
-  tf at its stamp (batched per frame, :meth:`server.tf.TfTree.rt_at`). An ``rtree`` R-tree
-  over the extents' axis-aligned boxes, bulk loaded from arrays, gives candidates; the exact
-  tests of ``server.geometry`` decide. A second R-tree holds the sensor origins (built on
-  the first sensor-polygon query).
+  tf at its stamp (batched per frame, :meth:`server.tf.TfTree.rt_at`). A packed R-tree
+  (:class:`server.boxtree.BoxTree`, numpy, bulk loaded by sorting) over the extents'
+  axis-aligned boxes gives candidates; the exact tests of ``server.geometry`` decide. A
+  second tree holds the sensor origins (built on the first sensor-polygon query).
 * temporal: the stamps sorted once (numpy); an interval is two binary searches.
 * semantic: (category, label) -> sorted row array; instance uuid -> rows.
 
@@ -28,16 +28,18 @@ Pure: no file I/O, no gRPC.
 
 from __future__ import annotations
 
+import bisect
 import heapq
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from rtree import index as rtree_index
 
 from recorder import layout
 from recorder.model import Label, Summary
+from recorder.summary_codec import Coded
 from server import geometry
+from server.boxtree import BoxTree
 from server.errors import NotFound
 from server.query import DataKind, LabelFilter, Query
 from server.tf import TfTree
@@ -97,6 +99,24 @@ def _factorize(values: np.ndarray | Sequence[object]) -> tuple[np.ndarray, list[
     return inv.reshape(-1).astype(np.int64), names
 
 
+def _column(summary: Summary, table_name: str, table: np.ndarray, col: str,
+            rows: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """Codes and sorted distinct values of string column ``col`` of ``table`` at ``rows``:
+    from the codes the reader returned (dictionary-coded summary) when present, else by
+    factorizing the strings."""
+    if rows.size == 0:
+        return np.zeros(0, dtype=np.int64), []
+    coded = summary.coded.get(f"{table_name}.{col}")
+    if isinstance(coded, Coded) and coded.codes.shape[0] == len(table):
+        return Coded(coded.codes[rows], coded.strings).factorized()
+    return _factorize(np.asarray(table[col], dtype=object)[rows])
+
+
+def _apply(r: np.ndarray, t: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """``r[n] @ pts[n, p] + t[n]`` for (n, 3, 3), (n, 3), (n, p, 3) arrays."""
+    return np.einsum("nij,npj->npi", r, pts) + t[:, None, :]
+
+
 def _member(cands: np.ndarray, sorted_rows: np.ndarray) -> np.ndarray:
     """Mask of ``cands`` found in the sorted array ``sorted_rows``."""
     if sorted_rows.size == 0 or cands.size == 0:
@@ -106,30 +126,9 @@ def _member(cands: np.ndarray, sorted_rows: np.ndarray) -> np.ndarray:
     return np.asarray(sorted_rows[pos] == cands)
 
 
-def _rtree(ids: np.ndarray, mins: np.ndarray, maxs: np.ndarray) -> rtree_index.Index:
-    prop = rtree_index.Property()
-    prop.dimension = 3
-    if ids.size == 0:
-        return rtree_index.Index(properties=prop)
-    try:  # rtree >= 1.1: bulk load from arrays (fastest)
-        return rtree_index.Index(
-            (ids.astype(np.int64), np.ascontiguousarray(mins), np.ascontiguousarray(maxs)),
-            properties=prop,
-        )
-    except TypeError:  # older rtree: bulk load from a stream
-        stream = ((int(i), (*lo, *hi), None) for i, lo, hi in
-                  zip(ids.tolist(), mins.tolist(), maxs.tolist(), strict=True))
-        return rtree_index.Index(stream, properties=prop)
-
-
-def _rtree_ids(tree: rtree_index.Index, bounds: Sequence[float]) -> np.ndarray:
-    lo = np.asarray([bounds[:3]], dtype=np.float64)
-    hi = np.asarray([bounds[3:]], dtype=np.float64)
-    try:
-        ids, _ = tree.intersection_v(lo, hi)
-        return np.sort(np.asarray(ids, dtype=np.int64))
-    except AttributeError:  # older rtree
-        return np.sort(np.fromiter(tree.intersection(tuple(bounds)), dtype=np.int64))
+def _tree_ids(tree: BoxTree, bounds: Sequence[float]) -> np.ndarray:
+    return tree.search(np.asarray(bounds[:3], dtype=np.float64),
+                       np.asarray(bounds[3:], dtype=np.float64))
 
 
 @dataclass(slots=True)
@@ -178,19 +177,20 @@ class ProjectIndex:
         self._name_cats: dict[str, set[str]] = {}
         self._cat_labels: dict[str, set[str]] = {}  # category -> names, kept by add_labels
         self._fixed_stats: IndexStats | None = None  # all but categories; data never change
-        self._inst_sorted = np.zeros(0, dtype=str)
+        self._inst_sorted = np.zeros(0, dtype=np.int64)  # instance codes of labels, sorted
+        self._inst_names: list[str] = []  # sorted distinct instance uuids ("" left out)
         self._inst_rows = np.zeros(0, dtype=np.int64)
         self._inst_extra: dict[str, set[int]] = {}
         self._lab_off = np.zeros(1, dtype=np.int64)
         self._lab_cat = np.zeros(0, dtype=np.int64)
         self._lab_name = np.zeros(0, dtype=np.int64)
-        self._lab_inst = np.zeros(0, dtype=str)
+        self._lab_inst = np.zeros(0, dtype=np.int64)  # code into _inst_names; -1: none
         self._lab_conf = np.zeros(0, dtype=np.float32)
         self._cat_names: list[str] = []
         self._name_names: list[str] = []
         self._extra_labels: dict[int, list[Label]] = {}
-        self._rt = _rtree(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
-        self._rt_sensor: rtree_index.Index | None = None
+        self._rt = BoxTree(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
+        self._rt_sensor: BoxTree | None = None
 
     # ------------------------------------------------------------ build
     @classmethod
@@ -224,26 +224,34 @@ class ProjectIndex:
         if npc:
             stamps[~is_img] = layout.summary_stamps_ns(pc)[pc_src]
         self.stamp = stamps
-        frames = np.empty(n, dtype=object)
-        frames[is_img] = np.asarray(img[layout.COL_FRAME_ID], dtype=object)[img_src] if ni else []
-        frames[~is_img] = np.asarray(pc[layout.COL_FRAME_ID], dtype=object)[pc_src] if npc else []
-        codes, names = _factorize(frames)
+        icodes, inames = _column(summary, layout.SUMMARY_IMAGES, img, layout.COL_FRAME_ID,
+                                 img_src)
+        pcodes, pnames = _column(summary, layout.SUMMARY_POINTCLOUDS, pc, layout.COL_FRAME_ID,
+                                 pc_src)
+        names = sorted(set(inames) | set(pnames))
+        codes = np.zeros(n, dtype=np.int64)
+        if names:
+            table = np.asarray(names, dtype=str)
+            if inames:
+                codes[is_img] = np.searchsorted(table, np.asarray(inames, dtype=str))[icodes]
+            if pnames:
+                codes[~is_img] = np.searchsorted(table, np.asarray(pnames, dtype=str))[pcodes]
         norm = [layout.normalize_frame(f) for f in names]
         ncodes, self.frame_names = _factorize(norm)
         self.frame_code = ncodes[codes] if n else np.zeros(0, dtype=np.int64)
         self._build_extents(summary, is_img, img_src, pc_src)
         self._t_order = np.argsort(self.stamp, kind="stable")
         self._t_sorted = self.stamp[self._t_order]
-        self._build_labels(summary.labels)
+        self._build_labels(summary)
         ext_rows = np.flatnonzero(self.has_extent)
-        self._rt = _rtree(ext_rows, self.aabb[ext_rows, :3], self.aabb[ext_rows, 3:])
+        self._rt = BoxTree(ext_rows, self.aabb[ext_rows, :3], self.aabb[ext_rows, 3:])
         self._rt_sensor = None  # built on the first sensor-polygon query (rarely needed)
         return self
 
-    def _sensor_tree(self) -> rtree_index.Index:
+    def _sensor_tree(self) -> BoxTree:
         if self._rt_sensor is None:
             tf_rows = np.flatnonzero(self.has_tf)
-            self._rt_sensor = _rtree(tf_rows, self.sensor[tf_rows], self.sensor[tf_rows])
+            self._rt_sensor = BoxTree(tf_rows, self.sensor[tf_rows], self.sensor[tf_rows])
         return self._rt_sensor
 
     def _build_extents(self, summary: Summary, is_img: np.ndarray, img_src: np.ndarray,
@@ -252,7 +260,9 @@ class ProjectIndex:
         img, pc, intr = summary.images, summary.pointclouds, summary.intrinsics
         # --- local (sensor frame) extents
         ni = img_src.size
-        local_pyr = np.full((ni, 5, 3), np.nan)
+        # images share a few local pyramids: pyr_id (per image) indexes local_pyr
+        local_pyr = np.zeros((0, 5, 3))
+        pyr_id = np.full(ni, -1, dtype=np.int64)
         img_ok = np.zeros(ni, dtype=bool)
         self.intr_code = np.full(n, -1, dtype=np.int64)
         self.intr_names = []
@@ -293,19 +303,22 @@ class ProjectIndex:
                                                   return_index=True, return_inverse=True)
                     u = sel[first]
                     kk = np.asarray(intr[layout.COL_INTRINSIC_MATRIX], np.float64).reshape(-1, 9)
-                    pyr = geometry.view_pyramids(kk[irow[u]], w[u], h[u], dist[u])
-                    local_pyr[sel] = pyr[inv.reshape(-1)]
-                    img_ok[sel] = np.all(np.isfinite(local_pyr[sel]), axis=(1, 2))
+                    local_pyr = geometry.view_pyramids(kk[irow[u]], w[u], h[u], dist[u])
+                    pyr_id[sel] = inv.reshape(-1)
+                    img_ok[sel] = np.all(np.isfinite(local_pyr), axis=(1, 2))[pyr_id[sel]]
         npc = pc_src.size
         bb = (np.asarray(pc[layout.COL_BOUNDINGBOX], dtype=np.float64).reshape(-1, 6)[pc_src]
               if npc else np.zeros((0, 6)))
         pc_ok = np.all(np.isfinite(bb), axis=1) & np.all(bb[:, :3] <= bb[:, 3:], axis=1)
-        local_box = geometry.boxes_corners(np.where(pc_ok[:, None], bb, 0.0))
-        # --- transform per frame, in chunks
+        # --- transform per frame, in chunks; extents (and their boxes) only where usable
         self.pyramids = np.full((ni, 5, 3), np.nan)
         self.boxes = np.full((npc, 8, 3), np.nan)
         self.has_tf = np.zeros(n, dtype=bool)
         self.sensor = np.full((n, 3), np.nan)
+        self.aabb = np.full((n, 6), np.nan)
+        usable = np.zeros(n, dtype=bool)  # a local extent exists (intrinsics / bbox)
+        usable[is_img] = img_ok[self.kidx[is_img]]
+        usable[~is_img] = pc_ok[self.kidx[~is_img]]
         by_frame = np.argsort(self.frame_code, kind="stable")
         bounds = np.searchsorted(self.frame_code[by_frame], np.arange(len(self.frame_names) + 1))
         for code, frame in enumerate(self.frame_names):
@@ -315,30 +328,25 @@ class ProjectIndex:
                 r, t, ok = self.tf.rt_at(frame, self.stamp[rows])
                 self.has_tf[rows] = ok
                 self.sensor[rows[ok]] = t[ok]
-                im = is_img[rows] & ok
-                if im.any():
-                    kk = self.kidx[rows[im]]
-                    self.pyramids[kk] = (np.einsum("nij,npj->npi", r[im], local_pyr[kk])
-                                         + t[im][:, None, :])
-                cl = ~is_img[rows] & ok
-                if cl.any():
-                    kk = self.kidx[rows[cl]]
-                    self.boxes[kk] = (np.einsum("nij,npj->npi", r[cl], local_box[kk])
-                                      + t[cl][:, None, :])
-        self.has_extent = self.has_tf.copy()
-        self.has_extent[is_img] &= img_ok[self.kidx[is_img]]
-        self.has_extent[~is_img] &= pc_ok[self.kidx[~is_img]]
-        self.aabb = np.full((n, 6), np.nan)
-        im_rows = np.flatnonzero(is_img & self.has_extent)
-        if im_rows.size:
-            p = self.pyramids[self.kidx[im_rows]]
-            self.aabb[im_rows] = np.hstack([p.min(axis=1), p.max(axis=1)])
-        pc_rows = np.flatnonzero(~is_img & self.has_extent)
-        if pc_rows.size:
-            p = self.boxes[self.kidx[pc_rows]]
-            self.aabb[pc_rows] = np.hstack([p.min(axis=1), p.max(axis=1)])
+                krow = self.kidx[rows]
+                ri = is_img[rows]
+                good = ok & usable[rows]
+                im = np.flatnonzero(ri & good)
+                if im.size:
+                    world = _apply(r[im], t[im], local_pyr[pyr_id[krow[im]]])
+                    self.pyramids[krow[im]] = world
+                    self.aabb[rows[im], :3] = world.min(axis=1)
+                    self.aabb[rows[im], 3:] = world.max(axis=1)
+                cl = np.flatnonzero(~ri & good)
+                if cl.size:
+                    world = _apply(r[cl], t[cl], geometry.boxes_corners(bb[krow[cl]]))
+                    self.boxes[krow[cl]] = world
+                    self.aabb[rows[cl], :3] = world.min(axis=1)
+                    self.aabb[rows[cl], 3:] = world.max(axis=1)
+        self.has_extent = self.has_tf & usable
 
-    def _build_labels(self, labels: np.ndarray) -> None:
+    def _build_labels(self, summary: Summary) -> None:
+        labels = summary.labels
         if len(labels) == 0 or self.n == 0:
             self._lab_off = np.zeros(self.n + 1, dtype=np.int64)
             return
@@ -348,13 +356,14 @@ class ProjectIndex:
         rows = pos[keep]
         order = np.argsort(rows, kind="stable")
         rows, keep = rows[order], keep[order]
-        cats = np.asarray(labels[layout.COL_CATEGORY], dtype=object)[keep]
-        names = np.asarray(labels[layout.COL_LABEL], dtype=object)[keep]
-        cat_codes, self._cat_names = _factorize(cats)
-        name_codes, self._name_names = _factorize(names)
+        table = layout.SUMMARY_LABELS
+        cat_codes, self._cat_names = _column(summary, table, labels, layout.COL_CATEGORY, keep)
+        name_codes, self._name_names = _column(summary, table, labels, layout.COL_LABEL, keep)
         self._lab_cat, self._lab_name = cat_codes, name_codes
-        inst_obj = np.asarray(labels[layout.COL_INSTANCE_UUID], dtype=object)[keep]
-        self._lab_inst = inst_obj.astype(str) if inst_obj.size else np.zeros(0, dtype=str)
+        inst_codes, inst_names = _column(summary, table, labels, layout.COL_INSTANCE_UUID, keep)
+        if inst_names and inst_names[0] == "":  # "" sorts first: no instance
+            inst_codes, inst_names = inst_codes - 1, inst_names[1:]
+        self._lab_inst, self._inst_names = inst_codes, inst_names
         self._lab_conf = np.asarray(labels[layout.COL_CONFIDENCE], dtype=np.float32)[keep]
         self._lab_off = np.searchsorted(rows, np.arange(self.n + 1)).astype(np.int64)
         nn = max(1, len(self._name_names))
@@ -370,11 +379,10 @@ class ProjectIndex:
             self._label_rows[(cat, name)] = grp[np.r_[True, grp[1:] != grp[:-1]]]
             self._name_cats.setdefault(name, set()).add(cat)
             self._cat_labels.setdefault(cat, set()).add(name)
-        inst = self._lab_inst
-        has = inst != ""
+        has = inst_codes >= 0
         if has.any():
-            iord = np.argsort(inst[has], kind="stable")
-            self._inst_sorted = inst[has][iord]
+            iord = np.argsort(inst_codes[has], kind="stable")
+            self._inst_sorted = inst_codes[has][iord]
             self._inst_rows = rows[has][iord]
 
     # ------------------------------------------------------------ records
@@ -382,7 +390,8 @@ class ProjectIndex:
         out = [
             Label(category=self._cat_names[int(self._lab_cat[i])],
                   name=self._name_names[int(self._lab_name[i])],
-                  instance_uuid=str(self._lab_inst[i]), confidence=float(self._lab_conf[i]))
+                  instance_uuid=self._inst_names[c] if (c := int(self._lab_inst[i])) >= 0
+                  else "", confidence=float(self._lab_conf[i]))
             for i in range(int(self._lab_off[row]), int(self._lab_off[row + 1]))
         ]
         out.extend(self._extra_labels.get(row, ()))
@@ -495,9 +504,11 @@ class ProjectIndex:
     def _rows_of_instances(self, instances: Sequence[str]) -> np.ndarray:
         parts = []
         for inst in instances:
-            if self._inst_sorted.size:
-                lo = np.searchsorted(self._inst_sorted, inst, side="left")
-                hi = np.searchsorted(self._inst_sorted, inst, side="right")
+            c = bisect.bisect_left(self._inst_names, inst)
+            if self._inst_sorted.size and c < len(self._inst_names) and \
+                    self._inst_names[c] == inst:
+                lo = np.searchsorted(self._inst_sorted, c, side="left")
+                hi = np.searchsorted(self._inst_sorted, c, side="right")
                 parts.append(self._inst_rows[lo:hi])
             parts.append(np.fromiter(self._inst_extra.get(inst, ()), dtype=np.int64))
         if not parts:
@@ -585,7 +596,7 @@ class ProjectIndex:
         return fl
 
     @staticmethod
-    def _box_filter(tree: rtree_index.Index, b: tuple[float, ...], mins: np.ndarray,
+    def _box_filter(tree: BoxTree, b: tuple[float, ...], mins: np.ndarray,
                     maxs: np.ndarray, valid: np.ndarray) -> _Filter:
         lo, hi = np.asarray(b[:3]), np.asarray(b[3:])
 
@@ -594,7 +605,7 @@ class ProjectIndex:
                               & np.all(maxs[c] >= lo, axis=1))
 
         # The estimate is unknown (an R-tree count costs about as much as the search).
-        return _Filter(-1, lambda: _rtree_ids(tree, b), test, cost=2)
+        return _Filter(-1, lambda: _tree_ids(tree, b), test, cost=2)
 
     def _exact(self, rows: np.ndarray, q: Query) -> np.ndarray:
         """Mask of ``rows`` passing the exact polygon / sensor-polygon tests."""

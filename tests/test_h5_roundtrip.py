@@ -23,6 +23,7 @@ from recorder import h5writer
 from recorder import layout as L
 from recorder.errors import LayoutError, WriterError
 from recorder.h5reader import ProjectReader
+from recorder.h5summary import read_table
 from recorder.h5writer import ProjectWriter, add_labels_to_file
 from recorder.model import (
     CameraIntrinsics,
@@ -560,7 +561,12 @@ def test_add_labels_to_file_grows_the_summary_table_in_place(tmp_path: Path) -> 
     assert len(rows) == 20_005
 
 
-def test_add_labels_to_file_turns_a_fixed_size_summary_table_resizable(tmp_path: Path) -> None:
+@pytest.mark.parametrize("old_format", [True, False])
+def test_add_labels_to_file_turns_a_fixed_size_summary_table_resizable(
+    tmp_path: Path, old_format: bool
+) -> None:
+    """old_format: a format-1 table (variable-length string columns, no string table), as
+    files written before the dictionary-coded summary hold; else a coded one."""
     ci = intrinsics()
     img = image(ci.uuid, labels=[Label("det", "car")])
     w = make_writer(tmp_path)
@@ -569,9 +575,22 @@ def test_add_labels_to_file_turns_a_fixed_size_summary_table_resizable(tmp_path:
     w.close()
     with h5py.File(w.path, "r+") as f:
         summary = f[L.GROUP_SUMMARY]
-        rows = summary[L.SUMMARY_LABELS][()]
+        old = summary[L.SUMMARY_LABELS]
+        attrs = dict(old.attrs)
+        if old_format:
+            got = read_table(summary, L.SUMMARY_LABELS, L.SUMMARY_LABEL_DTYPE)
+            assert got is not None
+            rows, attrs = got[0], {}
+            del summary[L.summary_strings_name(L.SUMMARY_LABELS)]
+        else:
+            rows = old[()]
         del summary[L.SUMMARY_LABELS]
-        summary.create_dataset(L.SUMMARY_LABELS, data=rows)  # contiguous, fixed size
+        new = summary.create_dataset(L.SUMMARY_LABELS, data=rows)  # contiguous, fixed size
+        new.attrs.update(attrs)
+    with ProjectReader(w.path) as r:
+        summary_tables = r.index_tables()
+        assert summary_tables.from_summary_tables
+        assert [str(n) for n in summary_tables.labels[L.COL_LABEL]] == ["car"]
     add_labels_to_file(w.path, img.uuid, [Label("det", "bus")])
     add_labels_to_file(w.path, img.uuid, [Label("det", "van")])
     with h5py.File(w.path, "r") as f:

@@ -1,0 +1,97 @@
+"""Dictionary coding of the summary tables' string columns (summary format 2, ``layout``).
+
+In memory a summary table (``layout.SUMMARY_*_DTYPE``) holds Python strings; on disk
+(``layout.summary_disk_dtype``) each string column holds ``uint32`` codes into one string
+table per summary table. :func:`encode` turns memory rows into disk rows (growing the string
+table), :func:`decode` the reverse, vectorised, and also returns each column's codes so the
+server's index need not factorize the strings again (:class:`Coded`).
+
+Pure: numpy only, no file I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from recorder import layout as L
+
+
+@dataclass(frozen=True, slots=True)
+class Coded:
+    """One string column as codes: ``strings[codes[i]]`` is row i's value."""
+
+    codes: np.ndarray  # int64[N]
+    strings: list[str]
+
+    def factorized(self) -> tuple[np.ndarray, list[str]]:
+        """(codes, names): ``names`` the sorted distinct values used, codes into it."""
+        n = len(self.strings)
+        if self.codes.size == 0:
+            return self.codes.astype(np.int64), []
+        used = np.flatnonzero(np.bincount(self.codes, minlength=n))
+        names_used = np.asarray([self.strings[i] for i in used.tolist()], dtype=object)
+        uniq, inv = np.unique(names_used.astype(str), return_inverse=True)
+        remap = np.zeros(n, dtype=np.int64)
+        remap[used] = inv.reshape(-1)
+        return remap[self.codes], [str(u) for u in uniq.tolist()]
+
+
+def _text(value: object) -> str:
+    if isinstance(value, str):
+        return value
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "replace")
+    return str(value)
+
+
+def encode(table: np.ndarray, index: dict[str, int]) -> np.ndarray:
+    """``table`` (an in-memory summary dtype) as disk rows; ``index`` maps string -> code
+    and gets the new strings appended (in code order: ``list(index)`` is the string table)."""
+    dtype = table.dtype
+    out = np.empty(table.shape[0], dtype=L.summary_disk_dtype(dtype))
+    strcols = set(L.summary_string_columns(dtype))
+    for name in dtype.names or ():
+        if name not in strcols:
+            out[name] = table[name]
+            continue
+        local: dict[object, int] = {}  # raw value -> code; a dict pass beats sorting strings
+
+        def code(v: object, local: dict[object, int] = local) -> int:
+            c = local.get(v)
+            if c is None:
+                c = local[v] = index.setdefault(_text(v), len(index))
+            return c
+
+        out[name] = np.fromiter((code(v) for v in table[name].tolist()),
+                                dtype=L.DTYPE_SUMMARY_CODE, count=table.shape[0])
+    return out
+
+
+def decode(raw: np.ndarray, strings: list[str],
+           dtype: np.dtype) -> tuple[np.ndarray, dict[str, Coded]]:
+    """Disk rows ``raw`` as an in-memory table of ``dtype`` and the codes of its string
+    columns; ValueError when a column is missing or a code is out of range."""
+    names = raw.dtype.names or ()
+    for name in dtype.names or ():
+        if name not in names:
+            raise ValueError(f"summary table lacks column {name}")
+    n = raw.shape[0] if raw.ndim else 0
+    out = np.empty(n, dtype=dtype)
+    table = np.asarray(strings, dtype=object) if strings else np.zeros(0, dtype=object)
+    coded: dict[str, Coded] = {}
+    strcols = set(L.summary_string_columns(dtype))
+    for name in dtype.names or ():
+        col = raw[name]
+        if name not in strcols:
+            out[name] = col
+            continue
+        if col.dtype.kind not in "ui":
+            raise ValueError(f"summary column {name} is not coded")
+        codes = col.astype(np.int64)
+        if codes.size and (int(codes.min()) < 0 or int(codes.max()) >= len(strings)):
+            raise ValueError(f"summary column {name} refers past its {len(strings)} strings")
+        out[name] = table[codes]
+        coded[name] = Coded(codes, strings)
+    return out, coded
