@@ -184,6 +184,9 @@ def _pread(fd: int, bulk: Bulk, size: int, delta: int = 0) -> bytes | None:
 
 
 def _replay(w: ProjectWriter, entries: list[Entry], fd: int, size: int, lost: list[str]) -> None:
+    # a packed image that got labels later was moved to its SEEREP group (and journaled again
+    # as an image): replay it once, from its image record
+    moved = {L.canonical_uuid(e[0].uuid) for e in entries if isinstance(e, tuple)}
     for e in entries:
         if isinstance(e, tuple):
             model, bulk = e
@@ -208,17 +211,19 @@ def _replay(w: ProjectWriter, entries: list[Entry], fd: int, size: int, lost: li
                     )
                 )  # fmt: skip
         elif isinstance(e, PackedBlockEntry):
-            _replay_block(w, e, fd, size, lost)
+            _replay_block(w, e, fd, size, lost, moved)
         elif isinstance(e, LabelsEntry):
             w.add_labels(e.uuid, e.kind, e.labels)
 
 
 def _replay_block(
-    w: ProjectWriter, e: PackedBlockEntry, fd: int, size: int, lost: list[str]
+    w: ProjectWriter, e: PackedBlockEntry, fd: int, size: int, lost: list[str], skip: set[str]
 ) -> None:
     text = e.strings
     for row in e.rows:
         uid = row[L.COL_UUID].decode()
+        if uid in skip:
+            continue
         start = 0 if e.bulk.offset is None else e.bulk.offset
         data = _pread(fd, Bulk(start, int(row[L.COL_NBYTES])), size, int(row[L.COL_OFFSET]))
         if data is None:

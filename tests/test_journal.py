@@ -5,6 +5,7 @@ costs the messages of earlier flushes."""
 from __future__ import annotations
 
 import hashlib
+import os
 import random
 import shutil
 import subprocess
@@ -62,8 +63,10 @@ class Mission:
         self.labels: dict[str, list[str]] = {}
         self.tf_rows = 0
         self.flushed: dict[str, bytes] = {}
+        self.flushed_labels: dict[str, list[str]] = {}
         self.flushed_tf = 0
         self.i = 0
+        self.first_small = ""
 
     def write(self, n: int) -> None:
         for _ in range(n):
@@ -90,10 +93,27 @@ class Mission:
         if self.i >= 2:
             self.w.add_labels(b, "image", [Label("review", "ok")])
             self.labels[b].append("ok")
+            # packed images that get labels move to their SEEREP group: one still pending,
+            # one from an earlier call (in a block in the file when that call was flushed)
+            for u in {a, self.first_small} if self.first_small else {a}:
+                self.w.add_labels(u, "image", [Label("review", "moved")])
+                self.labels[u] = [*self.labels.get(u, []), "moved"]
+        self.first_small = self.first_small or a
+
+    def kill(self) -> None:
+        """Like kill -9: libhdf5 gets /dev/null as its file (so closing writes nothing) and
+        the writer lets go of the file and journal without finishing either."""
+        null = os.open(os.devnull, os.O_RDONLY)
+        try:
+            os.dup2(null, self.w._fd)
+        finally:
+            os.close(null)
+        self.w._abandon()
 
     def flush(self) -> None:
         self.w.flush()
         self.flushed = dict(self.payloads)
+        self.flushed_labels = {u: list(names) for u, names in self.labels.items()}
         self.flushed_tf = self.tf_rows
 
     def kept(self, path: Path) -> tuple[int, int]:
@@ -107,7 +127,7 @@ class Mission:
                     img = r.read_image(u, True)
                     names = [lb.name for lb in img.labels]
                     same = np.asarray(img.data).tobytes() == data
-                    ok += same and names == self.labels.get(u, [])
+                    ok += same and names == self.flushed_labels.get(u, [])
                 elif u in clouds:
                     ok += np.asarray(r.read_pointcloud(u, True).data).tobytes() == data
             assert self.ci.uuid in r.intrinsics_uuids()
@@ -127,7 +147,7 @@ def torn_copy(m: Mission, folder: Path, extra: int = 60) -> tuple[Path, Path]:
     m.write(extra)
     m.w.flush()  # not m.flush(): the kill landed inside it, nothing more was promised
     after = m.path.read_bytes()
-    m.w._abandon()  # the process died: no close
+    m.kill()  # the process died: no close
     inplace = sum(before[i : i + 64] != after[i : i + 64] for i in range(0, len(before), 64))
     assert inplace > 0, "the second flush rewrote no metadata in place"
     torn = after[: len(before)] + bytes(len(after) - len(before))
@@ -279,7 +299,7 @@ def test_a_file_destroyed_past_opening_is_rebuilt_from_the_journal(tmp_path: Pat
     m = Mission(tmp_path / "w")
     m.write(8)
     m.flush()
-    m.w._abandon()  # killed
+    m.kill()  # killed
     data = bytearray(m.path.read_bytes())
     for sig in (b"SNOD", b"TREE", b"HEAP"):  # every group's metadata torn
         pos = data.find(sig)
@@ -298,7 +318,7 @@ def test_a_complete_repair_is_verified_and_the_journal_removed(tmp_path: Path) -
     m.write(6)
     m.flush()
     m.write(2)  # not flushed
-    m.w._abandon()  # killed between two flushes
+    m.kill()  # killed between two flushes
     result = recover(m.path)
     assert result.journal == "verified" and "journaled messages present" in result.message
     assert not L.journal_path(m.path).exists()
@@ -341,7 +361,7 @@ def test_power_cut_past_the_last_flush_keeps_every_flushed_message(tmp_path: Pat
         recover(f)
         assert m.kept(f) == (len(m.flushed), m.flushed_tf)
         assert h5dump_ok(f)
-    m.w._abandon()
+    m.kill()
 
 
 def test_bad_journals_are_refused_and_nothing_changes(tmp_path: Path) -> None:
@@ -349,7 +369,7 @@ def test_bad_journals_are_refused_and_nothing_changes(tmp_path: Path) -> None:
     m = Mission(tmp_path / "w")
     m.write(4)
     m.flush()
-    m.w._abandon()
+    m.kill()
     good = L.journal_path(m.path).read_bytes()
     rng = random.Random(1)
     other = J.MAGIC + J.header_record(
