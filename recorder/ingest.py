@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 from collections.abc import Collection
 
 from recorder.byte_queue import ByteQueue, QueueClosed
@@ -25,6 +26,9 @@ from recorder.stats import RecorderStats
 # How long one waiting put blocks its worker thread before re-checking; short so that a
 # cancelled source does not leave a thread behind for long.
 _PUT_SLICE_S = 0.1
+# put_blocking polls a full queue this big (bytes) every REFILL_SLEEP_S seconds.
+REFILL_QUEUE_BYTES = 64 * 1024 * 1024
+REFILL_SLEEP_S = 0.02
 
 
 class Ingest:
@@ -72,12 +76,20 @@ class Ingest:
 
     def put_blocking(self, env: Envelope, halt: threading.Event | None = None) -> bool:
         """Enqueue from a worker thread, waiting for room (never drops). False when the
-        queue is closed or ``halt`` is set while waiting (the message is then not counted)."""
+        queue is closed or ``halt`` is set while waiting (the message is then not counted).
+
+        With a queue of at least :data:`REFILL_QUEUE_BYTES` a full queue is polled every
+        :data:`REFILL_SLEEP_S`: the reader refills it in bursts instead of waking up (and
+        taking the GIL from the writer) for every message the writer takes; the queue
+        holds far more than the writer drains in one sleep, so the writer never waits.
+        """
         if self.topics is not None and env.topic not in self.topics:
             return True
+        queue = self.queue
+        poll = queue.max_bytes >= REFILL_QUEUE_BYTES
         while True:
             try:
-                ok = self.queue.put(env, _PUT_SLICE_S)
+                ok = queue.try_put(env) if poll else queue.put(env, _PUT_SLICE_S)
             except QueueClosed:
                 return False
             if ok:
@@ -85,3 +97,7 @@ class Ingest:
                 return True
             if halt is not None and halt.is_set():
                 return False
+            if poll:
+                if queue.closed:
+                    return False
+                time.sleep(REFILL_SLEEP_S)

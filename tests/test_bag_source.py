@@ -449,3 +449,59 @@ def test_undecodable_messages_stay_raw_and_count_bad(tmp_path: Path) -> None:
         router.route(e)
     counts = router.close()
     assert counts.bad == 3 and counts.written == 2 and len(sink.images) == 1
+
+
+# ---------------------------------------------------------------- into the session's Ingest
+@pytest.mark.parametrize("queue_bytes", [64 * 1024, 128 * 1024 * 1024])  # waits / polls
+def test_reading_thread_puts_into_a_real_ingest(queue_bytes: int) -> None:
+    """The reader thread puts straight into the byte queue; a slow consumer loses nothing."""
+    import threading
+    import time
+
+    from recorder.byte_queue import ByteQueue
+    from recorder.ingest import Ingest
+    from recorder.stats import RecorderStats
+
+    queue: ByteQueue[Envelope] = ByteQueue(queue_bytes)
+    stats = RecorderStats()
+    got: list[Envelope] = []
+
+    def consume() -> None:
+        while (env := queue.get(timeout=5)) is not None:
+            got.append(env)
+            if len(got) % 500 == 0:
+                time.sleep(0.05)  # the queue fills up meanwhile
+
+    consumer = threading.Thread(target=consume)
+    consumer.start()
+
+    async def main() -> int:
+        return await BagSource(TILT).run(Ingest(queue, stats), asyncio.Event())
+
+    sent = asyncio.run(main())
+    queue.close()
+    consumer.join(10)
+    assert sent == len(got) == 4093 and stats.totals().received == 4093
+    assert [e.recv_ns for e in got] == sorted(e.recv_ns for e in got)
+
+
+@pytest.mark.parametrize("poll", [True, False])
+def test_closed_queue_ends_the_reading_thread(monkeypatch: pytest.MonkeyPatch, poll: bool) -> None:
+    from recorder import ingest as ingest_mod
+    from recorder.byte_queue import ByteQueue
+    from recorder.ingest import Ingest
+    from recorder.stats import RecorderStats
+
+    monkeypatch.setattr(ingest_mod, "REFILL_QUEUE_BYTES", 0 if poll else 1 << 40)
+    queue: ByteQueue[Envelope] = ByteQueue(4096)  # full after a few messages: the reader waits
+    ingest = Ingest(queue, RecorderStats())
+
+    async def main() -> int:
+        task = asyncio.ensure_future(BagSource(TILT).run(ingest, asyncio.Event()))
+        while len(queue) < 3:
+            await asyncio.sleep(0.001)
+        queue.close()  # the session stops: the reader gives up, nothing more is counted
+        return await task
+
+    sent = asyncio.run(main())
+    assert 3 <= sent < 100 and ingest.stats.totals().received == sent
