@@ -183,6 +183,9 @@ _N_ENCODING: Final = L.ATTR_ENCODING.encode()
 _N_IS_BIGENDIAN: Final = L.ATTR_IS_BIGENDIAN.encode()
 _N_INTRINSICS: Final = L.ATTR_CAMERA_INTRINSICS_UUID.encode()
 _N_FORMAT: Final = L.ATTR_FORMAT.encode()
+_N_POINT_STEP: Final = L.ATTR_POINT_STEP.encode()
+_N_ROW_STEP: Final = L.ATTR_ROW_STEP.encode()
+_N_IS_DENSE: Final = L.ATTR_IS_DENSE.encode()
 
 
 def _raw_dataset(gid: Any, name: str, data: np.ndarray) -> int | None:
@@ -801,7 +804,7 @@ class ProjectWriter:
         refuse_nul(
             "image",
             (img.header.frame_id, img.encoding, img.compressed_format,
-             img.camera_intrinsics_uuid, *_label_texts(img.labels)),
+             img.camera_intrinsics_uuid, *(_label_texts(img.labels) if img.labels else ())),
         )  # fmt: skip
         data = _as_u8(img.data)
         packed = should_pack(int(data.size), self._pack_below, bool(img.labels))
@@ -827,7 +830,7 @@ class ProjectWriter:
         sec, nsec = L.ns_to_stamp(h.stamp_ns)
         self._pack.add(
             uid.encode(),
-            data,
+            img.data if type(img.data) is bytes else data,  # bytes: kept by reference
             sec,
             nsec,
             int(h.seq),
@@ -929,12 +932,21 @@ class ProjectWriter:
         gid = self._new_data_group(L.GROUP_POINTCLOUDS, uid, KIND_POINTCLOUD)
         h = pc.header
         _header_attrs(gid, h.stamp_ns, h.frame_id, h.seq)
-        _a_u32(gid, L.ATTR_HEIGHT, pc.height)
-        _a_u32(gid, L.ATTR_WIDTH, pc.width)
-        _a_u32(gid, L.ATTR_POINT_STEP, pc.point_step)
-        _a_u32(gid, L.ATTR_ROW_STEP, pc.row_step)
-        _a_bool(gid, L.ATTR_IS_BIGENDIAN, pc.is_bigendian)
-        _a_bool(gid, L.ATTR_IS_DENSE, pc.is_dense)
+        if _FAST:
+            loc, attr = gid.id, C.scalar_attr
+            attr(loc, _N_HEIGHT, C.U32, int(pc.height) & 0xFFFFFFFF)
+            attr(loc, _N_WIDTH, C.U32, int(pc.width) & 0xFFFFFFFF)
+            attr(loc, _N_POINT_STEP, C.U32, int(pc.point_step) & 0xFFFFFFFF)
+            attr(loc, _N_ROW_STEP, C.U32, int(pc.row_step) & 0xFFFFFFFF)
+            attr(loc, _N_IS_BIGENDIAN, C.BOOL, 1 if pc.is_bigendian else 0)
+            attr(loc, _N_IS_DENSE, C.BOOL, 1 if pc.is_dense else 0)
+        else:
+            _a_u32(gid, L.ATTR_HEIGHT, pc.height)
+            _a_u32(gid, L.ATTR_WIDTH, pc.width)
+            _a_u32(gid, L.ATTR_POINT_STEP, pc.point_step)
+            _a_u32(gid, L.ATTR_ROW_STEP, pc.row_step)
+            _a_bool(gid, L.ATTR_IS_BIGENDIAN, pc.is_bigendian)
+            _a_bool(gid, L.ATTR_IS_DENSE, pc.is_dense)
         _a_arr(
             gid,
             L.ATTR_FIELD_NAME,

@@ -101,11 +101,16 @@ class PackBuffer:
         compressed_format: str,
     ) -> None:
         """Buffer one image (``uuid``: the canonical uuid as ASCII bytes)."""
-        if isinstance(payload, np.ndarray):
-            part: bytes | np.ndarray = payload if immutable(payload) else payload.tobytes()
+        part: bytes | np.ndarray
+        if type(payload) is bytes:  # the common case: no view needed
+            part, size = payload, len(payload)
         else:
-            part = payload if isinstance(payload, bytes) else bytes(payload)
-        start, size = self._n, view(part).nbytes
+            if isinstance(payload, np.ndarray):
+                part = payload if immutable(payload) else payload.tobytes()
+            else:
+                part = payload if isinstance(payload, bytes) else bytes(payload)
+            size = view(part).nbytes
+        start = self._n
         self._parts.append(part)
         self._n = start + size
         codes = self._codes
