@@ -466,7 +466,20 @@ def test_a_real_flush_torn_by_libhdf5_keeps_every_flushed_image(tmp_path: Path) 
 
 
 # ---------------------------------------------------------------- handoff --watch
-def test_watch_skips_a_file_with_a_journal() -> None:
+def test_watch_skips_a_file_with_a_journal(tmp_path: Path) -> None:
+    from server.commands.handoff import facts_of
+
+    m = Mission(tmp_path)
+    m.write(1)
+    m.flush()
+    saved = L.journal_path(m.path).read_bytes()
+    m.w.close()
+    seen = facts_of(m.path)
+    assert seen is not None and seen.closed and not seen.journaled
+    L.journal_path(m.path).write_bytes(saved)  # killed between close and unlink
+    seen = facts_of(m.path)
+    assert seen is not None and seen.journaled
+    assert to_hand_off([seen], {}, {}, now_ns=seen.mtime_ns + 10**12) == []
     name = f"{uuid.uuid4()}.h5"
     facts = [FileFacts(name, 10, 0, closed=True, journaled=True)]
     assert to_hand_off(facts, {}, {}, now_ns=10**12) == []
