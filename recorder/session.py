@@ -27,6 +27,7 @@ import concurrent.futures
 import contextlib
 import functools
 import math
+import os
 import signal
 import threading
 import time
@@ -110,6 +111,28 @@ def default_writer_factory(path: Path, **kwargs: Any) -> Any:
     return ProjectWriter(path, **kwargs)
 
 
+class Uuid4Pool:
+    """Random (version 4) UUID strings from one ``os.urandom`` call per 1024 of them: the
+    router needs one per image / CameraInfo, and ``uuid.uuid4()`` costs a system call and a
+    UUID object each. Not thread-safe (one per router)."""
+
+    _BATCH = 1024
+
+    def __init__(self) -> None:
+        self._buf = b""
+        self._pos = 0
+
+    def __call__(self) -> str:
+        if self._pos >= len(self._buf):
+            self._buf, self._pos = os.urandom(16 * self._BATCH), 0
+        b = bytearray(self._buf[self._pos : self._pos + 16])
+        self._pos += 16
+        b[6] = (b[6] & 0x0F) | 0x40  # version 4
+        b[8] = (b[8] & 0x3F) | 0x80  # RFC 4122 variant
+        h = b.hex()
+        return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
+
+
 def default_router_factory(sink: Any, config: RecordConfig, on_outcome: OutcomeCallback) -> Any:
     from recorder.router import MessageRouter
 
@@ -119,6 +142,7 @@ def default_router_factory(sink: Any, config: RecordConfig, on_outcome: OutcomeC
         default_max_viewing_distance=config.default_max_viewing_distance,
         detection_categories=dict(config.detections),
         on_outcome=on_outcome,
+        uuid_factory=Uuid4Pool(),
     )
 
 

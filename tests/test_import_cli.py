@@ -253,3 +253,86 @@ def test_import_split_by_max_duration_of_log_time(tmp_path: Path) -> None:
     assert len(missions) == 1
     # every new part starts with the newest transform of each of the 3 pairs
     assert rows == 711 + 3 * (len(files) - 1)
+
+
+def _lero_like_bag(path: Path, frames: int) -> dict[str, list[tuple[int, Any]]]:
+    """Two cameras (one 640x480, above the packing size; one small, packed) with CameraInfo,
+    /tf at every frame and /tf_static once; returns the written messages per topic."""
+    from rosbags.rosbag1 import Writer as Writer1
+
+    ts = rt.ROS1_TYPESTORE
+    sizes = {"cam_big": (640, 480), "cam_small": (32, 24)}
+    sent: dict[str, list[tuple[int, Any]]] = {}
+    with Writer1(path) as w:
+        conns: dict[str, Any] = {}
+
+        def put(topic: str, msgtype: str, t: int, msg: Any) -> None:
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
+            w.write(conns[topic], t, bytes(ts.serialize_ros1(msg, msgtype)))
+            sent.setdefault(topic, []).append((t, msg))
+
+        static = [bm.transform_stamped(bm.T0, "base_link", f"{c}_optical", (0.1, 0, 0.5),
+                                       (0, 0, 0, 1), ros1=True) for c in sizes]  # fmt: skip
+        put("/tf_static", rt.TF_MESSAGE, bm.T0, bm.tf_msg(static, True))
+        for i in range(frames):
+            t = bm.T0 + 1 + i * 66_000_000
+            tf = bm.transform_stamped(t, "map", "base_link", (i * 0.1, 0, 0), (0, 0, 0, 1),
+                                      ros1=True)  # fmt: skip
+            put("/tf", rt.TF_MESSAGE, t, bm.tf_msg([tf], True))
+            for k, (cam, (width, height)) in enumerate(sizes.items()):
+                frame = f"{cam}_optical"
+                info = bm.camera_info_msg(t, frame, width=width, height=height, fx=500.0,
+                                          fy=500.0, ros1=True)  # fmt: skip
+                put(f"/{cam}/color/camera_info", rt.CAMERA_INFO, t + 10 + k, info)
+                img = ts.types[rt.IMAGE](
+                    header=bm.header(t, frame, True, i), height=height, width=width,
+                    encoding="rgb8", is_bigendian=0, step=width * 3,
+                    data=bm.pixels(width, height, 3, i + k).reshape(-1),
+                )  # fmt: skip
+                put(f"/{cam}/color/image_raw", rt.IMAGE, t + 20 + k, img)
+    return sent
+
+
+def test_import_ros1_camera_bag_pixels_intrinsics_and_tf(tmp_path: Path) -> None:
+    """The ROS 1 fast path (chunks sliced from the bag, Images parsed by hand in the
+    reading thread) stores exactly what rosbags decodes: pixels, headers, linkage."""
+    import uuid as uuid_mod
+
+    sent = _lero_like_bag(tmp_path / "lero.bag", frames=6)
+    result = import_json(tmp_path / "lero.bag", "--out", tmp_path / "out")
+    path = only_file(result)
+    topics = result["topics"]
+    for cam in ("cam_big", "cam_small"):
+        assert topics[f"/{cam}/color/image_raw"]["written"] == 6
+        info = topics[f"/{cam}/color/camera_info"]
+        assert (info["written"], info["skipped"], info["bad"]) == (1, 5, 0)
+    assert topics["/tf"]["written"] == 6 and topics["/tf_static"]["written"] == 1
+    assert result["dropped"] == 0 and result["bad"] == 0
+    with ProjectReader(path) as reader:
+        uuids = reader.image_uuids() + reader.packed_image_uuids()
+        assert len(uuids) == len(set(uuids)) == 12
+        assert all(uuid_mod.UUID(u).version == 4 for u in uuids)
+        intrinsics = {reader.read_intrinsics(u).header.frame_id: u
+                      for u in reader.intrinsics_uuids()}  # fmt: skip
+        assert set(intrinsics) == {"cam_big_optical", "cam_small_optical"}
+        stored = {}
+        for u in uuids:
+            img = reader.read_image(u)
+            assert img.camera_intrinsics_uuid == intrinsics[img.header.frame_id]
+            stored[(img.header.frame_id, img.header.stamp_ns)] = img
+        for cam in ("cam_big", "cam_small"):
+            for _, msg in sent[f"/{cam}/color/image_raw"]:
+                img = stored[(f"{cam}_optical", convert_stamp(msg.header.stamp))]
+                assert (img.width, img.height, img.step, img.encoding) == (
+                    msg.width, msg.height, msg.step, msg.encoding
+                )  # fmt: skip
+                assert img.header.seq == msg.header.seq
+                assert bytes(np.asarray(img.data, np.uint8)) == bytes(msg.data)
+        series = {(s.parent, s.child): s for s in reader.transforms()}
+        assert len(series[("map", "base_link")].stamps_ns) == 6
+        assert series[("base_link", "cam_big_optical")].static
+
+
+def convert_stamp(stamp: Any) -> int:
+    return layout.stamp_to_ns(int(stamp.sec), int(stamp.nanosec))
