@@ -33,10 +33,14 @@ QUATERNION_TOLERANCE: Final = 0.01
 PLACEHOLDER_HFOV_DEG: Final = 90.0
 
 
+_MISSING: Final = object()
+
+
 def _get(msg: Any, *names: str) -> Any:
     for name in names:
-        if hasattr(msg, name):
-            return getattr(msg, name)
+        value = getattr(msg, name, _MISSING)
+        if value is not _MISSING:
+            return value
     raise DecodeError(f"{type(msg).__name__} has none of the fields {names}")
 
 
@@ -225,14 +229,10 @@ def intrinsics_from_ros(msg: Any, uuid: str, max_viewing_distance: float) -> Cam
 def intrinsics_usable(ci: CameraIntrinsics) -> bool:
     """True when SEEREP accepts the intrinsics: finite K with fx, fy non-zero, a size."""
     k = np.asarray(ci.k, dtype=np.float64)
-    return (
-        k.size == 9
-        and bool(np.isfinite(k).all())
-        and k[0] != 0.0
-        and k[4] != 0.0
-        and ci.width > 0
-        and ci.height > 0
-    )
+    if k.size != 9 or ci.width <= 0 or ci.height <= 0:
+        return False
+    values = k.reshape(-1).tolist()  # plain floats: cheaper than numpy on 9 values
+    return all(math.isfinite(v) for v in values) and values[0] != 0.0 and values[4] != 0.0
 
 
 def placeholder_intrinsics(
