@@ -48,7 +48,14 @@ MIB = 1 << 20
 CAMERAS, RATE, WIDTH, HEIGHT, TF_RATE = 3, 15.0, 640, 480, 50.0
 NO_FSYNC = "sensorvault import, os.fsync stubbed"
 PROFILE_NOTE = (
-    "where import time goes (py-spy): see the note in the README / the helper's report"
+    "where import time goes (py-spy --idle, this bag, fsync stubbed, 2026-12-14 on a loaded "
+    "2-core box): ~0.8 s start-up (interpreter 0.2, numpy/h5py 0.2, rosbags + the ROS 1 "
+    "typestore 0.2, the bag index 0.15); then the writer thread is the critical path: ~45 % "
+    "the kernel copying pixels into the page cache (H5Dwrite), ~25 % libhdf5 groups / "
+    "attributes / close (recorder.h5writer), ~20 % router + conversion + session loop; the "
+    "reading thread (mmap slices, Images parsed by hand, the rest decoded) is busy ~0.3 s "
+    "and otherwise waits for room in the queue. cp copies in the kernel without creating "
+    "2,700 HDF5 groups with 10 attributes each, which is what the import still pays for"
 )
 
 
