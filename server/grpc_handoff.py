@@ -8,9 +8,11 @@ worker threads, so the event loop keeps serving queries during an upload.
 from __future__ import annotations
 
 import asyncio
+import collections
 import importlib
 import logging
 from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import grpc
 
@@ -31,6 +33,7 @@ from server.vault import Vault
 log = logging.getLogger("sensorvault.server.handoff")
 
 SERVICE_NAME = handoff_pb2.DESCRIPTOR.services_by_name["HandoffService"].full_name
+WRITE_BACKLOG = 3  # received chunks that may wait for the writer thread of their upload
 
 
 def _response(result: HandoffResult) -> handoff_pb2.UploadResponse:
@@ -72,8 +75,11 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
     ) -> handoff_pb2.UploadResponse:
         session: UploadSession | None = None
         header: UploadHeader | None = None
-        # One chunk is written (in a worker thread) while the next one is received.
-        pending: asyncio.Future[None] | None = None
+        # Chunks are written in order by one thread of this call while the next ones are
+        # received; at most WRITE_BACKLOG of them wait (memory: that many chunks).
+        writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sv-upload")
+        loop = asyncio.get_running_loop()
+        pending: collections.deque[asyncio.Future[None]] = collections.deque()
         trailer_sha256 = ""  # the digest sent with the last chunk (header without one)
         try:
             async for chunk in request_iterator:
@@ -90,27 +96,32 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
                     )
                 if chunk.sha256:
                     trailer_sha256 = chunk.sha256
-                if pending is not None:
-                    await pending
-                pending = asyncio.ensure_future(
-                    asyncio.to_thread(session.write, int(chunk.offset), chunk.data, chunk.crc32)
+                while len(pending) >= WRITE_BACKLOG:
+                    await pending.popleft()  # the first failed write raises here
+                pending.append(
+                    loop.run_in_executor(
+                        writer, session.write, int(chunk.offset), chunk.data, chunk.crc32
+                    )
                 )
             if session is None:
                 raise InvalidArgument("empty upload: no UploadChunk was sent")
-            if pending is not None:
-                await pending
+            while pending:
+                await pending.popleft()
             return _response(await asyncio.to_thread(session.commit, trailer_sha256))
         except ServerError as err:
             if header is not None:
                 self._service.record_rejection(header, err)
             raise
         finally:
-            if pending is not None and not pending.done():
-                # Cancelled (client gone, server stopping): let the write in flight end first,
-                # so nothing is written to the partial file after this call ended.
-                await asyncio.wait([pending])
-            if pending is not None and pending.done() and not pending.cancelled():
-                pending.exception()  # retrieved: an error here was superseded by the first one
+            if pending:
+                # Ended early (an error, client gone, server stopping): let the queued writes
+                # end first, so nothing is written to the partial file after this call ended
+                # (after a rejection they find the session closed and write nothing).
+                await asyncio.wait(pending)
+                for done in pending:
+                    if not done.cancelled():
+                        done.exception()  # retrieved: superseded by the first error
+            writer.shutdown(wait=False)
             if session is not None:
                 session.close()
 

@@ -45,8 +45,9 @@ import shutil
 import threading
 import time
 import zlib
+from collections import deque
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Protocol
@@ -72,9 +73,10 @@ DONE_SUFFIX = ".done"
 DEFAULT_STALE_SECONDS = 30 * 24 * 3600  # partial uploads untouched this long are removed
 
 _SHA256_RE = re.compile(r"[0-9a-f]{64}")
-# sha256 updates of received chunks run here, beside the crc32 check and the file write
-# (hashlib and zlib release the GIL on large buffers).
-_HASH_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sensorvault-sha256")
+# Each session hashes its chunks in order in a thread of its own, beside the crc32 check and
+# the file write (hashlib and zlib release the GIL on large buffers); at most this many
+# chunks' sha256 updates may be pending while the next chunks are checked and written.
+HASH_BACKLOG = 4
 _HASH_BLOCK = 8 * MIB
 _DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
@@ -541,6 +543,8 @@ class UploadSession:
         self.offset = offset
         self._f: BinaryIO | None = f
         self._hasher = hasher
+        self._hash_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sv-sha256")
+        self._hashing: deque[Future[None]] = deque()  # in order: one thread
 
     @property
     def received_bytes(self) -> int:
@@ -559,21 +563,20 @@ class UploadSession:
         self._service.storage.discard(self.key, self.header.size)
 
     def write(self, offset: int, data: bytes | memoryview, crc32: int) -> None:
-        """Appends one chunk; its sha256 update runs beside its crc32 check and file write."""
+        """Appends one chunk; its sha256 update runs in the session's hash thread, beside
+        this crc32 check and file write and the next ones (up to :data:`HASH_BACKLOG`)."""
         with self._slot.lock:
             f = self._own()
             end = check_position(self.offset, self.header.size, offset, len(data))
-            hashing = _HASH_POOL.submit(self._hasher.update, data)
+            self._hashing.append(self._hash_thread.submit(self._hasher.update, data))
             try:
                 check_crc(offset, data, crc32)
                 f.write(data)
                 f.flush()
             except UploadCorrupted:
-                hashing.result()
                 self._reject()
                 raise
             except OSError as err:
-                hashing.result()
                 self._reject()  # a partial that cannot grow only takes space: discard it
                 if err.errno in _DISK_FULL_ERRNOS:
                     raise ResourceExhausted(
@@ -584,8 +587,14 @@ class UploadSession:
                     f"cannot write {self.header.name} on the server ({err.strerror}); "
                     "upload discarded"
                 ) from err
-            hashing.result()
+            while len(self._hashing) > HASH_BACKLOG:
+                self._hashing.popleft().result()
             self.offset = end
+
+    def _drain_hashing(self) -> None:
+        """Waits for the pending sha256 updates (the digest is complete after this)."""
+        while self._hashing:
+            self._hashing.popleft().result()
 
     def commit(self, sha256: str = "") -> HandoffResult:
         """Verifies and places the upload; ``sha256``: the digest sent with the last chunk
@@ -593,7 +602,7 @@ class UploadSession:
         name, size, declared = self.header.name, self.header.size, self.header.sha256
         with self._slot.lock:
             self._own()
-            self.close()
+            self.close()  # also waits for the pending sha256 updates
             if self.offset != size:
                 raise InvalidArgument(f"upload of {name} ended at byte {self.offset} of {size}")
             if sha256 and declared and sha256 != declared:
@@ -619,8 +628,10 @@ class UploadSession:
             )
 
     def close(self) -> None:
-        """Closes the partial file, keeping it for a later resume."""
+        """Closes the partial file, keeping it for a later resume; ends the hash thread."""
         with self._slot.lock:
             if self._f is not None:
                 self._f.close()
                 self._f = None
+            self._drain_hashing()
+            self._hash_thread.shutdown(wait=True)
