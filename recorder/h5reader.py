@@ -495,14 +495,18 @@ class ProjectReader:
             return n
 
     # ------------------------------------------------------------ index tables
-    def index_tables(self) -> Summary:
-        """The server's index input: from the summary group if present, else by scanning."""
+    def index_tables(self, with_strings: bool = True) -> Summary:
+        """The server's index input: from the summary group if present, else by scanning.
+
+        ``with_strings=False``: tables read from a dictionary-coded summary keep the codes in
+        their string columns (``Summary.coded`` has the strings); faster, for the index."""
         coded: dict[str, Any] = {}
         try:
             info = self.info()
             transforms = self.transforms()
             with H5_LOCK:
-                tables = self._summary_tables(coded) if self.has_summary() else None
+                tables = (self._summary_tables(coded, with_strings) if self.has_summary()
+                          else None)
                 from_summary = tables is not None
                 if tables is None:
                     coded.clear()
@@ -524,7 +528,7 @@ class ProjectReader:
         )
 
     def _summary_tables(
-        self, coded: dict[str, Any]
+        self, coded: dict[str, Any], with_strings: bool = True
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """The four tables (either summary format); None (scan instead) when one is missing,
         unreadable, or an older/foreign table. ``coded`` gets the string columns' codes."""
@@ -537,7 +541,7 @@ class ProjectReader:
             (L.SUMMARY_LABELS, L.SUMMARY_LABEL_DTYPE),
         ):
             try:
-                got = read_table(grp, name, dtype)
+                got = read_table(grp, name, dtype, with_strings)
             except (OSError, KeyError, RuntimeError):
                 return None
             if got is None:

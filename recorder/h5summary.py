@@ -91,17 +91,18 @@ def append_rows(parent: h5py.Group, name: str, rows: np.ndarray) -> bool:
     return True
 
 
-def read_table(parent: h5py.Group, name: str,
-               dtype: np.dtype) -> tuple[np.ndarray, dict[str, Coded]] | None:
+def read_table(parent: h5py.Group, name: str, dtype: np.dtype,
+               with_strings: bool = True) -> tuple[np.ndarray, dict[str, Coded]] | None:
     """In-memory rows of table ``name`` and the codes of its string columns (empty for
-    format 1); None when the table is missing, inconsistent or not in either format."""
+    format 1); None when the table is missing, inconsistent or not in either format.
+    ``with_strings=False``: a format-2 table keeps its codes (``summary_codec.decode``)."""
     if name not in parent:
         return None
     pair = _coded_pair(parent, name)
     if pair is not None:
         table, strings = pair
         try:
-            return decode(np.asarray(table[()]), _strings(strings), dtype)
+            return decode(np.asarray(table[()]), _strings(strings), dtype, with_strings)
         except ValueError:
             return None
     if L.summary_strings_name(name) in parent:

@@ -173,5 +173,7 @@ class Summary:
     from_summary_tables: bool
     # Codes of string columns as read from a dictionary-coded summary ("<table>.<column>"
     # -> recorder.summary_codec.Coded); they describe the tables' rows exactly as read, so
-    # whoever replaces a table must drop its entries. Empty: factorize the strings.
+    # whoever replaces a table must drop its entries. Empty: factorize the strings. From
+    # ``ProjectReader.index_tables(with_strings=False)`` the string columns of such tables
+    # hold these codes (layout.summary_disk_dtype) instead of strings.
     coded: dict[str, Any] = field(default_factory=dict)

@@ -69,16 +69,20 @@ def encode(table: np.ndarray, index: dict[str, int]) -> np.ndarray:
     return out
 
 
-def decode(raw: np.ndarray, strings: list[str],
-           dtype: np.dtype) -> tuple[np.ndarray, dict[str, Coded]]:
+def decode(raw: np.ndarray, strings: list[str], dtype: np.dtype,
+           with_strings: bool = True) -> tuple[np.ndarray, dict[str, Coded]]:
     """Disk rows ``raw`` as an in-memory table of ``dtype`` and the codes of its string
-    columns; ValueError when a column is missing or a code is out of range."""
+    columns; ValueError when a column is missing or a code is out of range.
+
+    ``with_strings=False``: the table keeps the disk dtype (codes in the string columns);
+    the returned codes are then the only way to their values (saves building Python string
+    columns when the caller, like the server's index, only needs the codes)."""
     names = raw.dtype.names or ()
     for name in dtype.names or ():
         if name not in names:
             raise ValueError(f"summary table lacks column {name}")
     n = raw.shape[0] if raw.ndim else 0
-    out = np.empty(n, dtype=dtype)
+    out = np.empty(n, dtype=dtype if with_strings else L.summary_disk_dtype(dtype))
     table = np.asarray(strings, dtype=object) if strings else np.zeros(0, dtype=object)
     coded: dict[str, Coded] = {}
     strcols = set(L.summary_string_columns(dtype))
@@ -92,6 +96,6 @@ def decode(raw: np.ndarray, strings: list[str],
         codes = col.astype(np.int64)
         if codes.size and (int(codes.min()) < 0 or int(codes.max()) >= len(strings)):
             raise ValueError(f"summary column {name} refers past its {len(strings)} strings")
-        out[name] = table[codes]
+        out[name] = table[codes] if with_strings else col
         coded[name] = Coded(codes, strings)
     return out, coded

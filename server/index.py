@@ -99,6 +99,47 @@ def _factorize(values: np.ndarray | Sequence[object]) -> tuple[np.ndarray, list[
     return inv.reshape(-1).astype(np.int64), names
 
 
+_HEX = np.full(256, 255, dtype=np.uint8)
+_HEX[np.frombuffer(b"0123456789abcdef", dtype=np.uint8)] = np.arange(16, dtype=np.uint8)
+_DASHES = np.array([8, 13, 18, 23])
+_DIGITS = np.array([i for i in range(36) if i not in (8, 13, 18, 23)])
+
+
+def _uuid_key(uuids: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(high, low) uint64 words of canonical lowercase uuid strings (S36), ordered like the
+    strings; None when any entry is not canonical (then the strings themselves are used)."""
+    b = np.ascontiguousarray(uuids, dtype=layout.UUID_DTYPE).view(np.uint8).reshape(-1, 36)
+    if b.shape[0] and not bool(np.all(b[:, _DASHES] == ord("-"))):
+        return None
+    nib = _HEX[b[:, _DIGITS]]
+    if b.shape[0] and int(nib.max()) == 255:
+        return None
+    byte = (nib[:, 0::2] << 4) | nib[:, 1::2]  # (n, 16) big-endian bytes
+    words = np.ascontiguousarray(byte).view(">u8").astype(np.uint64)  # (n, 2)
+    return np.ascontiguousarray(words[:, 0]), np.ascontiguousarray(words[:, 1])
+
+
+def _first_sorted(
+    uuids: np.ndarray,
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+    """Positions of the first occurrence of each distinct uuid, in uuid order (as
+    ``np.unique(..., return_index=True)``), and the sorted rows' integer keys when the high
+    words alone are distinct (then a searchsorted on them finds a uuid)."""
+    key = _uuid_key(uuids)
+    if key is not None:
+        hi, lo = key
+        order = np.argsort(hi)
+        hs = hi[order]
+        if bool(np.all(hs[1:] != hs[:-1])):  # no ties: the order is the uuid order
+            return order, (hs, lo[order])
+        order = np.lexsort((lo, hi))  # stable: first occurrences lead each run
+        hs, ls = hi[order], lo[order]
+        first = np.r_[True, (hs[1:] != hs[:-1]) | (ls[1:] != ls[:-1])]
+        return order[first], None
+    _, first_idx = np.unique(uuids, return_index=True)
+    return first_idx, None
+
+
 def _column(summary: Summary, table_name: str, table: np.ndarray, col: str,
             rows: np.ndarray) -> tuple[np.ndarray, list[str]]:
     """Codes and sorted distinct values of string column ``col`` of ``table`` at ``rows``:
@@ -109,12 +150,21 @@ def _column(summary: Summary, table_name: str, table: np.ndarray, col: str,
     coded = summary.coded.get(f"{table_name}.{col}")
     if isinstance(coded, Coded) and coded.codes.shape[0] == len(table):
         return Coded(coded.codes[rows], coded.strings).factorized()
-    return _factorize(np.asarray(table[col], dtype=object)[rows])
+    values = np.asarray(table[col])
+    if values.dtype.kind in "ui":
+        raise ValueError(f"summary column {table_name}.{col} holds codes without their strings")
+    return _factorize(values.astype(object)[rows])
 
 
 def _apply(r: np.ndarray, t: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """``r[n] @ pts[n, p] + t[n]`` for (n, 3, 3), (n, 3), (n, p, 3) arrays."""
-    return np.einsum("nij,npj->npi", r, pts) + t[:, None, :]
+    """``r[n] @ pts[n, p] + t[n]`` for (n, 3, 3), (n, 3), (n, p, 3) arrays (written out:
+    about twice as fast as einsum for these tiny matrices)."""
+    out = np.empty(pts.shape)
+    x, y, z = pts[..., 0], pts[..., 1], pts[..., 2]
+    for i in range(3):
+        out[..., i] = (r[:, i, 0, None] * x + r[:, i, 1, None] * y + r[:, i, 2, None] * z
+                       + t[:, i, None])
+    return out
 
 
 def _member(cands: np.ndarray, sorted_rows: np.ndarray) -> np.ndarray:
@@ -158,6 +208,7 @@ class ProjectIndex:
         self.tf = TfTree([], "")
         self.n = 0
         self.uuids = np.zeros(0, dtype=layout.UUID_DTYPE)
+        self._ukey: tuple[np.ndarray, np.ndarray] | None = None  # uint64 words of uuids
         self.kind = np.zeros(0, dtype=np.uint8)
         self.stamp = np.zeros(0, dtype=np.int64)
         self.frame_code = np.zeros(0, dtype=np.int64)
@@ -207,8 +258,7 @@ class ProjectIndex:
         kinds = np.concatenate([np.full(ni, layout.SUMMARY_KIND_IMAGE, np.uint8),
                                 np.full(npc, layout.SUMMARY_KIND_POINTCLOUD, np.uint8)])
         src = np.concatenate([np.arange(ni), np.arange(npc)]).astype(np.int64)
-        _, first = np.unique(uuids, return_index=True)  # sorted by uuid, duplicates dropped
-        order = first
+        order, self._ukey = _first_sorted(uuids)  # sorted by uuid, duplicates dropped
         self.n = n = order.size
         self.uuids = uuids[order]
         self.kind = kinds[order]
@@ -351,8 +401,14 @@ class ProjectIndex:
             self._lab_off = np.zeros(self.n + 1, dtype=np.int64)
             return
         du = np.asarray(labels[layout.COL_DATA_UUID], dtype=layout.UUID_DTYPE)
-        pos = np.clip(np.searchsorted(self.uuids, du), 0, self.n - 1)
-        keep = np.flatnonzero(self.uuids[pos] == du)
+        dkey = _uuid_key(du) if self._ukey is not None else None
+        if self._ukey is not None and dkey is not None:  # integer keys: much faster
+            pos = np.clip(np.searchsorted(self._ukey[0], dkey[0]), 0, self.n - 1)
+            keep = np.flatnonzero((self._ukey[0][pos] == dkey[0])
+                                  & (self._ukey[1][pos] == dkey[1]))
+        else:
+            pos = np.clip(np.searchsorted(self.uuids, du), 0, self.n - 1)
+            keep = np.flatnonzero(self.uuids[pos] == du)
         rows = pos[keep]
         order = np.argsort(rows, kind="stable")
         rows, keep = rows[order], keep[order]
@@ -668,7 +724,50 @@ class ProjectIndex:
 
     def query_validated(self, q: Query) -> list[DatumRecord]:
         """:meth:`query` for a query that went through :meth:`Query.validate` already."""
-        return [self.record(r) for r in self.query_rows(q).tolist()]
+        return self.records(self.query_rows(q))
+
+    def records(self, rows: np.ndarray) -> list[DatumRecord]:
+        """``[record(r) for r in rows]``, with the columns gathered once (vectorized)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.size == 0:
+            return []
+        kinds = self.kind[rows]
+        kidx = self.kidx[rows]
+        ext = self.has_extent[rows]
+        has_tf = self.has_tf[rows]
+        img = kinds == layout.SUMMARY_KIND_IMAGE
+        pyr = self.pyramids[kidx[img & ext]]  # gathered copies: the records own them
+        box = self.boxes[kidx[~img & ext]]
+        aabb = self.aabb[rows]
+        sensor = self.sensor[rows]
+        pi = bi = 0
+        out: list[DatumRecord] = []
+        intr_names, frame_names, project = self.intr_names, self.frame_names, self.project
+        for k, (u, kind, st, fc, ic, e, tf) in enumerate(zip(
+                self.uuids[rows].tolist(), kinds.tolist(), self.stamp[rows].tolist(),
+                self.frame_code[rows].tolist(), self.intr_code[rows].tolist(), ext.tolist(),
+                has_tf.tolist(), strict=True)):
+            extent: np.ndarray | None = None
+            if e:
+                if kind == layout.SUMMARY_KIND_IMAGE:
+                    extent, pi = pyr[pi], pi + 1
+                else:
+                    extent, bi = box[bi], bi + 1
+            row = int(rows[k])
+            out.append(DatumRecord(
+                uuid=u.decode(),
+                project=project,
+                kind=KIND_OF_CODE[kind],
+                stamp_ns=st,
+                frame_id=frame_names[fc],
+                labels=self._labels_of(row),
+                intrinsics_uuid=intr_names[ic] if ic >= 0 else "",
+                extent=extent,
+                aabb=aabb[k] if e else None,
+                sensor_position=sensor[k] if tf else None,
+                has_tf=tf,
+            ))
+        return out
 
 
 @dataclass(slots=True)

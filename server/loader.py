@@ -134,7 +134,7 @@ def read_summary(path: Path) -> Summary:
     from recorder.h5reader import ProjectReader
 
     with H5_LOCK, ProjectReader(path) as reader:
-        return reader.index_tables()
+        return reader.index_tables(with_strings=False)  # the index needs only the codes
 
 
 def load_project(uuid: str, path: Path) -> LoadedProject:

@@ -31,7 +31,7 @@ from recorder import layout
 from recorder.model import Label, ProjectInfo, Summary, TransformSeries
 from server import index as index_mod
 from server.errors import InvalidArgument, NotFound
-from server.index import Catalog, ProjectIndex
+from server.index import Catalog, DatumRecord, ProjectIndex
 from server.query import DataKind, LabelFilter, Polygon, Query, TimeInterval
 from tests.exact_geometry import robust_inside, robust_intersects, robust_point_in_prism
 
@@ -411,6 +411,9 @@ def test_index_matches_the_oracle(scene: Scene, data: st.DataObject) -> None:
     event(f"missing_tf={bool(index.missing_tf)}")
     # data without tf still match a query without spatial filter
     assert [r.uuid for r in index.query(Query())] == sorted(d.uuid for d in scene.data)
+    for batched in index.query(Query()):  # records built in one batch equal one-row records
+        single = index.get(batched.uuid)
+        assert single is not None and same_record(batched, single)
     for _ in range(4):
         q = data.draw(queries(scene, index))
         # both plans: a non-spatial filter generates candidates, or the R-tree always does
@@ -423,6 +426,18 @@ def test_index_matches_the_oracle(scene: Scene, data: st.DataObject) -> None:
             alone = Query(polygon=q.polygon, fully_inside=q.fully_inside).validate()
             hits = check_query(scene, index, alone)
             event(f"polygon alone fully_inside={q.fully_inside} hits={min(hits, 2)}")
+
+
+def same_record(a: DatumRecord, b: DatumRecord) -> bool:
+    def arr(x: np.ndarray | None, y: np.ndarray | None) -> bool:
+        return (x is None and y is None) or (
+            x is not None and y is not None and np.array_equal(x, y, equal_nan=True))
+
+    return ((a.uuid, a.project, a.kind, a.stamp_ns, a.frame_id, a.labels, a.intrinsics_uuid,
+             a.has_tf) == (b.uuid, b.project, b.kind, b.stamp_ns, b.frame_id, b.labels,
+                           b.intrinsics_uuid, b.has_tf)
+            and arr(a.extent, b.extent) and arr(a.aabb, b.aabb)
+            and arr(a.sensor_position, b.sensor_position))
 
 
 def check_query(scene: Scene, index: ProjectIndex, q: Query) -> int:
