@@ -1,6 +1,6 @@
 """Handoff throughput beside a plain socket copy of the same file over loopback, same run.
 
-Usage: ``python scripts/bench_handoff.py [--mib 200] [--chunk-mib 4] [--repeat 3]
+Usage: ``python scripts/bench_handoff.py [--mib 200] [--chunk-mib 1] [--repeat 3]
 [--modes cache,durable] [--cache-dir /dev/shm] [--durable-dir DIR]``
 
 Writes a recorder project of about ``--mib`` MiB (random rgb8 images) into a temp folder
@@ -58,6 +58,7 @@ import numpy as np
 from recorder import layout
 from recorder.h5writer import ProjectWriter
 from recorder.model import Header, Image
+from server.handoff import CHUNK_SIZE
 from server.handoff_client import HandoffClient
 
 MIB = 1 << 20
@@ -292,7 +293,7 @@ class Spread:
 def main() -> int:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--mib", type=int, default=200)
-    ap.add_argument("--chunk-mib", type=float, default=4.0)
+    ap.add_argument("--chunk-mib", type=float, default=CHUNK_SIZE / MIB)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--modes", default="cache,durable", help="comma list of cache, durable")
     ap.add_argument("--cache-dir", type=Path, default=Path("/dev/shm"))

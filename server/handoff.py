@@ -65,7 +65,9 @@ from server.errors import (
 
 MIB = 1 << 20
 GIB = 1 << 30
-CHUNK_SIZE = 4 * MIB  # what the client sends per message
+# what the client sends per message: 1 MiB streamed faster end to end than 2, 4, 8 or 16 MiB
+# (bench_handoff on the 2-core VM: shorter pipeline fill and drain, same CPU per byte)
+CHUNK_SIZE = 1 * MIB
 DEFAULT_MAX_UPLOAD_BYTES = 64 * GIB
 INCOMING_DIR = ".incoming"
 PART_SUFFIX = ".part"

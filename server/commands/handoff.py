@@ -27,7 +27,7 @@ from pathlib import Path
 from recorder import layout
 from recorder.errors import UsageError
 from server.auth import token_from
-from server.handoff import MIB
+from server.handoff import CHUNK_SIZE, MIB
 from server.handoff_client import (
     Backoff,
     HandoffClient,
@@ -61,7 +61,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--once", action="store_true", help="with --watch: one pass over DIR, then exit"
     )
     parser.add_argument(
-        "--chunk-mib", type=float, default=4.0, help="upload chunk size in MiB (default 4)"
+        "--chunk-mib",
+        type=float,
+        default=CHUNK_SIZE / MIB,
+        help="upload chunk size in MiB (default %(default)g)",
     )
     parser.add_argument(
         "--give-up-after",
