@@ -20,7 +20,9 @@ queries through gRPC to a ``sensorvault serve`` subprocess with 1 and 8 concurre
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -35,14 +37,14 @@ import h5py
 import numpy as np
 from bench_index import CATS, Brute, star, synthetic_summary
 from bench_load import build, strip_summary
-from bench_report import Spread, Table
+from bench_report import Spread, Table, markdown
 
 from recorder import layout
 from recorder.h5lock import H5_LOCK
 from recorder.h5writer import ProjectWriter, write_summary_table
 from recorder.model import CameraIntrinsics, Header, Summary, Transform
 from server.index import ProjectIndex
-from server.loader import load_directory
+from server.loader import load_directory, read_summary
 from server.query import LabelFilter, Query, TimeInterval
 
 S = 1_000_000_000
@@ -90,6 +92,21 @@ def load_rate(folder: Path, repeats: int) -> tuple[Spread, int, str, ProjectInde
         rates.append(data / elapsed)
     assert index is not None
     return Spread.of(rates), data, used, index
+
+
+def load_split(folder: Path, repeats: int) -> tuple[float, float]:
+    """Median seconds of reading the summary (``read_summary``) and of ``ProjectIndex.build``
+    for the one project of ``folder`` (where the load time goes, measured)."""
+    path = next(folder.glob("*" + layout.FILE_SUFFIX))
+    reads, builds = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        summary = read_summary(path)
+        t1 = time.perf_counter()
+        ProjectIndex.build(summary, summary.info.frame_id)
+        reads.append(t1 - t0)
+        builds.append(time.perf_counter() - t1)
+    return float(np.median(reads)), float(np.median(builds))
 
 
 class Queries:
@@ -210,6 +227,7 @@ def run(
         # larger sizes: summary-only files of synthetic data
         index = summary = None
         duration = 0.0
+        split = (0, 0.0, 0.0)
         for n in sizes[1:] or sizes[:1]:
             rng = np.random.default_rng(1)
             summary, duration = synthetic_summary(n, rng)
@@ -220,6 +238,8 @@ def run(
             load.add(data, "summary-only (synthetic)", "yes", sp.median, sp.lo, sp.hi,
                      data / sp.median)
             log(f"  server: {n} data loaded at {sp.median:,.0f} data/s")
+            if n == sizes[-1]:
+                split = (n, *load_split(folder, repeats))
             if n != sizes[-1]:
                 shutil.rmtree(folder)
         assert index is not None and summary is not None
@@ -227,11 +247,17 @@ def run(
         best = max(r[3] for r in load.rows if r[2] == "yes")
         load.notes.append(f"target >= 200,000 data/s with summary tables: best {best:,.0f} "
                           f"({'met' if best >= 200_000 else 'MISSED'})")
-        load.notes.append(
-            "where load time goes (cProfile, 200k data): reading the summary tables' "
-            "variable-length strings (h5py, then decoding) ~40 %, ProjectIndex.build ~40 % "
-            "(string factorization, per-datum extents, rtree bulk load); a group scan reads "
-            "every group's attributes (~ms per datum), which is why summary tables exist")
+        n_split, t_read, t_build = split
+        if t_read + t_build > 0:
+            share = 100 * t_read / (t_read + t_build)
+            load.notes.append(
+                f"where load time goes at {n_split:,} data (medians): reading the "
+                f"dictionary-coded summary tables {t_read:.2f} s ({share:.0f} %), "
+                f"ProjectIndex.build {t_build:.2f} s ({100 - share:.0f} %: tf per datum, "
+                f"extents, uuid sort and label join, packed R-tree); a group scan reads every "
+                f"group's attributes (~ms per datum), which is why summary tables exist")
+        load.notes.append(f"load average at the end: {os.getloadavg()[0]:.1f} on "
+                          f"{os.cpu_count()} cores (the machine is shared; figures are noisy)")
 
         # query latency at the largest size
         qgen = Queries(summary, duration, seed=2)
@@ -278,3 +304,26 @@ def run(
         return [load, lat], []
     finally:
         shutil.rmtree(base, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="10000,100000,1000000",
+                    help="comma-separated data counts (the first: a real file; the last: "
+                         "the query size)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--queries", type=int, default=100, help="in-process queries per kind")
+    ap.add_argument("--grpc-queries", type=int, default=40, help="gRPC queries per kind")
+    ap.add_argument("--workdir", type=Path, default=None)
+    args = ap.parse_args(argv)
+    sizes = tuple(int(v) for v in args.sizes.split(",") if v.strip())
+    tables, _ = run(sizes=sizes, repeats=args.repeats, n_queries=args.queries,
+                    grpc_queries=args.grpc_queries, workdir=args.workdir)
+    for table in tables:
+        assert isinstance(table, Table)
+        print(markdown(table))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
