@@ -289,19 +289,20 @@ def _tables(
             ok = r_chunk >= 1 and r_zstd >= 3 and (size < 600 * KIB or r_raw >= 0.9)
             ratios.add(size_label(size), name, o, r_chunk, r_raw, r_zstd, "yes" if ok else "no")
     ratios.notes += [
-        "ours (default) = SEEREP's layout, one group per message: group + `rawdata` dataset + "
-        "10 attributes cost h5py/libhdf5 ~150-400 us per message (profiled: ~15-22 us per "
-        "attribute, ~30 us per group, ~60 us per dataset), so small messages lose to MCAP",
-        "ours packed = `ProjectWriter(pack_below=1 MiB)`: images below 1 MiB are collected "
-        "into 8 MiB blocks (`sensorvault/packed/images`, recorder/layout.py) written straight "
-        "from the message buffers with one pwritev each; what remains per message is ~10 us of "
-        "Python (uuid check, free-space bookkeeping, index row), about what Python mcap "
-        "spends; 1 MiB and up keep SEEREP's groups",
-        "write() here is one syscall copying into the page cache (~1.5-3.5 GiB/s, noisy); "
-        "SEEREP's groups add a dataset + attributes per message (~150-300 us), which is why "
-        "ours stays below 0.9 x write() from 600 KiB; closing it would mean writing large "
-        "payloads with pwrite into early-allocated datasets as the packed store does, and "
-        "creating the attributes in bulk",
+        "ours = the recorder's default, what `sensorvault record` / `import` write "
+        "(`layout.DEFAULT_PACK_BELOW` = 256 KiB): images below 256 KiB go to the packed "
+        "small-image store (`sensorvault/packed/images`: 8 MiB blocks written straight from the "
+        "message buffers with one pwritev each, ~10 us of Python per image), 256 KiB and up get "
+        "SEEREP's group per message; ours SEEREP only = `--pack-below 0`, a group at every size",
+        "a SEEREP group (group + 10 attributes + `rawdata` dataset) costs ~150 us of libhdf5 per "
+        "message even with direct libhdf5 calls (recorder/h5capi.py; profiled: group ~15 us, "
+        "attribute ~10 us (~19 us through h5py), dataset create + H5Dwrite ~40 us); write() of "
+        "600 KiB into the page cache takes ~170 us, of 1 MiB ~280 us, so 0.9 x write() is out "
+        "of reach below ~6 MiB in SEEREP's layout; allocating the raw data at dataset creation "
+        "and writing it with pwrite saves ~30 us more per message but puts the group's "
+        "symbol-table node behind the raw bytes",
+        "write() here is one syscall copying into the page cache (~1.5-3.5 GiB/s, noisy on a "
+        "shared machine); all ratios are of medians of the same interleaved run",
     ]
     plot = Plot(
         "fig4_write_throughput",
