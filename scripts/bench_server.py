@@ -78,19 +78,27 @@ def summary_only_file(folder: Path, summary: Summary) -> Path:
     return path
 
 
+# data count -> median data per CPU second of the last summary-table load of that size
+CPU_RATES: dict[int, float] = {}
+
+
 def load_rate(folder: Path, repeats: int) -> tuple[Spread, int, str, ProjectIndex]:
     rates: list[float] = []
+    cpu_rates: list[float] = []
     data, used, index = 0, "", None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         report = load_directory(folder)
         elapsed = time.perf_counter() - t0
+        cpu_rates.append(report.data_count / max(time.process_time() - c0, 1e-9))
         if report.skipped:
             raise SystemExit(f"load skipped files: {report.skipped}")
         data, used = report.data_count, report.summary_tables
         index = report.projects[0].index
         rates.append(data / elapsed)
     assert index is not None
+    if used == "all":  # the summary-table loads only
+        CPU_RATES[data] = float(np.median(cpu_rates))
     return Spread.of(rates), data, used, index
 
 
@@ -256,6 +264,10 @@ def run(
                 f"ProjectIndex.build {t_build:.2f} s ({100 - share:.0f} %: tf per datum, "
                 f"extents, uuid sort and label join, packed R-tree); a group scan reads every "
                 f"group's attributes (~ms per datum), which is why summary tables exist")
+        load.notes.append(
+            "per CPU second of the loading process (less sensitive to other processes on "
+            "the shared cores): " + ", ".join(f"{k:,} data: {v:,.0f} data/s"
+                                              for k, v in sorted(CPU_RATES.items())))
         load.notes.append(f"load average at the end: {os.getloadavg()[0]:.1f} on "
                           f"{os.cpu_count()} cores (the machine is shared; figures are noisy)")
 
