@@ -591,3 +591,21 @@ def test_image_referring_to_absent_intrinsics_has_no_extent() -> None:
     assert np.isclose(rec.extent[:, 2].max() - rec.extent[:, 2].min(), 5.0)  # far plane
     bad_rec = index.get(bad)
     assert bad_rec is not None and bad_rec.intrinsics_uuid == "" and bad_rec.extent is None
+
+
+def test_uuid_sort_and_dedup_equal_numpy_unique() -> None:
+    rng = np.random.default_rng(5)
+    random_ids = [str(uuid_mod.UUID(bytes=rng.bytes(16))) for _ in range(300)]
+    cases = {
+        "distinct high words": random_ids,
+        "duplicates": random_ids + random_ids[:40],
+        "equal high words": [str(uuid_mod.UUID(int=k)) for k in rng.permutation(300)] * 2,
+        "not canonical": [u.upper() for u in random_ids[:50]] + ["short", "x" * 36],
+    }
+    for what, ids in cases.items():
+        arr = np.asarray([u.encode() for u in ids], dtype=layout.UUID_DTYPE)
+        order, key = index_mod._first_sorted(arr)
+        assert order.tolist() == np.unique(arr, return_index=True)[1].tolist(), what
+        assert (key is not None) == (what == "distinct high words"), what
+        if key is not None:  # the integer keys order like the strings
+            assert bool(np.all(key[0][1:] > key[0][:-1]))
