@@ -56,42 +56,59 @@ Outcome = tuple[list[Table], list[Any]]
 
 # ---------------------------------------------------------------- experiment 5 (small)
 def handoff(mib: int, repeats: int, workdir: Path | None, log: Callable[[str], None]) -> Outcome:
-    """Handoff over loopback beside a plain socket copy, interleaved; reuses bench_handoff."""
+    """Handoff over loopback beside a plain socket copy, interleaved (A B, then B A), to the
+    page cache (tmpfs receivers) and durable (receivers on the work folder's disk, fsync);
+    reuses bench_handoff."""
     from bench_handoff import MIB, handoff_once, make_project, socket_copy
 
-    base = Path(tempfile.mkdtemp(prefix="bench_handoff_", dir=workdir))
-    chunk_mib = 4.0
-    try:
-        path = make_project(base, mib)
-        size = path.stat().st_size / MIB
-        sock: list[float] = []
-        hand: list[dict[str, float]] = []
-        for _ in range(repeats):
-            sock.append(socket_copy(path, base))
-            hand.append(handoff_once(path, base, int(chunk_mib * MIB)))
-    finally:
-        shutil.rmtree(base, ignore_errors=True)
-    s = Spread.of([size / x for x in sock])
-    h = Spread.of([size / x["total"] for x in hand])
-    st = Spread.of([size / x["stream"] for x in hand])
+    from server.handoff import CHUNK_SIZE
+
+    modes = {"to page cache (tmpfs)": Path("/dev/shm"), "durable (disk, fsync)": workdir}
     table = Table(
         "handoff",
-        f"Handoff over loopback: {size:.0f} MiB project file, median of {repeats} interleaved "
-        f"runs, {chunk_mib:g} MiB chunks",
-        ["transfer", "MiB/s", "min", "max", "/ socket copy"],
+        f"Handoff over loopback: {mib} MiB project file, median of {repeats} interleaved runs, "
+        f"{CHUNK_SIZE / MIB:g} MiB chunks; both receivers write, then fsync once",
+        ["receiver", "transfer", "MiB/s", "min", "max", "/ socket copy"],
     )
-    table.add("plain socket copy (sendfile -> write + fsync)", s.median, s.lo, s.hi, 1.0)
-    table.add("sensorvault handoff end to end (sha256, stream, verify, place, index)",
-              h.median, h.lo, h.hi, h.median / s.median)
-    table.add("handoff, streaming part only", st.median, st.lo, st.hi, st.median / s.median)
-    parts = {k: Spread.of([x[k] for x in hand]).median for k in ("hash", "stream", "finish")}
-    table.notes.append(
-        f"handoff parts (median s): client sha256 {parts['hash']:.2f}, streaming "
-        f"{parts['stream']:.2f}, server finish {parts['finish']:.2f}")
-    ratio = h.median / s.median
-    table.notes.append(
-        f"target: handoff >= 0.5 x socket copy -> {ratio:.2f} x ({_met(ratio >= 0.5)})")
-    log(f"  handoff: socket copy {s.median:.0f} MiB/s, handoff {h.median:.0f} MiB/s")
+    src = Path(tempfile.mkdtemp(prefix="bench_handoff_src_", dir="/dev/shm"))
+    try:
+        path = make_project(src, mib)
+        size = path.stat().st_size / MIB
+        for what, where in modes.items():
+            base = Path(tempfile.mkdtemp(prefix="bench_handoff_", dir=where))
+            sock: list[float] = []
+            hand: list[dict[str, float]] = []
+            try:
+                for i in range(repeats):
+                    if i % 2 == 0:
+                        sock.append(socket_copy(path, base))
+                        hand.append(handoff_once(path, base, CHUNK_SIZE))
+                    else:
+                        hand.append(handoff_once(path, base, CHUNK_SIZE))
+                        sock.append(socket_copy(path, base))
+            finally:
+                shutil.rmtree(base, ignore_errors=True)
+            s = Spread.of([size / x for x in sock])
+            h = Spread.of([size / x["total"] for x in hand])
+            st = Spread.of([size / x["stream"] for x in hand])
+            table.add(what, "plain socket copy (sendfile -> write + fsync)", s.median, s.lo,
+                      s.hi, 1.0)
+            table.add(what, "sensorvault handoff end to end (stream + sha256, verify, place, "
+                      "index)", h.median, h.lo, h.hi, h.median / s.median)
+            table.add(what, "handoff, streaming part only", st.median, st.lo, st.hi,
+                      st.median / s.median)
+            parts = {k: Spread.of([x[k] for x in hand]).median
+                     for k in ("stream", "finish", "client_cpu", "server_cpu")}
+            ratio = h.median / s.median
+            table.notes.append(
+                f"{what}: streaming {parts['stream']:.2f} s, server finish "
+                f"{parts['finish']:.2f} s, CPU client {parts['client_cpu']:.2f} s + server "
+                f"{parts['server_cpu']:.2f} s; target handoff >= 0.5 x socket copy -> "
+                f"{ratio:.2f} x ({_met(ratio >= 0.5)})")
+            log(f"  handoff {what}: socket copy {s.median:.0f} MiB/s, handoff "
+                f"{h.median:.0f} MiB/s")
+    finally:
+        shutil.rmtree(src, ignore_errors=True)
     return [table], []
 
 
