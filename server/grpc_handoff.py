@@ -53,13 +53,18 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
         self, request: handoff_pb2.UploadStatusRequest, context: grpc.aio.ServicerContext
     ) -> handoff_pb2.UploadStatusResponse:
         st = await asyncio.to_thread(
-            self._service.status, request.sha256, int(request.size), request.name
+            self._service.status,
+            request.sha256,
+            int(request.size),
+            request.name,
+            request.digest_algorithm,
         )
         msg = handoff_pb2.UploadStatusResponse(
             received_bytes=st.received_bytes,
             complete=st.complete,
             project_uuid=st.project_uuid,
             project_exists=st.project_exists,
+            digest_algorithms=list(st.digest_algorithms),
         )
         if st.rejection is not None:
             code = status_for(st.rejection)
@@ -81,13 +86,20 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
         loop = asyncio.get_running_loop()
         pending: collections.deque[asyncio.Future[None]] = collections.deque()
         trailer_sha256 = ""  # the digest sent with the last chunk (header without one)
+        trailer_digest = ""  # the same for a blake3 upload
         try:
             async for chunk in request_iterator:
                 if session is None:
                     h = chunk.header
                     if h is None:
                         raise InvalidArgument("the first UploadChunk must carry the header")
-                    header = UploadHeader(name=h.name, sha256=h.sha256, size=int(h.size))
+                    header = UploadHeader(
+                        name=h.name,
+                        sha256=h.sha256,
+                        size=int(h.size),
+                        digest_algorithm=h.digest_algorithm,
+                        resume_digest=h.resume_digest,
+                    )
                     present = await asyncio.to_thread(self._service.already_present, header)
                     if present is not None:
                         return _response(present)
@@ -96,6 +108,8 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
                     )
                 if chunk.sha256:
                     trailer_sha256 = chunk.sha256
+                if chunk.digest:
+                    trailer_digest = chunk.digest
                 while len(pending) >= WRITE_BACKLOG:
                     await pending.popleft()  # the first failed write raises here
                 pending.append(
@@ -107,7 +121,8 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
                 raise InvalidArgument("empty upload: no UploadChunk was sent")
             while pending:
                 await pending.popleft()
-            return _response(await asyncio.to_thread(session.commit, trailer_sha256))
+            result = await asyncio.to_thread(session.commit, trailer_sha256, trailer_digest)
+            return _response(result)
         except ServerError as err:
             if header is not None:
                 self._service.record_rejection(header, err)

@@ -52,6 +52,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Protocol
 
+import blake3
+
 from recorder import layout
 from server.errors import (
     AlreadyExists,
@@ -75,6 +77,12 @@ DONE_SUFFIX = ".done"
 DEFAULT_STALE_SECONDS = 30 * 24 * 3600  # partial uploads untouched this long are removed
 
 _SHA256_RE = re.compile(r"[0-9a-f]{64}")
+SHA256, BLAKE3 = "sha256", "blake3"
+# What the server verifies: sha256 (every client and server) and BLAKE3, which hashes ~4-7x
+# faster here (the digest was the largest CPU cost of a handoff). A BLAKE3 upload's chunks
+# carry no crc32: the whole-file digest is checked before placing, and a resume states the
+# digest of the part the server holds (checked against those bytes before appending).
+DIGEST_ALGORITHMS = (SHA256, BLAKE3)
 # Each session hashes its chunks in order in a thread of its own, beside the crc32 check and
 # the file write (hashlib and zlib release the GIL on large buffers); at most this many
 # chunks' sha256 updates may be pending while the next chunks are checked and written.
@@ -84,7 +92,21 @@ _DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
 class UploadCorrupted(LoadFailed):
-    """The bytes received differ from what the client sent (chunk crc32 or file sha256)."""
+    """The bytes received differ from what the client sent (chunk crc32 or file digest)."""
+
+
+class Hasher(Protocol):
+    def update(self, data: bytes | memoryview, /) -> object: ...
+
+    def hexdigest(self) -> str: ...
+
+
+def new_hasher(algorithm: str) -> Hasher:
+    """An empty hash object of ``algorithm`` (sha256 or blake3; one thread per object: the
+    chunks are ~1 MiB and both cores are busy with the transfer)."""
+    if algorithm == BLAKE3:
+        return blake3.blake3()
+    return hashlib.sha256()
 
 
 # ---------------------------------------------------------------- pure checks
@@ -95,6 +117,12 @@ class UploadHeader:
     name: str  # declared file name, `<uuid>.h5`
     sha256: str  # lowercase hex digest of the whole file; "" = sent with the last chunk
     size: int  # bytes
+    digest_algorithm: str = ""  # "" / "sha256", or "blake3" (digest with the last chunk)
+    resume_digest: str = ""  # blake3: digest of the bytes before the first offset
+
+    @property
+    def algorithm(self) -> str:
+        return self.digest_algorithm or SHA256
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,6 +132,7 @@ class UploadStatus:
     project_uuid: str = ""
     rejection: Exception | None = None  # why the last session of this upload was rejected
     project_exists: bool = False  # asked without a digest: a project of this name is served
+    digest_algorithms: tuple[str, ...] = ()  # besides sha256, what the server verifies
 
 
 def validate_digest(sha256: str, size: int) -> None:
@@ -147,8 +176,17 @@ def upload_key(header: UploadHeader, project_uuid: str) -> str:
     return header.sha256 or project_uuid
 
 
-def validate_header(header: UploadHeader, max_upload_bytes: int) -> str:
+def validate_header(
+    header: UploadHeader, max_upload_bytes: int, algorithms: tuple[str, ...] = DIGEST_ALGORITHMS
+) -> str:
     """Checks an upload header (its sha256 may be empty: sent last); returns the project uuid."""
+    if header.algorithm not in algorithms or header.algorithm not in DIGEST_ALGORITHMS:
+        raise InvalidArgument(
+            f"digest algorithm {header.digest_algorithm[:40]!r} is not supported by this "
+            f"server (supported: {', '.join(algorithms)})"
+        )
+    if header.resume_digest and not _SHA256_RE.fullmatch(header.resume_digest):
+        raise InvalidArgument("resume_digest must be 64 lowercase hex digits")
     if header.sha256:
         validate_digest(header.sha256, header.size)
     elif header.size <= 0:
@@ -274,9 +312,9 @@ class IncomingStorage:
         f.seek(offset)
         return f
 
-    def hash_prefix(self, key: str, size: int, length: int) -> hashlib._Hash:
-        """A sha256 object fed with the first ``length`` bytes of the partial file."""
-        digest = hashlib.sha256()
+    def hash_prefix(self, key: str, size: int, length: int, algorithm: str = SHA256) -> Hasher:
+        """A hash object fed with the first ``length`` bytes of the partial file."""
+        digest = new_hasher(algorithm)
         if length:
             with open(self.part_path(key, size), "rb") as f:
                 remaining = length
@@ -295,6 +333,16 @@ class IncomingStorage:
     def file_sha256(path: Path) -> str:
         with open(path, "rb") as f:
             return hashlib.file_digest(f, "sha256").hexdigest()
+
+    @staticmethod
+    def file_digest(path: Path, algorithm: str) -> str:
+        if algorithm == SHA256:
+            return IncomingStorage.file_sha256(path)
+        digest = blake3.blake3(max_threads=blake3.blake3.AUTO)  # one large pass: all cores
+        with open(path, "rb") as f:
+            while block := f.read(_HASH_BLOCK):
+                digest.update(block)
+        return digest.hexdigest()
 
     def place(self, key: str, size: int, project_uuid: str) -> bool:
         """Moves the complete partial file to ``DATA/<uuid>.h5`` atomically, never overwriting.
@@ -376,8 +424,10 @@ class HandoffService:
         *,
         max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
         verify: Verifier = verify_project,
+        digest_algorithms: tuple[str, ...] = DIGEST_ALGORITHMS,
     ) -> None:
         self.storage = IncomingStorage(data_dir)
+        self.digest_algorithms = digest_algorithms  # (SHA256,): as a server before BLAKE3
         self.sink = sink
         self.max_upload_bytes = max_upload_bytes
         self.verify = verify
@@ -394,7 +444,9 @@ class HandoffService:
         with self._slots_lock:
             return self._slots.setdefault((key, size), _Slot())
 
-    def status(self, sha256: str, size: int, name: str = "") -> UploadStatus:
+    def status(
+        self, sha256: str, size: int, name: str = "", digest_algorithm: str = ""
+    ) -> UploadStatus:
         """How much of an upload the server holds; with ``name``, the header is checked too.
 
         Without ``sha256`` (``name`` required), the upload known by its name and size.
@@ -404,16 +456,23 @@ class HandoffService:
                 raise InvalidArgument("an upload status needs the file's sha256 or its name")
             project_uuid = validate_header(UploadHeader(name, "", size), self.max_upload_bytes)
             if self.storage.final_path(project_uuid).exists():
-                return UploadStatus(received_bytes=0, project_exists=True)
+                return UploadStatus(
+                    received_bytes=0, project_exists=True, digest_algorithms=self._listed()
+                )
             return self._held(project_uuid, size)
         validate_digest(sha256, size)
         done = self.storage.done_uuid(sha256)
         if name:
-            header = UploadHeader(name, sha256, size)
-            project_uuid = validate_header(header, self.max_upload_bytes)
+            header = UploadHeader(name, sha256, size, digest_algorithm)
+            project_uuid = validate_header(header, self.max_upload_bytes, self.digest_algorithms)
             if done != project_uuid:
                 done = None  # the same bytes under another project's name: a new upload
                 self._check_target(header, project_uuid)
+                if self.storage.final_path(project_uuid).exists():
+                    # the served file is this one (checked above; e.g. placed by the operator):
+                    # remember it, nothing to send
+                    self.storage.mark_done(sha256, project_uuid)
+                    done = project_uuid
         if done is not None:
             return UploadStatus(received_bytes=size, complete=True, project_uuid=done)
         return self._held(sha256, size)
@@ -422,7 +481,12 @@ class HandoffService:
         with self._slots_lock:
             rejection = self._rejections.get((key, size))
         held = min(self.storage.held(key, size), size)
-        return UploadStatus(received_bytes=held, rejection=rejection)
+        return UploadStatus(
+            received_bytes=held, rejection=rejection, digest_algorithms=self._listed()
+        )
+
+    def _listed(self) -> tuple[str, ...]:
+        return tuple(a for a in self.digest_algorithms if a != SHA256)
 
     def record_rejection(self, header: UploadHeader, err: Exception) -> None:
         """Remembers why a session of this upload was rejected (reported by :meth:`status`)."""
@@ -437,7 +501,7 @@ class HandoffService:
 
     def begin(self, header: UploadHeader, offset: int) -> UploadSession:
         """Starts (or resumes at ``offset``) an upload; a previous session of it is superseded."""
-        project_uuid = validate_header(header, self.max_upload_bytes)
+        project_uuid = validate_header(header, self.max_upload_bytes, self.digest_algorithms)
         key = upload_key(header, project_uuid)
         slot = self._slot(key, header.size)
         with self._slots_lock:
@@ -457,7 +521,15 @@ class HandoffService:
                     "with the file's sha256 whether it is this file"
                 )
             self.storage.check_space(header.size - offset)
-            hasher = self.storage.hash_prefix(key, header.size, offset)
+            hasher = self.storage.hash_prefix(key, header.size, offset, header.algorithm)
+            if header.algorithm != SHA256 and offset and hasher.hexdigest() != (
+                header.resume_digest
+            ):
+                self.storage.discard(key, header.size)
+                raise UploadCorrupted(
+                    f"{header.name}: the {offset} bytes held on the server differ from the "
+                    "client's (resume_digest); they were discarded, upload again from byte 0"
+                )
             f = self.storage.open_at(key, header.size, offset)
             return UploadSession(
                 self, slot, slot.generation, header, project_uuid, key, offset, f, hasher
@@ -468,7 +540,9 @@ class HandoffService:
         final = self.storage.final_path(project_uuid)
         if not final.exists() or self.storage.done_uuid(header.sha256) == project_uuid:
             return
-        if final.stat().st_size != header.size or self.storage.file_sha256(final) != header.sha256:
+        if final.stat().st_size != header.size or (
+            self.storage.file_digest(final, header.algorithm) != header.sha256
+        ):
             raise AlreadyExists(
                 f"project {project_uuid} already exists on the server with different content"
             )
@@ -477,7 +551,7 @@ class HandoffService:
         self, header: UploadHeader, key: str, project_uuid: str, received: int
     ) -> HandoffResult:
         """Verifies the complete partial file, places it, loads it (called with the slot lock);
-        ``header.sha256`` is the digest the received bytes matched."""
+        ``header.sha256`` is the digest (in ``header.algorithm``) the received bytes matched."""
         sha, size = header.sha256, header.size
         part = self.storage.part_path(key, size)
         try:
@@ -493,7 +567,7 @@ class HandoffService:
             if not placed:
                 same = (
                     self.storage.done_uuid(sha) == project_uuid
-                    or self.storage.file_sha256(final) == sha
+                    or self.storage.file_digest(final, header.algorithm) == sha
                 )
                 self.storage.discard(key, size)
                 if not same:
@@ -501,6 +575,8 @@ class HandoffService:
                         f"project {project_uuid} already exists on the server with different "
                         "content"
                     )
+            # sha256 and BLAKE3 digests share the records' names (64 hex digits; two files
+            # with equal digests in different algorithms are not a practical possibility)
             self.storage.mark_done(sha, project_uuid)
             summary = None if placed else self.sink.project_summary(project_uuid)
             if summary is None:
@@ -533,7 +609,7 @@ class UploadSession:
         key: str,
         offset: int,
         f: BinaryIO,
-        hasher: hashlib._Hash,
+        hasher: Hasher,
     ) -> None:
         self._service = service
         self._slot = slot
@@ -545,7 +621,8 @@ class UploadSession:
         self.offset = offset
         self._f: BinaryIO | None = f
         self._hasher = hasher
-        self._hash_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sv-sha256")
+        self._check_crc = header.algorithm == SHA256  # blake3 chunks carry no crc32
+        self._hash_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sv-digest")
         self._hashing: deque[Future[None]] = deque()  # in order: one thread
 
     @property
@@ -570,9 +647,10 @@ class UploadSession:
         with self._slot.lock:
             f = self._own()
             end = check_position(self.offset, self.header.size, offset, len(data))
-            self._hashing.append(self._hash_thread.submit(self._hasher.update, data))
+            self._hashing.append(self._hash_thread.submit(self._update, data))
             try:
-                check_crc(offset, data, crc32)
+                if self._check_crc:
+                    check_crc(offset, data, crc32)
                 f.write(data)
                 f.flush()
             except UploadCorrupted:
@@ -593,14 +671,21 @@ class UploadSession:
                 self._hashing.popleft().result()
             self.offset = end
 
+    def _update(self, data: bytes | memoryview) -> None:
+        self._hasher.update(data)
+
     def _drain_hashing(self) -> None:
         """Waits for the pending sha256 updates (the digest is complete after this)."""
         while self._hashing:
             self._hashing.popleft().result()
 
-    def commit(self, sha256: str = "") -> HandoffResult:
+    def commit(self, sha256: str = "", digest: str = "") -> HandoffResult:
         """Verifies and places the upload; ``sha256``: the digest sent with the last chunk
-        (required when the header had none, else empty or equal to the header's)."""
+        (required when the header had none, else empty or equal to the header's); ``digest``:
+        the one sent with the last chunk of a blake3 upload."""
+        algorithm = self.header.algorithm
+        if algorithm != SHA256:
+            return self._commit_other(digest)
         name, size, declared = self.header.name, self.header.size, self.header.sha256
         with self._slot.lock:
             self._own()
@@ -625,6 +710,34 @@ class UploadSession:
                     "digest; upload discarded"
                 )
             header = UploadHeader(name, digest, size)
+            return self._service._finish(
+                header, self.key, self.project_uuid, self.received_bytes
+            )
+
+    def _commit_other(self, digest: str) -> HandoffResult:
+        name, size, algorithm = self.header.name, self.header.size, self.header.algorithm
+        declared = self.header.sha256
+        if declared and digest and digest != declared:
+            raise InvalidArgument(f"{name}: the last chunk's digest differs from the header's")
+        digest = digest or declared
+        with self._slot.lock:
+            self._own()
+            self.close()
+            if self.offset != size:
+                raise InvalidArgument(f"upload of {name} ended at byte {self.offset} of {size}")
+            if not digest:
+                raise InvalidArgument(
+                    f"upload of {name} ended without the file's {algorithm} (in the last chunk)"
+                )
+            if not _SHA256_RE.fullmatch(digest):
+                raise InvalidArgument(f"{algorithm} must be 64 lowercase hex digits")
+            if self._hasher.hexdigest() != digest:
+                self._service.storage.discard(self.key, size)
+                raise UploadCorrupted(
+                    f"{name}: {algorithm} of the received bytes differs from the declared "
+                    "digest; upload discarded"
+                )
+            header = UploadHeader(name, digest, size, algorithm)
             return self._service._finish(
                 header, self.key, self.project_uuid, self.received_bytes
             )

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
+import blake3
 import grpc
 
 from recorder import layout
@@ -37,7 +38,7 @@ from recorder.errors import UsageError
 from server.api.v1 import handoff_pb2, handoff_pb2_grpc, meta_pb2
 from server.auth import bearer_metadata, channel_credentials
 from server.errors import ServerError
-from server.handoff import CHUNK_SIZE
+from server.handoff import BLAKE3, CHUNK_SIZE, SHA256, Hasher, new_hasher
 from server.handoff_wire import OutgoingChunk, encode_chunk
 from server.malloc_tuning import keep_large_buffers
 
@@ -95,12 +96,14 @@ class HandoffOutcome:
     path: Path
     project_uuid: str
     size: int
-    sha256: str
+    sha256: str  # set when the upload was verified by sha256 (else "")
     seconds: float = 0.0
     hash_seconds: float = 0.0  # hashing before streaming (a resume's prefix, a served name)
     already_present: bool = False
     summary: meta_pb2.ProjectSummary | None = None
     attempts: list[Attempt] = field(default_factory=list)
+    digest_algorithm: str = ""  # what the server verified: "sha256" or "blake3"
+    digest: str = ""  # the file's digest in that algorithm
 
     @property
     def bytes_sent(self) -> int:
@@ -116,6 +119,8 @@ class HandoffOutcome:
             "project_uuid": self.project_uuid,
             "size": self.size,
             "sha256": self.sha256,
+            "digest_algorithm": self.digest_algorithm,
+            "digest": self.digest,
             "bytes_sent": self.bytes_sent,
             "seconds": round(self.seconds, 6),
             "mib_per_s": round(self.mib_per_s, 3),
@@ -132,6 +137,13 @@ ChunkHook = Callable[[int, int], Awaitable[None] | None]  # (offset after chunk,
 def file_sha256(path: Path) -> str:
     with open(path, "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def file_digest(path: Path, algorithm: str = SHA256) -> str:
+    """The hex digest of ``path`` in ``algorithm`` (sha256 or blake3)."""
+    if algorithm == SHA256:
+        return file_sha256(path)
+    return _hash_prefix(path, path.stat().st_size, algorithm).hexdigest()
 
 
 def project_uuid_of_path(path: Path) -> str:
@@ -152,6 +164,10 @@ def _read_chunk(f: BinaryIO, size: int) -> tuple[bytes, int]:
 UPLOAD_METHOD = "/sensorvault.v1.HandoffService/Upload"
 
 
+class _ResumeRejected(Exception):
+    """The server refused a resumed upload's held bytes (DATA_LOSS) and discarded them."""
+
+
 class HandoffClient:
     """Hands project files to the server at ``target`` (``HOST:PORT``)."""
 
@@ -165,7 +181,10 @@ class HandoffClient:
         give_up_after: float | None = None,
         tls_ca: Path | None = None,
         rpc_timeout: float = 30.0,
+        digest: str = "auto",
     ) -> None:
+        """``digest``: "auto" verifies by BLAKE3 when the server lists it (else sha256),
+        "sha256" always by sha256 with a crc32 per chunk (as clients before BLAKE3)."""
         if chunk_size <= 0:
             raise UsageError(f"chunk size must be positive, got {chunk_size}")
         self.target = target
@@ -173,6 +192,9 @@ class HandoffClient:
         self.backoff = backoff or Backoff()
         self.give_up_after = give_up_after
         self.rpc_timeout = rpc_timeout
+        if digest not in ("auto", SHA256):
+            raise UsageError(f"digest must be 'auto' or 'sha256', got {digest!r}")
+        self.digest = digest
         self._metadata = bearer_metadata(token)
         self._credentials = channel_credentials(tls_ca) if tls_ca is not None else None
         keep_large_buffers()  # chunk buffers reused, not faulted in afresh (malloc_tuning)
@@ -217,6 +239,16 @@ class HandoffClient:
             offset = [0]
             try:
                 resp = await self._attempt(outcome, sent, offset, progress, chunk_hook, follow_up)
+            except _ResumeRejected as err:
+                # The previous (resumed) stream broke while the server refused its held bytes
+                # (they were discarded): start once more from byte 0, as after DATA_LOSS.
+                if restarted:
+                    raise HandoffFailed(
+                        f"{path.name}: DATA_LOSS: {err}", grpc.StatusCode.DATA_LOSS
+                    ) from None
+                restarted, follow_up = True, False
+                outcome.sha256 = outcome.digest = ""
+                continue
             except grpc.aio.AioRpcError as err:
                 outcome.attempts.append(Attempt(offset[0], sent[0], err.code().name))
                 code = err.code()
@@ -226,7 +258,7 @@ class HandoffClient:
                     # since the server's part was sent (same name and size). The server
                     # discarded that part; start once more from byte 0.
                     restarted = True
-                    outcome.sha256 = ""
+                    outcome.sha256 = outcome.digest = ""
                     continue
                 if code not in RETRYABLE:
                     raise HandoffFailed(f"{path.name}: {code.name}: {err.details()}", code) from err
@@ -272,9 +304,16 @@ class HandoffClient:
         async with self._channel() as channel:
             stub = handoff_pb2_grpc.HandoffServiceStub(channel)
 
-            async def upload_status(sha256: str) -> handoff_pb2.UploadStatusResponse:
+            async def upload_status(
+                digest: str, algorithm: str = SHA256
+            ) -> handoff_pb2.UploadStatusResponse:
                 return await stub.GetUploadStatus(
-                    handoff_pb2.UploadStatusRequest(sha256=sha256, size=size, name=name),
+                    handoff_pb2.UploadStatusRequest(
+                        sha256=digest,
+                        size=size,
+                        name=name,
+                        digest_algorithm="" if algorithm == SHA256 else algorithm,
+                    ),
                     metadata=self._metadata,
                     timeout=self.rpc_timeout,
                 )
@@ -286,24 +325,42 @@ class HandoffClient:
                 code = grpc.StatusCode.__members__.get(
                     status.rejected_code, grpc.StatusCode.INTERNAL
                 )
+                resumed = bool(outcome.attempts) and outcome.attempts[-1].offset > 0
+                if code is grpc.StatusCode.DATA_LOSS and resumed:
+                    raise _ResumeRejected(status.rejected)
                 if code not in RETRYABLE:
                     raise HandoffFailed(f"{name}: {code.name}: {status.rejected}", code)
+            # BLAKE3 when the server verifies it (a server before it lists nothing)
+            algorithm = SHA256
+            if self.digest == "auto" and BLAKE3 in status.digest_algorithms:
+                algorithm = BLAKE3
+            if outcome.digest and outcome.digest_algorithm != algorithm:
+                outcome.sha256 = outcome.digest = ""  # another server answered this attempt
+            outcome.digest_algorithm = algorithm
             by_digest = status.project_exists
             if by_digest:
                 # A project of this name is served: is it this very file? Only the digest
                 # tells (ALREADY_EXISTS when it is another); upload by digest from here on.
-                if not outcome.sha256:
+                if not outcome.digest:
                     t0 = time.perf_counter()
-                    outcome.sha256 = await asyncio.to_thread(file_sha256, outcome.path)
+                    outcome.digest = await asyncio.to_thread(
+                        file_digest, outcome.path, algorithm
+                    )
                     outcome.hash_seconds += time.perf_counter() - t0
-                status = await upload_status(outcome.sha256)
+                    if algorithm == SHA256:
+                        outcome.sha256 = outcome.digest
+                status = await upload_status(outcome.digest, algorithm)
             offset = size if status.complete else min(int(status.received_bytes), size)
             offset_box[0] = offset
             hasher = None
-            if not by_digest:
+            resume_digest = ""
+            if not by_digest or (algorithm == BLAKE3 and offset and not status.complete):
                 t0 = time.perf_counter()  # resuming: the digest covers what the server holds
-                hasher = await asyncio.to_thread(_hash_prefix, outcome.path, offset)
+                hasher = await asyncio.to_thread(_hash_prefix, outcome.path, offset, algorithm)
                 outcome.hash_seconds += time.perf_counter() - t0
+                if algorithm == BLAKE3 and offset:
+                    resume_digest = hasher.hexdigest()
+            outcome.digest_algorithm = algorithm
             if progress is not None:
                 progress(offset, size)
             upload = channel.stream_unary(  # chunks encoded by hand: one copy less
@@ -313,22 +370,38 @@ class HandoffClient:
             )
             call = upload(metadata=self._metadata)
             header = handoff_pb2.UploadHeader(
-                name=name, sha256=outcome.sha256 if by_digest else "", size=size
+                name=name,
+                sha256=outcome.digest if by_digest else "",
+                size=size,
+                digest_algorithm=algorithm if algorithm != SHA256 else "",
+                resume_digest=resume_digest,
             ).SerializeToString()
             try:
                 with open(outcome.path, "rb") as f:
-                    reader = _ChunkReader(f, offset, size, self.chunk_size, hasher)
+                    reader = _ChunkReader(
+                        f, offset, size, self.chunk_size, hasher, crc=algorithm == SHA256
+                    )
                     try:
                         index = 0
                         while True:
                             data, crc, digest = await reader.next()
                             if not data and offset < size:
                                 raise UsageError(f"{outcome.path}: file shrank during the handoff")
+                            blake = ""
                             if digest:
-                                outcome.sha256 = digest
+                                outcome.digest = digest
+                                if algorithm == SHA256:
+                                    outcome.sha256 = digest
+                                else:
+                                    blake, digest = digest, ""
                             await call.write(
                                 OutgoingChunk(
-                                    offset, data, crc, header if index == 0 else None, digest
+                                    offset,
+                                    data,
+                                    crc,
+                                    header if index == 0 else None,
+                                    digest,
+                                    blake,
                                 )
                             )
                             offset += len(data)
@@ -353,11 +426,13 @@ class HandoffClient:
             return await call
 
 
-def _hash_prefix(path: Path, length: int) -> hashlib._Hash:
-    """A sha256 object fed with the first ``length`` bytes of ``path``."""
-    digest = hashlib.sha256()
+def _hash_prefix(path: Path, length: int, algorithm: str = SHA256) -> Hasher:
+    """A hash object fed with the first ``length`` bytes of ``path``."""
+    digest = new_hasher(algorithm)
+    if algorithm == BLAKE3:  # one large pass before streaming: all cores help
+        digest = blake3.blake3(max_threads=blake3.blake3.AUTO)
     with open(path, "rb") as f:
-        block = bytearray(1 << 20)
+        block = bytearray(8 << 20)
         view = memoryview(block)
         left = length
         while left:
@@ -380,13 +455,16 @@ class _ChunkReader:
         offset: int,
         size: int,
         chunk_size: int,
-        hasher: hashlib._Hash | None = None,
+        hasher: Hasher | None = None,
+        *,
+        crc: bool = True,
     ) -> None:
         f.seek(offset)
         self._f = f
         self._left = size - offset
         self._chunk = chunk_size
         self._hasher = hasher
+        self._crc = crc
         self._ahead: asyncio.Future[tuple[bytes, int, str]] = self._read()
 
     def _read(self) -> asyncio.Future[tuple[bytes, int, str]]:
@@ -396,7 +474,10 @@ class _ChunkReader:
         return asyncio.ensure_future(asyncio.to_thread(self._read_chunk, n, last))
 
     def _read_chunk(self, n: int, last: bool) -> tuple[bytes, int, str]:
-        data, crc = _read_chunk(self._f, n)
+        if self._crc:
+            data, crc = _read_chunk(self._f, n)
+        else:
+            data, crc = self._f.read(n), 0
         if self._hasher is None:
             return data, crc, ""
         self._hasher.update(data)

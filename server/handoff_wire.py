@@ -20,12 +20,14 @@ from server.api.v1 import handoff_pb2
 
 # UploadChunk field numbers (proto/server/api/v1/handoff.proto)
 FIELD_HEADER, FIELD_OFFSET, FIELD_DATA, FIELD_CRC32, FIELD_SHA256 = 1, 2, 3, 4, 5
+FIELD_DIGEST = 6
 WIRE_VARINT, WIRE_I64, WIRE_LEN, WIRE_I32 = 0, 1, 2, 5
 _TAG_HEADER = bytes([FIELD_HEADER << 3 | WIRE_LEN])
 _TAG_OFFSET = bytes([FIELD_OFFSET << 3 | WIRE_VARINT])
 _TAG_DATA = bytes([FIELD_DATA << 3 | WIRE_LEN])
 _TAG_CRC32 = bytes([FIELD_CRC32 << 3 | WIRE_VARINT])
 _TAG_SHA256 = bytes([FIELD_SHA256 << 3 | WIRE_LEN])
+_TAG_DIGEST = bytes([FIELD_DIGEST << 3 | WIRE_LEN])
 _U64 = (1 << 64) - 1
 
 
@@ -37,13 +39,15 @@ class WireError(ValueError):
 class OutgoingChunk:
     """One UploadChunk as the client sends it; ``header`` is the serialized UploadHeader of
     the first message (None in the others); ``sha256`` the file's digest in the last message
-    of an upload whose header had none."""
+    of an upload whose header had none; ``digest`` the file's digest in the header's
+    ``digest_algorithm`` (blake3) in the last message."""
 
     offset: int
     data: bytes
     crc32: int
     header: bytes | None = None
     sha256: str = ""
+    digest: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,6 +59,7 @@ class IncomingChunk:
     crc32: int
     header: handoff_pb2.UploadHeader | None = None
     sha256: str = ""
+    digest: str = ""
 
 
 def varint(value: int) -> bytes:
@@ -81,6 +86,9 @@ def encode_chunk(chunk: OutgoingChunk) -> bytes:
     if chunk.sha256:
         text = chunk.sha256.encode()
         parts += (_TAG_SHA256, varint(len(text)), text)
+    if chunk.digest:
+        text = chunk.digest.encode()
+        parts += (_TAG_DIGEST, varint(len(text)), text)
     return b"".join(parts)
 
 
@@ -146,7 +154,7 @@ def decode_chunk(raw: bytes) -> IncomingChunk:
     offset = crc32 = 0
     data = buf[0:0]
     headers: list[memoryview] = []
-    sha256 = ""
+    sha256 = digest = ""
     while pos < end:
         field, wire, pos = _read_key(buf, pos)
         if wire == WIRE_VARINT and field in (FIELD_OFFSET, FIELD_CRC32):
@@ -155,7 +163,12 @@ def decode_chunk(raw: bytes) -> IncomingChunk:
                 offset = value
             else:
                 crc32 = value & 0xFFFFFFFF  # uint32: protobuf keeps the low 32 bits
-        elif wire == WIRE_LEN and field in (FIELD_DATA, FIELD_HEADER, FIELD_SHA256):
+        elif wire == WIRE_LEN and field in (
+            FIELD_DATA,
+            FIELD_HEADER,
+            FIELD_SHA256,
+            FIELD_DIGEST,
+        ):
             length, pos = _read_varint(buf, pos)
             if length > end - pos:
                 raise WireError("length-delimited field runs past the end")
@@ -167,9 +180,13 @@ def decode_chunk(raw: bytes) -> IncomingChunk:
                 headers.append(value_view)
             else:
                 try:
-                    sha256 = str(value_view, "utf-8")
+                    text = str(value_view, "utf-8")
                 except UnicodeDecodeError as err:  # protobuf refuses invalid UTF-8 strings
-                    raise WireError("sha256 is not valid UTF-8") from err
+                    raise WireError("a digest is not valid UTF-8") from err
+                if field == FIELD_SHA256:
+                    sha256 = text
+                else:
+                    digest = text
         else:  # unknown field, or a known number with another wire type: skipped
             pos = _skip(buf, pos, field, wire)
     header = None
@@ -177,4 +194,4 @@ def decode_chunk(raw: bytes) -> IncomingChunk:
         header = handoff_pb2.UploadHeader()
         for part in headers:  # repeated occurrences of a message field merge
             header.MergeFromString(bytes(part))
-    return IncomingChunk(offset, data, crc32, header, sha256)
+    return IncomingChunk(offset, data, crc32, header, sha256, digest)

@@ -24,6 +24,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import blake3
 import grpc
 import numpy as np
 import pytest
@@ -1047,11 +1048,14 @@ def test_file_changed_between_attempts_restarts_from_zero(recording: Path, data:
             out = await HandoffClient(srv.address, chunk_size=CHUNK, backoff=FAST).handoff(
                 recording
             )
-            assert [(a.offset, a.error) for a in out.attempts] == [
-                (3 * CHUNK, "DATA_LOSS"),
-                (0, ""),
-            ]
-            assert out.sha256 == hashlib.sha256(blob).hexdigest()
+            # the server refuses the held bytes at the first message (their BLAKE3 differs
+            # from the client's resume_digest): DATA_LOSS, or INTERNAL for the write into the
+            # stream it closed, followed by its recorded DATA_LOSS; then once more from 0
+            assert [a.offset for a in out.attempts] == [3 * CHUNK, 0]
+            assert out.attempts[0].error in ("DATA_LOSS", "INTERNAL")
+            assert out.attempts[1].error == ""
+            assert out.digest_algorithm == "blake3"
+            assert out.digest == blake3.blake3(bytes(blob)).hexdigest()
             assert (data / recording.name).read_bytes() == bytes(blob)
             assert [p.uuid for p in await srv.projects()] == [out.project_uuid]
             assert parts(data) == []

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from server.api.v1 import meta_pb2 as server_dot_api_dot_v1_dot_meta__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1bserver/api/v1/handoff.proto\x12\x0esensorvault.v1\x1a\x18server/api/v1/meta.proto\"A\n\x13UploadStatusRequest\x12\x0e\n\x06sha256\x18\x01 \x01(\t\x12\x0c\n\x04size\x18\x02 \x01(\x04\x12\x0c\n\x04name\x18\x03 \x01(\t\"\x97\x01\n\x14UploadStatusResponse\x12\x16\n\x0ereceived_bytes\x18\x01 \x01(\x04\x12\x10\n\x08\x63omplete\x18\x02 \x01(\x08\x12\x14\n\x0cproject_uuid\x18\x03 \x01(\t\x12\x15\n\rrejected_code\x18\x04 \x01(\t\x12\x10\n\x08rejected\x18\x05 \x01(\t\x12\x16\n\x0eproject_exists\x18\x06 \x01(\x08\":\n\x0cUploadHeader\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0e\n\x06sha256\x18\x02 \x01(\t\x12\x0c\n\x04size\x18\x03 \x01(\x04\"x\n\x0bUploadChunk\x12,\n\x06header\x18\x01 \x01(\x0b\x32\x1c.sensorvault.v1.UploadHeader\x12\x0e\n\x06offset\x18\x02 \x01(\x04\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\x12\r\n\x05\x63rc32\x18\x04 \x01(\r\x12\x0e\n\x06sha256\x18\x05 \x01(\t\"r\n\x0eUploadResponse\x12/\n\x07project\x18\x01 \x01(\x0b\x32\x1e.sensorvault.v1.ProjectSummary\x12\x17\n\x0f\x61lready_present\x18\x02 \x01(\x08\x12\x16\n\x0ereceived_bytes\x18\x03 \x01(\x04\x32\xb7\x01\n\x0eHandoffService\x12\\\n\x0fGetUploadStatus\x12#.sensorvault.v1.UploadStatusRequest\x1a$.sensorvault.v1.UploadStatusResponse\x12G\n\x06Upload\x12\x1b.sensorvault.v1.UploadChunk\x1a\x1e.sensorvault.v1.UploadResponse(\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1bserver/api/v1/handoff.proto\x12\x0esensorvault.v1\x1a\x18server/api/v1/meta.proto\"[\n\x13UploadStatusRequest\x12\x0e\n\x06sha256\x18\x01 \x01(\t\x12\x0c\n\x04size\x18\x02 \x01(\x04\x12\x0c\n\x04name\x18\x03 \x01(\t\x12\x18\n\x10\x64igest_algorithm\x18\x04 \x01(\t\"\xb2\x01\n\x14UploadStatusResponse\x12\x16\n\x0ereceived_bytes\x18\x01 \x01(\x04\x12\x10\n\x08\x63omplete\x18\x02 \x01(\x08\x12\x14\n\x0cproject_uuid\x18\x03 \x01(\t\x12\x15\n\rrejected_code\x18\x04 \x01(\t\x12\x10\n\x08rejected\x18\x05 \x01(\t\x12\x16\n\x0eproject_exists\x18\x06 \x01(\x08\x12\x19\n\x11\x64igest_algorithms\x18\x07 \x03(\t\"k\n\x0cUploadHeader\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0e\n\x06sha256\x18\x02 \x01(\t\x12\x0c\n\x04size\x18\x03 \x01(\x04\x12\x18\n\x10\x64igest_algorithm\x18\x04 \x01(\t\x12\x15\n\rresume_digest\x18\x05 \x01(\t\"\x88\x01\n\x0bUploadChunk\x12,\n\x06header\x18\x01 \x01(\x0b\x32\x1c.sensorvault.v1.UploadHeader\x12\x0e\n\x06offset\x18\x02 \x01(\x04\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\x12\r\n\x05\x63rc32\x18\x04 \x01(\r\x12\x0e\n\x06sha256\x18\x05 \x01(\t\x12\x0e\n\x06\x64igest\x18\x06 \x01(\t\"r\n\x0eUploadResponse\x12/\n\x07project\x18\x01 \x01(\x0b\x32\x1e.sensorvault.v1.ProjectSummary\x12\x17\n\x0f\x61lready_present\x18\x02 \x01(\x08\x12\x16\n\x0ereceived_bytes\x18\x03 \x01(\x04\x32\xb7\x01\n\x0eHandoffService\x12\\\n\x0fGetUploadStatus\x12#.sensorvault.v1.UploadStatusRequest\x1a$.sensorvault.v1.UploadStatusResponse\x12G\n\x06Upload\x12\x1b.sensorvault.v1.UploadChunk\x1a\x1e.sensorvault.v1.UploadResponse(\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,15 +33,15 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'server.api.v1.handoff_pb2',
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_UPLOADSTATUSREQUEST']._serialized_start=73
-  _globals['_UPLOADSTATUSREQUEST']._serialized_end=138
-  _globals['_UPLOADSTATUSRESPONSE']._serialized_start=141
-  _globals['_UPLOADSTATUSRESPONSE']._serialized_end=292
-  _globals['_UPLOADHEADER']._serialized_start=294
-  _globals['_UPLOADHEADER']._serialized_end=352
-  _globals['_UPLOADCHUNK']._serialized_start=354
-  _globals['_UPLOADCHUNK']._serialized_end=474
-  _globals['_UPLOADRESPONSE']._serialized_start=476
-  _globals['_UPLOADRESPONSE']._serialized_end=590
-  _globals['_HANDOFFSERVICE']._serialized_start=593
-  _globals['_HANDOFFSERVICE']._serialized_end=776
+  _globals['_UPLOADSTATUSREQUEST']._serialized_end=164
+  _globals['_UPLOADSTATUSRESPONSE']._serialized_start=167
+  _globals['_UPLOADSTATUSRESPONSE']._serialized_end=345
+  _globals['_UPLOADHEADER']._serialized_start=347
+  _globals['_UPLOADHEADER']._serialized_end=454
+  _globals['_UPLOADCHUNK']._serialized_start=457
+  _globals['_UPLOADCHUNK']._serialized_end=593
+  _globals['_UPLOADRESPONSE']._serialized_start=595
+  _globals['_UPLOADRESPONSE']._serialized_end=709
+  _globals['_HANDOFFSERVICE']._serialized_start=712
+  _globals['_HANDOFFSERVICE']._serialized_end=895
 # @@protoc_insertion_point(module_scope)

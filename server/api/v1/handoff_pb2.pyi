@@ -1,60 +1,71 @@
 from server.api.v1 import meta_pb2 as _meta_pb2
+from google.protobuf.internal import containers as _containers
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Mapping as _Mapping
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class UploadStatusRequest(_message.Message):
-    __slots__ = ("sha256", "size", "name")
+    __slots__ = ("sha256", "size", "name", "digest_algorithm")
     SHA256_FIELD_NUMBER: _ClassVar[int]
     SIZE_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
+    DIGEST_ALGORITHM_FIELD_NUMBER: _ClassVar[int]
     sha256: str
     size: int
     name: str
-    def __init__(self, sha256: _Optional[str] = ..., size: _Optional[int] = ..., name: _Optional[str] = ...) -> None: ...
+    digest_algorithm: str
+    def __init__(self, sha256: _Optional[str] = ..., size: _Optional[int] = ..., name: _Optional[str] = ..., digest_algorithm: _Optional[str] = ...) -> None: ...
 
 class UploadStatusResponse(_message.Message):
-    __slots__ = ("received_bytes", "complete", "project_uuid", "rejected_code", "rejected", "project_exists")
+    __slots__ = ("received_bytes", "complete", "project_uuid", "rejected_code", "rejected", "project_exists", "digest_algorithms")
     RECEIVED_BYTES_FIELD_NUMBER: _ClassVar[int]
     COMPLETE_FIELD_NUMBER: _ClassVar[int]
     PROJECT_UUID_FIELD_NUMBER: _ClassVar[int]
     REJECTED_CODE_FIELD_NUMBER: _ClassVar[int]
     REJECTED_FIELD_NUMBER: _ClassVar[int]
     PROJECT_EXISTS_FIELD_NUMBER: _ClassVar[int]
+    DIGEST_ALGORITHMS_FIELD_NUMBER: _ClassVar[int]
     received_bytes: int
     complete: bool
     project_uuid: str
     rejected_code: str
     rejected: str
     project_exists: bool
-    def __init__(self, received_bytes: _Optional[int] = ..., complete: _Optional[bool] = ..., project_uuid: _Optional[str] = ..., rejected_code: _Optional[str] = ..., rejected: _Optional[str] = ..., project_exists: _Optional[bool] = ...) -> None: ...
+    digest_algorithms: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, received_bytes: _Optional[int] = ..., complete: _Optional[bool] = ..., project_uuid: _Optional[str] = ..., rejected_code: _Optional[str] = ..., rejected: _Optional[str] = ..., project_exists: _Optional[bool] = ..., digest_algorithms: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class UploadHeader(_message.Message):
-    __slots__ = ("name", "sha256", "size")
+    __slots__ = ("name", "sha256", "size", "digest_algorithm", "resume_digest")
     NAME_FIELD_NUMBER: _ClassVar[int]
     SHA256_FIELD_NUMBER: _ClassVar[int]
     SIZE_FIELD_NUMBER: _ClassVar[int]
+    DIGEST_ALGORITHM_FIELD_NUMBER: _ClassVar[int]
+    RESUME_DIGEST_FIELD_NUMBER: _ClassVar[int]
     name: str
     sha256: str
     size: int
-    def __init__(self, name: _Optional[str] = ..., sha256: _Optional[str] = ..., size: _Optional[int] = ...) -> None: ...
+    digest_algorithm: str
+    resume_digest: str
+    def __init__(self, name: _Optional[str] = ..., sha256: _Optional[str] = ..., size: _Optional[int] = ..., digest_algorithm: _Optional[str] = ..., resume_digest: _Optional[str] = ...) -> None: ...
 
 class UploadChunk(_message.Message):
-    __slots__ = ("header", "offset", "data", "crc32", "sha256")
+    __slots__ = ("header", "offset", "data", "crc32", "sha256", "digest")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     OFFSET_FIELD_NUMBER: _ClassVar[int]
     DATA_FIELD_NUMBER: _ClassVar[int]
     CRC32_FIELD_NUMBER: _ClassVar[int]
     SHA256_FIELD_NUMBER: _ClassVar[int]
+    DIGEST_FIELD_NUMBER: _ClassVar[int]
     header: UploadHeader
     offset: int
     data: bytes
     crc32: int
     sha256: str
-    def __init__(self, header: _Optional[_Union[UploadHeader, _Mapping]] = ..., offset: _Optional[int] = ..., data: _Optional[bytes] = ..., crc32: _Optional[int] = ..., sha256: _Optional[str] = ...) -> None: ...
+    digest: str
+    def __init__(self, header: _Optional[_Union[UploadHeader, _Mapping]] = ..., offset: _Optional[int] = ..., data: _Optional[bytes] = ..., crc32: _Optional[int] = ..., sha256: _Optional[str] = ..., digest: _Optional[str] = ...) -> None: ...
 
 class UploadResponse(_message.Message):
     __slots__ = ("project", "already_present", "received_bytes")
