@@ -1,7 +1,7 @@
 """Handoff throughput beside a plain socket copy of the same file over loopback, same run.
 
 Usage: ``python scripts/bench_handoff.py [--mib 200] [--chunk-mib 1] [--repeat 3]
-[--modes cache,durable] [--cache-dir /dev/shm] [--durable-dir DIR]``
+[--modes cache,durable] [--digests auto,sha256] [--cache-dir /dev/shm] [--durable-dir DIR]``
 
 Writes a recorder project of about ``--mib`` MiB (random rgb8 images) into a temp folder
 (on the cache dir, so reading it costs the same in every mode), then, ``--repeat`` times,
@@ -9,9 +9,11 @@ interleaved (floors, then socket copy and handoff per mode -- in alternating ord
 again):
 
 * handoff: ``sensorvault serve`` runs as a separate process on 127.0.0.1 with an empty data
-  folder; :class:`server.handoff_client.HandoffClient` streams the file (chunks with crc32,
-  the sha256 computed while streaming and sent last; the server hashes, fsyncs, verifies
-  the project, places it and indexes it);
+  folder; :class:`server.handoff_client.HandoffClient` streams the file, once per
+  ``--digests`` mode in the same interleaved run: ``auto`` (BLAKE3 negotiated, no chunk
+  crc32) and ``sha256`` (a crc32 per chunk and the sha256, as clients before BLAKE3); the
+  digest is computed while streaming and sent last; the server hashes, fsyncs, verifies
+  the project, places it and indexes it;
 * socket copy: a separate receiver process writes what arrives on a loopback TCP socket to a
   file in a temp folder, fsyncs and acknowledges with one byte; the sender uses
   ``socket.sendfile``;
@@ -236,7 +238,9 @@ def grpc_floor_untuned(path: Path, chunk: int) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def handoff_once(path: Path, workdir: Path, chunk: int) -> dict[str, float]:
+def handoff_once(
+    path: Path, workdir: Path, chunk: int, digest: str = "auto"
+) -> dict[str, float]:
     """One handoff of ``path`` to a fresh ``sensorvault serve`` whose data folder is in
     ``workdir``: seconds in total and per part, and the CPU seconds of client and server."""
     data = Path(tempfile.mkdtemp(dir=workdir))
@@ -248,7 +252,7 @@ def handoff_once(path: Path, workdir: Path, chunk: int) -> dict[str, float]:
     try:
         assert proc.stdout is not None
         address = json.loads(proc.stdout.readline())["address"]
-        client = HandoffClient(address, chunk_size=chunk)
+        client = HandoffClient(address, chunk_size=chunk, digest=digest)
         marks: list[float] = []  # [status answered, last chunk written to the stream]
 
         def progress(done: int, total: int) -> None:
@@ -260,7 +264,10 @@ def handoff_once(path: Path, workdir: Path, chunk: int) -> dict[str, float]:
         out = asyncio.run(client.handoff(path, progress=progress))
         ended = time.perf_counter()
         server_cpu, client_cpu = _proc_cpu(proc.pid) - server_cpu0, _own_cpu() - client_cpu0
-        if out.bytes_sent != path.stat().st_size or len(marks) != 2:
+        want = "blake3" if digest == "auto" else digest
+        if out.bytes_sent != path.stat().st_size or len(marks) != 2 or (
+            out.digest_algorithm != want
+        ):
             raise RuntimeError("not one full upload")
         return {
             "total": ended - started,
@@ -299,8 +306,12 @@ def main() -> int:
     ap.add_argument("--cache-dir", type=Path, default=Path("/dev/shm"))
     ap.add_argument("--durable-dir", type=Path, default=Path(tempfile.gettempdir()))
     ap.add_argument("--no-untuned-floor", action="store_true")
+    ap.add_argument("--digests", default="auto,sha256", help=(
+        "comma list of client digest modes run side by side: auto (BLAKE3, no chunk crc32), "
+        "sha256 (sha256 + crc32 per chunk, as clients before BLAKE3)"))
     args = ap.parse_args()
     modes = [m for m in args.modes.split(",") if m]
+    digests = [d for d in args.digests.split(",") if d]
     chunk = int(args.chunk_mib * MIB)
     dirs = {"cache": args.cache_dir, "durable": args.durable_dir}
     with contextlib.ExitStack() as stack:
@@ -321,7 +332,9 @@ def main() -> int:
               + ", ".join(f"{m} -> {dirs[m]}" for m in modes), flush=True)
         sock: dict[str, list[float]] = {m: [] for m in modes}
         sock_cpu: dict[str, list[list[float]]] = {m: [] for m in modes}
-        hand: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
+        hand: dict[tuple[str, str], list[dict[str, float]]] = {
+            (m, d): [] for m in modes for d in digests
+        }
         floor: list[float] = []
         floor_default: list[float] = []
         for i in range(args.repeat):
@@ -331,11 +344,12 @@ def main() -> int:
             for m in modes:
                 # A B, then B A: neither transfer always finds the disk's burst budget spent
                 cpu: list[float] = []
+                order = digests if i % 2 == 0 else digests[::-1]
                 if i % 2 == 0:
                     sock[m].append(socket_copy(path, work[m], cpu))
-                    hand[m].append(handoff_once(path, work[m], chunk))
-                else:
-                    hand[m].append(handoff_once(path, work[m], chunk))
+                for d in order:
+                    hand[m, d].append(handoff_once(path, work[m], chunk, d))
+                if i % 2 == 1:
                     sock[m].append(socket_copy(path, work[m], cpu))
                 sock_cpu[m].append(cpu)
         print("MiB/s: median (min-max)")
@@ -347,22 +361,25 @@ def main() -> int:
         for m in modes:
             what = {"cache": "to page cache (tmpfs)", "durable": "durable (disk, fsync)"}[m]
             s = Spread.of([mib / x for x in sock[m]])
-            h = Spread.of([mib / x["total"] for x in hand[m]])
-            st = Spread.of([mib / x["stream"] for x in hand[m]])
-            part = {k: Spread.of([x[k] for x in hand[m]]) for k in hand[m][0]}
             print(f"[{m}] {what}")
-            print(f"  plain socket copy (sendfile -> recv_into+write+fsync): {s.text()}")
-            print(f"  handoff end to end (stream + sha256 + verify/place/index): {h.text()}")
-            print(f"  handoff streaming part only: {st.text()}")
-            print("  handoff parts, s: " + ", ".join(
-                f"{k} {part[k].text(3)}" for k in ("hash", "stream", "finish")))
-            print(f"  handoff CPU s: client {part['client_cpu'].text(2)}, "
-                  f"server {part['server_cpu'].text(2)}; socket copy CPU s: sender "
-                  f"{Spread.of([c[0] for c in sock_cpu[m]]).text(2)}, receiver "
+            print(f"  plain socket copy (sendfile -> recv_into+write+fsync): {s.text()}; CPU s: "
+                  f"sender {Spread.of([c[0] for c in sock_cpu[m]]).text(2)}, receiver "
                   f"{Spread.of([c[1] for c in sock_cpu[m]]).text(2)}")
-            print(f"  ratio handoff / socket copy (medians): end to end "
-                  f"{h.median / s.median:.2f}, streaming only {st.median / s.median:.2f}; "
-                  f"floor / socket copy {f.median / s.median:.2f}")
+            for d in digests:
+                runs = hand[m, d]
+                h = Spread.of([mib / x["total"] for x in runs])
+                st = Spread.of([mib / x["stream"] for x in runs])
+                part = {k: Spread.of([x[k] for x in runs]) for k in runs[0]}
+                label = {"auto": "blake3", "sha256": "sha256+crc32"}.get(d, d)
+                print(f"  handoff [{label}] end to end (stream + digest + verify/place/index): "
+                      f"{h.text()}; streaming part only: {st.text()}")
+                print("    parts, s: " + ", ".join(
+                    f"{k} {part[k].text(3)}" for k in ("hash", "stream", "finish")))
+                print(f"    CPU s: client {part['client_cpu'].text(2)}, "
+                      f"server {part['server_cpu'].text(2)}")
+                print(f"    ratio handoff / socket copy (medians): end to end "
+                      f"{h.median / s.median:.2f}, streaming only {st.median / s.median:.2f}; "
+                      f"floor / socket copy {f.median / s.median:.2f}")
     return 0
 
 

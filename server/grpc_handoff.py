@@ -21,6 +21,7 @@ from server.errors import InvalidArgument, ServerError
 from server.grpc_api import _unary, project_to_wire, status_for
 from server.handoff import (
     DEFAULT_MAX_UPLOAD_BYTES,
+    DIGEST_ALGORITHMS,
     HandoffResult,
     HandoffService,
     UploadHeader,
@@ -166,13 +167,20 @@ def add_handoff_servicer(server: grpc.aio.Server, service: HandoffService) -> st
 
 def handoff_services(
     max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
+    digest_algorithms: tuple[str, ...] = DIGEST_ALGORITHMS,
 ) -> Callable[[grpc.aio.Server, Vault], list[str]]:
-    """An ``extra_services`` hook for ``server.app.start``: the handoff into the vault's folder."""
+    """An ``extra_services`` hook for ``server.app.start``: the handoff into the vault's folder
+    (``digest_algorithms=("sha256",)``: a server as before BLAKE3, for tests)."""
 
     def hook(server: grpc.aio.Server, vault: Vault) -> list[str]:
         keep_large_buffers()  # received chunks reuse heap memory (see server.malloc_tuning)
         importlib.import_module("server.upload_check")  # at start, not in the first upload
-        service = HandoffService(vault.data_dir, vault, max_upload_bytes=max_upload_bytes)
+        service = HandoffService(
+            vault.data_dir,
+            vault,
+            max_upload_bytes=max_upload_bytes,
+            digest_algorithms=digest_algorithms,
+        )
         for name in service.remove_stale():
             log.info("removed abandoned partial upload %s", name)
         return [add_handoff_servicer(server, service)]

@@ -125,8 +125,15 @@ def write_project(
 class Server:
     """A real sensorvault server (query/meta/labels + handoff) that can be stopped/restarted."""
 
-    def __init__(self, data: Path, token: str | None = None, max_upload: int = 1 << 30):
+    def __init__(
+        self,
+        data: Path,
+        token: str | None = None,
+        max_upload: int = 1 << 30,
+        digests: tuple[str, ...] = ("sha256", "blake3"),
+    ):
         self.data = data
+        self.digests = digests
         self.token = token
         self.max_upload = max_upload
         self.running: app.RunningServer | None = None
@@ -138,7 +145,7 @@ class Server:
             vault,
             f"127.0.0.1:{self.port}",
             interceptors=[TokenInterceptor(self.token)],
-            extra_services=[handoff_services(self.max_upload)],
+            extra_services=[handoff_services(self.max_upload, self.digests)],
         )
         self.port = self.running.port
         return self
@@ -1058,6 +1065,201 @@ def test_file_changed_between_attempts_restarts_from_zero(recording: Path, data:
             assert out.digest == blake3.blake3(bytes(blob)).hexdigest()
             assert (data / recording.name).read_bytes() == bytes(blob)
             assert [p.uuid for p in await srv.projects()] == [out.project_uuid]
+            assert parts(data) == []
+
+    run(main)
+
+
+# ---------------------------------------------------------------- digest negotiation
+
+
+def blake3_chunks(
+    path: Path, digest: str | None = None, start: int = 0, resume_digest: str = ""
+) -> list[handoff_pb2.UploadChunk]:
+    """The chunks a BLAKE3 client sends from ``start``: no crc32, the file's BLAKE3 (``digest``,
+    default the true one) in the last chunk, ``resume_digest`` in the header."""
+    blob = path.read_bytes()
+    out = [
+        handoff_pb2.UploadChunk(offset=off, data=blob[off : off + CHUNK])
+        for off in range(start, len(blob), CHUNK)
+    ]
+    out[0].header.CopyFrom(
+        handoff_pb2.UploadHeader(
+            name=path.name,
+            size=len(blob),
+            digest_algorithm="blake3",
+            resume_digest=resume_digest,
+        )
+    )
+    out[-1].digest = blake3.blake3(blob).hexdigest() if digest is None else digest
+    return out
+
+
+async def listed_algorithms(address: str, path: Path) -> list[str]:
+    async with grpc.aio.insecure_channel(address) as ch:
+        st = await handoff_pb2_grpc.HandoffServiceStub(ch).GetUploadStatus(
+            handoff_pb2.UploadStatusRequest(size=path.stat().st_size, name=path.name)
+        )
+    return list(st.digest_algorithms)
+
+
+def test_new_client_uses_blake3_and_an_old_style_client_still_sha256(
+    recording: Path, data: Path, tmp_path: Path
+) -> None:
+    twin_dir = tmp_path / "twin"
+    twin_dir.mkdir()
+    twin = write_project(twin_dir, seed=1)  # another project, handed off the old way
+
+    async def main() -> None:
+        async with serving(data) as srv:
+            assert await listed_algorithms(srv.address, recording) == ["blake3"]
+            new = await HandoffClient(srv.address, chunk_size=CHUNK).handoff(recording)
+            assert new.digest_algorithm == "blake3" and new.sha256 == ""
+            assert new.digest == blake3.blake3(recording.read_bytes()).hexdigest()
+            old = await HandoffClient(srv.address, chunk_size=CHUNK, digest="sha256").handoff(
+                twin
+            )
+            assert old.digest_algorithm == "sha256"
+            assert old.sha256 == old.digest == file_sha256(twin)
+            assert sorted(p.uuid for p in await srv.projects()) == sorted(
+                [_uuid_of(recording), _uuid_of(twin)]
+            )
+            for path in (recording, twin):
+                assert (data / path.name).read_bytes() == path.read_bytes()
+            # the same files again: already present, nothing sent, whichever digest is used
+            for path, digest in ((recording, "sha256"), (twin, "auto"), (recording, "auto")):
+                again = await HandoffClient(
+                    srv.address, chunk_size=CHUNK, digest=digest
+                ).handoff(path)
+                assert again.already_present and again.bytes_sent == 0
+            assert parts(data) == []
+
+    run(main)
+
+
+def test_new_client_against_a_server_that_only_knows_sha256(recording: Path, data: Path) -> None:
+    size = recording.stat().st_size
+
+    async def main() -> None:
+        async with serving(data, digests=("sha256",)) as srv:
+            assert await listed_algorithms(srv.address, recording) == []
+            # a BLAKE3 upload is refused by such a server before any byte is kept
+            code, details = await rejected(srv.address, blake3_chunks(recording))
+            assert code == grpc.StatusCode.INVALID_ARGUMENT and "blake3" in details
+            assert parts(data) == []
+            # the client sees no BLAKE3 listed: sha256 with crc32 chunks, resumable as ever
+            class Cut(Exception):
+                pass
+
+            async def cut_after_two(offset: int, index: int) -> None:
+                if index == 2:
+                    while await srv.held("", size, recording.name) < offset:
+                        await asyncio.sleep(0.01)
+                    raise Cut
+
+            with pytest.raises(Cut):
+                await HandoffClient(srv.address, chunk_size=CHUNK).handoff(
+                    recording, chunk_hook=cut_after_two
+                )
+            out = await HandoffClient(srv.address, chunk_size=CHUNK).handoff(recording)
+            assert out.digest_algorithm == "sha256" and out.sha256 == file_sha256(recording)
+            assert [a.offset for a in out.attempts] == [2 * CHUNK]
+            assert out.bytes_sent == size - 2 * CHUNK
+            assert (data / recording.name).read_bytes() == recording.read_bytes()
+
+    run(main)
+
+
+def test_blake3_upload_is_verified_and_a_resume_must_match_the_held_bytes(
+    recording: Path, data: Path
+) -> None:
+    size = recording.stat().st_size
+    blob = recording.read_bytes()
+    part = f"{_uuid_of(recording)}-{size}.part"
+
+    async def main() -> None:
+        async with serving(data) as srv:
+            # a wrong BLAKE3 in the last chunk: DATA_LOSS, the partial discarded
+            code, details = await rejected(
+                srv.address, blake3_chunks(recording, blake3.blake3(b"x").hexdigest())
+            )
+            assert code == grpc.StatusCode.DATA_LOSS and "blake3" in details
+            assert parts(data) == [] and await srv.projects() == []
+            # bytes altered in flight (no crc32 to catch them): the BLAKE3 does, at the end
+            chunks = blake3_chunks(recording)
+            bad = bytearray(chunks[1].data)
+            bad[7] ^= 1
+            chunks[1].data = bytes(bad)
+            code, _ = await rejected(srv.address, chunks)
+            assert code == grpc.StatusCode.DATA_LOSS
+            assert parts(data) == [] and await srv.projects() == []
+            # the last chunk without its digest: refused, the bytes kept for a resume
+            chunks = blake3_chunks(recording, digest="")
+            code, details = await rejected(srv.address, chunks)
+            assert code == grpc.StatusCode.INVALID_ARGUMENT and "blake3" in details
+            assert [p.name for p in parts(data)] == [part]
+            # a resume whose resume_digest does not match the held bytes: DATA_LOSS, and they
+            # are discarded (the resume point never covers bytes the client did not send)
+            (data / INCOMING_DIR / part).write_bytes(blob[: 2 * CHUNK - 1] + b"\0")
+            true_prefix = blake3.blake3(blob[: 2 * CHUNK]).hexdigest()
+            code, details = await rejected(
+                srv.address, blake3_chunks(recording, start=2 * CHUNK, resume_digest=true_prefix)
+            )
+            assert code == grpc.StatusCode.DATA_LOSS and "resume_digest" in details
+            assert parts(data) == [] and await srv.held("", size, recording.name) == 0
+            # a resume with no resume_digest is refused the same way
+            (data / INCOMING_DIR / part).write_bytes(blob[: 2 * CHUNK])
+            code, _ = await rejected(srv.address, blake3_chunks(recording, start=2 * CHUNK))
+            assert code == grpc.StatusCode.DATA_LOSS and parts(data) == []
+            # held bytes that match: the resume appends only the rest and the file is placed
+            (data / INCOMING_DIR / part).write_bytes(blob[: 2 * CHUNK])
+            resp = await raw_upload(
+                srv.address, blake3_chunks(recording, start=2 * CHUNK, resume_digest=true_prefix)
+            )
+            assert resp.received_bytes == size - 2 * CHUNK and not resp.already_present
+            assert (data / recording.name).read_bytes() == blob
+            assert [p.uuid for p in await srv.projects()] == [_uuid_of(recording)]
+            assert parts(data) == []
+
+    run(main)
+
+
+def test_client_resumes_a_blake3_upload_after_a_cut_and_restarts_when_held_bytes_differ(
+    recording: Path, data: Path
+) -> None:
+    size = recording.stat().st_size
+    part = f"{_uuid_of(recording)}-{size}.part"
+
+    class Cut(Exception):
+        pass
+
+    async def main() -> None:
+        async with serving(data) as srv:
+
+            async def cut_after_three(offset: int, index: int) -> None:
+                if index == 3:
+                    while await srv.held("", size, recording.name) < offset:
+                        await asyncio.sleep(0.01)
+                    raise Cut
+
+            with pytest.raises(Cut):
+                await HandoffClient(srv.address, chunk_size=CHUNK).handoff(
+                    recording, chunk_hook=cut_after_three
+                )
+            # one held byte is damaged on the server's disk: the resume is refused, the
+            # client starts once more from byte 0 and the placed file is the client's
+            held = data / INCOMING_DIR / part
+            damaged = bytearray(held.read_bytes())
+            damaged[CHUNK + 5] ^= 0xFF
+            held.write_bytes(bytes(damaged))
+            out = await HandoffClient(srv.address, chunk_size=CHUNK, backoff=FAST).handoff(
+                recording
+            )
+            assert [a.offset for a in out.attempts] == [3 * CHUNK, 0]
+            assert out.attempts[0].error in ("DATA_LOSS", "INTERNAL")
+            assert out.bytes_sent == size + (out.attempts[0].sent)
+            assert out.digest_algorithm == "blake3"
+            assert (data / recording.name).read_bytes() == recording.read_bytes()
             assert parts(data) == []
 
     run(main)

@@ -35,18 +35,20 @@ HEADERS = st.one_of(
         name=st.text(max_size=20),
         sha256=st.sampled_from(["", "a" * 64, "0123456789abcdef" * 4]),
         size=U64,
+        digest_algorithm=st.sampled_from(["", "sha256", "blake3"]),
+        resume_digest=st.sampled_from(["", "b" * 64]),
     ),
 )
 
 
 def _as_tuple(c: IncomingChunk) -> tuple[object, ...]:
     header = None if c.header is None else c.header.SerializeToString()
-    return (c.offset, bytes(c.data), c.crc32, header, c.sha256)
+    return (c.offset, bytes(c.data), c.crc32, header, c.sha256, c.digest)
 
 
 def _pb_tuple(m: handoff_pb2.UploadChunk) -> tuple[object, ...]:
     header = m.header.SerializeToString() if m.HasField("header") else None
-    return (m.offset, m.data, m.crc32, header, m.sha256)
+    return (m.offset, m.data, m.crc32, header, m.sha256, m.digest)
 
 
 @settings(max_examples=300, deadline=None)
@@ -56,15 +58,21 @@ def _pb_tuple(m: handoff_pb2.UploadChunk) -> tuple[object, ...]:
     data=st.binary(max_size=300),
     crc=U32,
     sha=st.sampled_from(["", "f" * 64]) | st.text(max_size=5),
+    digest=st.sampled_from(["", "e" * 64]) | st.text(max_size=5),
 )
 def test_encode_is_protobufs_encoding_and_decode_reads_it(
-    header: handoff_pb2.UploadHeader | None, offset: int, data: bytes, crc: int, sha: str
+    header: handoff_pb2.UploadHeader | None,
+    offset: int,
+    data: bytes,
+    crc: int,
+    sha: str,
+    digest: str,
 ) -> None:
-    msg = handoff_pb2.UploadChunk(offset=offset, data=data, crc32=crc, sha256=sha)
+    msg = handoff_pb2.UploadChunk(offset=offset, data=data, crc32=crc, sha256=sha, digest=digest)
     if header is not None:
         msg.header.CopyFrom(header)
     hb = None if header is None else header.SerializeToString()
-    wire = encode_chunk(OutgoingChunk(offset, data, crc, hb, sha))
+    wire = encode_chunk(OutgoingChunk(offset, data, crc, hb, sha, digest))
     assert wire == msg.SerializeToString()
     assert _as_tuple(decode_chunk(wire)) == _pb_tuple(msg)
 
@@ -94,7 +102,7 @@ def test_decode_matches_protobuf_on_reordered_repeated_and_unknown_fields(seed: 
             h = handoff_pb2.UploadHeader(name=rng.choice(["", "a.h5", "b"]), size=rng.randint(0, 9))
             pieces.append(_len(1, h.SerializeToString()))
         elif kind == 4:  # unknown fields of every wire type
-            number = rng.randint(5, 2000)
+            number = rng.randint(7, 2000)
             pieces.append(
                 rng.choice(
                     [
@@ -108,7 +116,8 @@ def test_decode_matches_protobuf_on_reordered_repeated_and_unknown_fields(seed: 
         elif kind == 5:  # a known field number with another wire type: an unknown field
             pieces.append(_len(2, rng.randbytes(3)))
         elif kind == 6:
-            pieces.append(_len(5, rng.choice(["", "ab", "a" * 64, "\u00e9"]).encode()))
+            text = rng.choice(["", "ab", "a" * 64, "\u00e9"]).encode()
+            pieces.append(_len(rng.choice([5, 6]), text))  # sha256, digest
         else:
             pieces.append(_field(3, 0, varint(5)))
     wire = b"".join(pieces)
@@ -132,6 +141,7 @@ def test_decode_matches_protobuf_on_reordered_repeated_and_unknown_fields(seed: 
         b"\x10" + b"\xff" * 10 + b"\x01",  # varint longer than 10 bytes
         b"\x0a\x02\x0a\x80",  # header whose own bytes are malformed
         b"\x2a\x02\xc3\x28",  # sha256 that is not UTF-8
+        b"\x32\x02\xc3\x28",  # digest that is not UTF-8
     ],
 )
 def test_malformed_bytes_raise_like_protobuf(wire: bytes) -> None:
