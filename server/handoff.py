@@ -1,10 +1,12 @@
 """Receiving handed-off project files: upload sessions, verification, atomic placement.
 
-One upload is one ``<uuid>.h5`` project file of a given size, verified by the sha256 of its
-whole content. An upload is known by its *key*: the sha256 when the header declares it, or
-else the project uuid of its name -- the client then hashes while it streams and sends the
-digest with its last chunk (no pass over the whole file before the first byte is sent). The
-flow on the server::
+One upload is one ``<uuid>.h5`` project file of a given size, verified by the digest of its
+whole content: sha256 (every client), or BLAKE3 when the client chose it from the algorithms
+:meth:`HandoffService.status` lists (then its chunks carry no crc32 and a resume states the
+digest of the held bytes, see :data:`DIGEST_ALGORITHMS`). An upload is known by its *key*:
+the digest when the header declares it, or else the project uuid of its name -- the client
+then hashes while it streams and sends the digest with its last chunk (no pass over the
+whole file before the first byte is sent). The flow on the server::
 
     status(sha256, size[, name]) -> bytes already held for this upload (resume point), or
                                 "complete" when this exact file is already served;
@@ -18,8 +20,9 @@ Guarantees:
 
 - What arrives is appended to ``DATA/.incoming/<key>-<size>.part``; the loader only loads
   ``<uuid>.h5`` files in DATA itself, so nothing half-received is ever served.
-- A chunk whose crc32 does not match, or a whole file whose sha256 does not match, rejects
-  the upload (``UploadCorrupted``) and discards the partial file.
+- A chunk whose crc32 does not match (sha256 uploads), a whole file whose digest does not
+  match, or a BLAKE3 resume whose ``resume_digest`` differs from the held bytes rejects the
+  upload (``UploadCorrupted``) and discards the partial file.
 - The file must open as a project in the layout (``ProjectReader.index_tables``) before it is
   placed; the project uuid is the stem of the declared name, validated with
   ``layout.project_uuid_from_filename`` -- a path-like name (``../x``, ``/etc/passwd``) is

@@ -2,14 +2,16 @@
 
 :meth:`HandoffClient.handoff`, per attempt: opens a channel, asks ``GetUploadStatus`` how
 many bytes the server already holds of this upload (known by the file's name and size), and
-streams the rest in ``chunk_size`` pieces, each with its crc32; the first one carries the
-header and the resume offset. The file's sha256 is computed while streaming, in the thread
-that reads the chunks (after hashing the part the server already holds, on a resume), and
-sent with the last chunk -- no pass over the whole file before the first byte goes out. When
-the server already serves a project of that name, the client hashes the file first and asks
-again with the digest: the same file is "already present", another one ALREADY_EXISTS. A
-resumed upload whose digest does not match (the file changed since the first part was sent)
-starts once more from byte 0.
+streams the rest in ``chunk_size`` pieces; the first one carries the header and the resume
+offset. The digest is BLAKE3 when the server lists it in the status (chunks then carry no
+crc32, and a resume states the BLAKE3 of the part the server holds, which the server checks
+against those bytes), else sha256 with a crc32 per chunk. It is computed while streaming, in
+the thread that reads the chunks (after hashing the part the server already holds, on a
+resume), and sent with the last chunk -- no pass over the whole file before the first byte
+goes out. When the server already serves a project of that name, the client hashes the file
+first and asks again with the digest: the same file is "already present", another one
+ALREADY_EXISTS. A resumed upload whose digest does not match (the file changed since the
+first part was sent) starts once more from byte 0.
 
 While the server is unreachable (UNAVAILABLE and the other transient codes in
 :data:`RETRYABLE`) it waits with capped exponential backoff and tries again -- a robot in the
