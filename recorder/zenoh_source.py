@@ -17,8 +17,9 @@ Start and end of a mission (nothing is lost silently):
 * **drain**: when ``stop`` is set, the subscribers stay declared until samples already in
   flight were delivered -- until no peer is connected any more (a publisher's session that
   closed has delivered everything: zenoh drains its transmit pipeline on close and the link
-  is read in order), or the callbacks were quiet for ``drain_quiet_s``, at most
-  ``drain_max_s``.
+  is read in order) and the callbacks were quiet for ``PEERLESS_QUIET_S``, or the callbacks
+  were quiet for ``drain_quiet_s``, at most ``drain_max_s``. A sample that still arrives
+  after the drain ended is counted as dropped on its topic, never lost silently.
 """
 
 from __future__ import annotations
@@ -51,6 +52,10 @@ _KEY_CACHE_LIMIT = 4096
 DRAIN_QUIET_S = 0.25  # stop draining once no sample arrived for this long
 DRAIN_MAX_S = 1.0  # ... and after this long at most (a robot still publishing)
 _POLL_S = 0.01
+# With no peer left, the samples still in this process's receive pipeline come one callback
+# after the other; a gap this long (far above a slow callback plus a GIL switch under load)
+# means the pipeline is empty.
+PEERLESS_QUIET_S = 0.1
 
 
 class Ingest(Protocol):
@@ -65,7 +70,7 @@ class Ingest(Protocol):
 class TopicCounters:
     msgtype: str
     received: int = 0  # offered and accepted
-    dropped: int = 0  # offered and refused by the ingest
+    dropped: int = 0  # refused by the ingest (queue full), or arrived after the drain ended
     nbytes: int = 0  # payload bytes of accepted messages
     missed: int = 0  # gaps in the publishers' attachment sequence numbers (lost upstream)
 
@@ -188,7 +193,7 @@ class ZenohSource:
             quiet = now - max(self._last_sample, t0)
             if now - t0 >= self.drain_max_s or quiet >= self.drain_quiet_s:
                 break
-            if quiet >= 2 * _POLL_S and not self.peers():
+            if quiet >= PEERLESS_QUIET_S and not self.peers():
                 break
             if stop_waiting is not None and stop_waiting.is_set():
                 break
@@ -235,7 +240,10 @@ class ZenohSource:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            if not self._active or sample.kind != zenoh.SampleKind.PUT:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            if not self._active:
+                self._count_late(str(sample.key_expr))
                 return
             self._last_sample = time.monotonic()
             found = self._lookup(str(sample.key_expr))
@@ -280,6 +288,19 @@ class ZenohSource:
                     self.errors += 1
             except Exception:
                 pass
+
+    def _count_late(self, key: str) -> None:
+        """A sample that arrived after the drain: not stored, so counted as dropped."""
+        found = self._lookup(key)
+        with self._lock:
+            if found is None:
+                self.unparsable += 1
+                return
+            topic, msgtype = found
+            c = self.counters.get(topic)
+            if c is None:
+                c = self.counters[topic] = TopicCounters(msgtype)
+            c.dropped += 1
 
     # ------------------------------------------------------------ discovery
     def list_topics(self, timeout: float = 1.0) -> dict[str, str]:

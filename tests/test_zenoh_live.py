@@ -459,7 +459,7 @@ def test_stop_drains_the_samples_in_flight() -> None:
         source.close()
     assert ready[0]["ready"] is True and ready[0]["peers"]
     assert ready[0]["subscriptions"] == ["0/**"]
-    assert len(ingest.items) == n
+    assert len(ingest.items) == n, source.stats()
     assert source.stats()["/tf"] == {
         "received": n, "dropped": 0, "bytes": sum(e.nbytes for e in ingest.items), "missed": 0
     }  # fmt: skip
