@@ -582,8 +582,11 @@ def server_kill_labels(work: Path, kills: int, seed: int, per_request: int = 3) 
         req = 0
         for _ in range(kills):
             stop = threading.Event()
+            running = threading.Event()
 
-            def writer(start: int, address: str, stop: threading.Event) -> None:
+            def writer(
+                start: int, address: str, stop: threading.Event, running: threading.Event
+            ) -> None:
                 j = start
                 with Client(address, timeout=10) as c:
                     while not stop.is_set():
@@ -595,10 +598,15 @@ def server_kill_labels(work: Path, kills: int, seed: int, per_request: int = 3) 
                         except Exception:
                             return  # the server died under us
                         acked.add(j)
+                        running.set()
                         j += 1
 
-            t = threading.Thread(target=writer, args=(req, address, stop), daemon=True)
+            t = threading.Thread(target=writer, args=(req, address, stop, running), daemon=True)
             t.start()
+            # the kill lands at a seeded moment while labels are being written: on a loaded
+            # machine the first AddLabels can take longer than the whole random delay (the
+            # case then killed an idle server and acknowledged nothing)
+            running.wait(30)
             time.sleep(rng.uniform(0.3, 1.5))
             proc.kill9()
             stop.set()
