@@ -222,10 +222,11 @@ def _header_attrs(gid: Any, stamp_ns: int, frame_id: str, seq: int) -> None:
 
 
 def is_disk_full(err: BaseException) -> bool:
-    """Whether an OSError (from os or from libhdf5 via h5py) means "no space / too large"."""
-    if not isinstance(err, OSError):
+    """Whether an OSError (from os or from libhdf5 via h5py) or a RuntimeError (h5py's error
+    for a failed H5Fflush, errno in its text) means "no space / too large"."""
+    if not isinstance(err, OSError | RuntimeError):
         return False
-    if err.errno in _DISK_FULL_ERRNOS:
+    if isinstance(err, OSError) and err.errno in _DISK_FULL_ERRNOS:
         return True
     text = str(err)
     for match in _ERRNO_RE.finditer(text):

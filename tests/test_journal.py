@@ -450,6 +450,7 @@ def test_a_real_flush_torn_by_libhdf5_keeps_every_flushed_image(tmp_path: Path) 
     done = subprocess.run([sys.executable, str(script), str(path), str(n1), "300"],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert "flush failed" in done.stdout, done.stderr[-500:]
+    assert "flush failed: DiskFullError" in done.stdout  # EFBIG inside H5Fflush is "disk full"
     rng = np.random.default_rng(0)
     want = {str(uuid.UUID(int=i + 1)): rng.integers(0, 256, 1000, np.uint8) for i in range(n1)}
     bare = tmp_path / "bare" / path.name
