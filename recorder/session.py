@@ -505,7 +505,11 @@ class RecordingSession:
             if display is not None:
                 display.start()
                 helpers.append(asyncio.create_task(display.run(stop)))
-            if self.config.duration is not None:
+            # a source that plays exactly the duration itself (the synthetic robot) ends on
+            # its own; a wall-clock timer would cut its last messages when the machine lags
+            if self.config.duration is not None and not all(
+                getattr(src, "plays_duration", False) for src in sources
+            ):
                 helpers.append(asyncio.create_task(self._timer(self.config.duration)))
             for src in sources:
                 tasks.append(asyncio.create_task(self._run_source(src, stop)))

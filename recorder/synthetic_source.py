@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from typing import Any, Protocol
 
@@ -56,6 +57,9 @@ class SyntheticSource:
         self.accepted = 0
         self.dropped = 0
         self.finished = False  # True when every message was handed over
+        # it plays exactly ``duration_s`` of robot time and then ends: the session needs no
+        # wall-clock timer for it
+        self.plays_duration = math.isfinite(self.duration_s)
 
     async def run(self, ingest: Ingest, stop: asyncio.Event) -> None:
         start_ns = self.robot.config.start_ns
