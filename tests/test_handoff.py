@@ -1103,6 +1103,22 @@ async def listed_algorithms(address: str, path: Path) -> list[str]:
     return list(st.digest_algorithms)
 
 
+def test_header_digest_algorithm_rules() -> None:
+    good = layout.file_name(str(uuid_mod.uuid4()))
+    uuid = good[: -len(layout.FILE_SUFFIX)]
+    b3 = blake3.blake3(b"x").hexdigest()
+    assert validate_header(UploadHeader(good, "", 10, "blake3"), 10) == uuid
+    assert validate_header(UploadHeader(good, b3, 10, "blake3", b3), 10) == uuid
+    assert validate_header(UploadHeader(good, "", 10, "sha256"), 10) == uuid
+    for bad, algorithms in (
+        (UploadHeader(good, "", 10, "md5"), ("sha256", "blake3")),
+        (UploadHeader(good, "", 10, "blake3"), ("sha256",)),  # a server without BLAKE3
+        (UploadHeader(good, "", 10, "blake3", "XY" * 32), ("sha256", "blake3")),
+    ):
+        with pytest.raises(InvalidArgument):
+            validate_header(bad, 10, algorithms)
+
+
 def test_new_client_uses_blake3_and_an_old_style_client_still_sha256(
     recording: Path, data: Path, tmp_path: Path
 ) -> None:
