@@ -40,7 +40,7 @@ class FileFacts:
 class HandedOff:
     """What the state file remembers of a recording that reached the server."""
 
-    sha256: str
+    digest: str  # "<algorithm>:<hex>" of what the server verified (e.g. "blake3:...")
     size: int
     mtime_ns: int
     project_uuid: str
@@ -91,7 +91,8 @@ def state_from_json(text: str) -> dict[str, HandedOff]:
             raise ValueError(f"unknown state version {body.get('version')!r}")
         return {
             str(name): HandedOff(
-                sha256=str(rec["sha256"]),
+                # state files written before BLAKE3 hold a bare sha256
+                digest=str(rec["digest"]) if "digest" in rec else f"sha256:{rec['sha256']}",
                 size=int(rec["size"]),
                 mtime_ns=int(rec["mtime_ns"]),
                 project_uuid=str(rec["project_uuid"]),

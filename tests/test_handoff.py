@@ -592,11 +592,14 @@ def test_watch_picks_closed_settled_files_not_handed_off() -> None:
     ]
     previous = {d: FileFacts(d, 20, now - 100, closed=True)}
     assert to_hand_off(seen, {}, previous, now) == [a, d]
-    done = {a: HandedOff("0" * 64, 10, now - 5_000_000_000, "x")}
+    done = {a: HandedOff("sha256:" + "0" * 64, 10, now - 5_000_000_000, "x")}
     assert to_hand_off(seen, done, previous, now) == [d]
-    changed = {a: HandedOff("0" * 64, 9, now - 5_000_000_000, "x")}  # size differs now
+    changed = {a: HandedOff("sha256:" + "0" * 64, 9, now - 5_000_000_000, "x")}  # size differs
     assert to_hand_off(seen, changed, previous, now) == [a, d]
     assert state_from_json(state_to_json(done)) == done
+    old_style = json.dumps({"version": 1, "handed_off": {a: {  # a state file from before BLAKE3
+        "sha256": "1" * 64, "size": 10, "mtime_ns": 5, "project_uuid": "x"}}})
+    assert state_from_json(old_style)[a].digest == "sha256:" + "1" * 64
     with pytest.raises(ValueError):
         state_from_json('{"version": 99, "handed_off": {}}')
     with pytest.raises(ValueError):
@@ -659,6 +662,8 @@ def test_cli_handoff_and_watch_only_closed_recordings(tmp_path: Path, data: Path
             assert summary["bytes"] == first.stat().st_size
             state = state_from_json((robot / ".sensorvault-handoff.json").read_text())
             assert list(state) == [first.name]
+            assert state[first.name].digest == "blake3:" + blake3.blake3(
+                first.read_bytes()).hexdigest()
 
             writer.close()  # the recording is closed now: the next pass takes it, only it
             res = handoff_cli(

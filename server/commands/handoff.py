@@ -285,7 +285,8 @@ async def _watch(
                 continue
             outcomes.append(out)
             facts = by_name[name]
-            state[name] = HandedOff(out.sha256, facts.size, facts.mtime_ns, out.project_uuid)
+            digest = f"{out.digest_algorithm or 'sha256'}:{out.digest or out.sha256}"
+            state[name] = HandedOff(digest, facts.size, facts.mtime_ns, out.project_uuid)
             save_state(folder, state)
             bar.log(_line(out))
         previous = by_name
