@@ -28,16 +28,31 @@ _DCPL.set_obj_track_times(False)
 _DCPL.set_alloc_time(h5d.ALLOC_TIME_EARLY)
 _DCPL.set_fill_time(h5d.FILL_TIME_NEVER)
 _IOV_MAX = 1024
+_PWRITEV_MAX_PART = 32 << 10  # parts this large are written one pwrite each (see pwrite_all)
 
 
 def pwrite_all(fd: int, parts: Sequence[bytes | np.ndarray], offset: int) -> None:
-    """Write ``parts`` back to back at ``offset`` of ``fd`` (pwritev, short writes resumed)."""
+    """Write ``parts`` back to back at ``offset`` of ``fd``; short writes are resumed.
+
+    Runs of small parts go out in one ``pwritev`` each; a part of ``_PWRITEV_MAX_PART`` or more
+    gets a ``pwrite`` of its own. Measured on the benchmark VM (ext4, Linux 6.18): a
+    ``pwritev`` of 80 x 100 KiB buffers into the page cache ran at ~90 MiB/s, the same bytes
+    as 80 ``pwrite`` calls at ~2.6 GiB/s, while ``pwritev`` of 10 KiB buffers was the fastest
+    (~3.6 GiB/s)."""
     views = [v for v in (view(p) for p in parts) if v.nbytes]
     i = 0
     while i < len(views):
-        n = os.pwritev(fd, views[i : i + _IOV_MAX], offset)
+        if len(views[i]) >= _PWRITEV_MAX_PART:
+            n = os.pwrite(fd, views[i], offset)
+            batch = 1
+        else:
+            batch = 1
+            while (batch < _IOV_MAX and i + batch < len(views)
+                   and len(views[i + batch]) < _PWRITEV_MAX_PART):
+                batch += 1
+            n = os.pwritev(fd, views[i : i + batch], offset)
         if n <= 0:
-            raise OSError(f"pwritev wrote {n} bytes")
+            raise OSError(f"pwrite wrote {n} bytes")
         offset += n
         while n and i < len(views):
             size = len(views[i])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import uuid as uuid_mod
 from pathlib import Path
@@ -40,6 +41,27 @@ def test_mutable_payloads_are_copied_immutable_ones_referenced() -> None:
     assert block is not None
     assert block.parts[0].base is not None  # kept by reference, not copied
     assert block.payload == bytes([2, 3, 4, 5, 0, 1, 2, 3, 4])
+
+
+def test_pwrite_all_writes_mixed_part_sizes_back_to_back(tmp_path: Path) -> None:
+    # small parts go out batched in one pwritev, large ones in a pwrite each: the bytes must
+    # land back to back at the offset either way, with empty parts skipped
+    from recorder.h5packed import pwrite_all
+
+    rng = np.random.default_rng(7)
+    sizes = [1, 10 << 10, 0, 100 << 10, 40 << 10, 5, 32 << 10, (32 << 10) - 1, 1 << 20, 3]
+    parts: list[bytes | np.ndarray] = [rng.integers(0, 256, n, dtype=np.uint8) for n in sizes]
+    parts[1] = bytes(parts[1])
+    path = tmp_path / "blob.bin"
+    path.write_bytes(b"x" * 4096)
+    fd = os.open(path, os.O_RDWR)
+    try:
+        pwrite_all(fd, parts, 100)
+    finally:
+        os.close(fd)
+    want = b"".join(bytes(p) for p in parts)
+    got = path.read_bytes()
+    assert got[:100] == b"x" * 100 and got[100:] == want
 
 
 def test_should_pack_only_small_unlabelled_images_when_enabled() -> None:
