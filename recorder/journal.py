@@ -40,6 +40,7 @@ import numpy as np
 
 from recorder import layout as L
 from recorder.errors import RecoverError
+from recorder.fsync import fsync_path
 from recorder.model import CameraIntrinsics, Header, Image, Label, PointCloud, PointField
 
 VERSION: Final = 1
@@ -413,14 +414,6 @@ def read_journal(path: str | os.PathLike[str]) -> Journal:
     return parse(data, os.fspath(path))
 
 
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 class JournalAppender:
     """The open journal of one file being written (owned by its ``ProjectWriter``)."""
 
@@ -430,7 +423,7 @@ class JournalAppender:
         try:
             self._write_all(MAGIC + header_record(header))
             os.fsync(self._fd)
-            _fsync_dir(path.parent)
+            fsync_path(path.parent)
         except BaseException:
             self.close()
             raise

@@ -29,6 +29,7 @@ import numpy as np
 
 from recorder import layout as L
 from recorder.errors import LayoutError, RecoverError, SensorvaultError
+from recorder.fsync import fsync_path
 from recorder.h5lock import H5_LOCK
 from recorder.h5reader import ProjectReader
 from recorder.h5writer import ProjectWriter, open_crash_safe
@@ -46,14 +47,6 @@ from recorder.recover import RecoverResult, _count, _exclusive
 
 _READ_ERRORS = (LayoutError, OSError, KeyError, ValueError, RuntimeError, TypeError)
 _PREAD_MAX = 1 << 30
-
-
-def _fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _check_project(p: Path, journal: Journal, where: Path) -> None:
@@ -83,9 +76,9 @@ def recover_with_journal(p: Path, repair: Callable[[Path], RecoverResult]) -> Re
         result, why = None, f"the repair failed: {err}"
     missing = _missing(p, journal) if result is not None else []
     if result is not None and not missing:
-        _fsync_path(p)
+        fsync_path(p)
         jpath.unlink()
-        _fsync_path(p.parent)
+        fsync_path(p.parent)
         result.journal = "verified"
         result.journal_messages = journal.messages
         result.message += (
@@ -336,7 +329,7 @@ def _rebuild(p: Path, journal: Journal, *, salvage: bool, why: str) -> RecoverRe
                 f.flush()
             finally:
                 f.close()
-        _fsync_path(tmp)
+        fsync_path(tmp)
     except (SensorvaultError, OSError, ValueError, KeyError) as err:
         for stale in (tmp, L.journal_path(tmp)):
             stale.unlink(missing_ok=True)
@@ -351,9 +344,9 @@ def _rebuild(p: Path, journal: Journal, *, salvage: bool, why: str) -> RecoverRe
     try:
         os.link(p, damaged)  # the damaged original keeps a name through the swap
         os.replace(tmp, p)
-        _fsync_path(p.parent)
+        fsync_path(p.parent)
         os.replace(L.journal_path(p), L.journal_path(damaged))
-        _fsync_path(p.parent)
+        fsync_path(p.parent)
     except OSError as err:
         raise RecoverError(f"{p}: cannot put the rebuilt file in place: {err}") from err
     result = RecoverResult(path=os.fspath(p), needed_repair=True, message="")

@@ -58,6 +58,7 @@ from typing import BinaryIO, Protocol
 import blake3
 
 from recorder import layout
+from recorder.fsync import fsync_path
 from server.errors import (
     AlreadyExists,
     FailedPrecondition,
@@ -361,8 +362,8 @@ class IncomingStorage:
         except FileExistsError:
             return False
         part.unlink()
-        _fsync_dir(self.data_dir)
-        _fsync_dir(self.incoming)
+        fsync_path(self.data_dir)
+        fsync_path(self.incoming)
         return True
 
     def remove_stale_parts(self, max_age_s: float, now: float) -> list[str]:
@@ -396,14 +397,6 @@ class IncomingStorage:
         except (OSError, ValueError, KeyError, TypeError):
             return None
         return project_uuid if self.final_path(project_uuid).exists() else None
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 # ---------------------------------------------------------------- sessions
