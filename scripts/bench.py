@@ -178,8 +178,14 @@ def summary_text(folder: Path, info: dict[str, Any], quick: bool, link_prefix: s
         when = runs.get(name, {})
         if when:
             mode = " --quick" if when.get("quick") else ""
+            where = ""
+            if when.get("workdir"):
+                mode += f" --only {name} --workdir {when['workdir']}"
+                where = f", outputs in {when['workdir']}" + (
+                    " (tmpfs: no disk below)" if str(when["workdir"]).startswith("/dev/shm")
+                    else "")
             lines += [f"*{name}: run {when['at']}, {when['seconds'] / 60:.1f} min "
-                      f"(`python scripts/bench.py{mode}`)*", ""]
+                      f"(`python scripts/bench.py{mode}`){where}*", ""]
         for t in present:
             lines += [(folder / f"{t}.md").read_text().rstrip(), ""]
         for p in plots:
@@ -271,7 +277,8 @@ def main(argv: list[str] | None = None) -> int:
         done[name] = (tables, plots)
         elapsed = time.perf_counter() - t0
         runs[name] = {"at": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-                      "seconds": round(elapsed, 1), "quick": args.quick}
+                      "seconds": round(elapsed, 1), "quick": args.quick,
+                      "workdir": str(args.workdir) if args.workdir else None}
         print(f"[{name}] {elapsed:.1f} s", flush=True)
     seconds = time.perf_counter() - started
     info["load_average_after"] = os.getloadavg()[0]
