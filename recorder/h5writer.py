@@ -1206,23 +1206,6 @@ def discard_changes(f: h5py.File) -> None:
         os.close(null)
 
 
-def _append_rows(ds: h5py.Dataset, rows: np.ndarray) -> bool:
-    """Grow a resizable 1-D table of ``rows``' dtype in place and write only ``rows``;
-    False (nothing done) when the table cannot grow (contiguous, fixed size, other dtype).
-
-    Crash safety as for the rest of add_labels_to_file: the new extent is metadata, which
-    reaches the disk only at the final flush; the rows land in fresh chunks or in the unused
-    tail of the last chunk, beyond the extent the file on disk still records.
-    """
-    if ds.ndim != 1 or ds.chunks is None or ds.maxshape[0] is not None or ds.dtype != rows.dtype:
-        return False
-    n = int(ds.shape[0])
-    if rows.size:
-        ds.resize((n + rows.size,))
-        ds[n:] = rows
-    return True
-
-
 def add_labels_to_file(
     path: str | os.PathLike[str], data_uuid: str, labels: Sequence[Label]
 ) -> str:
