@@ -546,8 +546,12 @@ def test_path_like_names_and_digests_cannot_escape_the_data_folder(
     async def main() -> None:
         async with serving(data) as srv:
             for name in names:
-                code, _ = await rejected(srv.address, chunks_of(recording, name=name))
+                # the header alone: the server refuses it on arrival, and a client still
+                # streaming data chunks into the closed stream could see INTERNAL instead,
+                # with no upload record to ask for the reason (the name is refused)
+                code, details = await rejected(srv.address, chunks_of(recording, name=name)[:1])
                 assert code == grpc.StatusCode.INVALID_ARGUMENT, name
+                assert "upload name must be '<uuid>.h5'" in details, (name, details)
                 if not name:
                     continue  # an empty name in GetUploadStatus means "not given"
                 async with grpc.aio.insecure_channel(srv.address) as ch:
