@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import bagmaker as bm
 
 from recorder import ros_types as rt
+from recorder.fsync import fsync_path
 
 NS = 1_000_000_000
 T0 = 1_700_000_000 * NS
@@ -116,11 +117,7 @@ def make_lero_bag(path: Path, seconds: float) -> dict[str, float]:
 def _fsync_tree(path: Path) -> None:
     files = [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
     for p in files:
-        fd = os.open(p, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        fsync_path(p)
 
 
 REPO = Path(__file__).resolve().parents[1]

@@ -35,6 +35,7 @@ import numpy as np
 from bench_report import Plot, Series, Spread, Table, markdown, save_table
 
 from recorder import layout
+from recorder.fsync import fsync_path
 from recorder.h5writer import ProjectWriter
 from recorder.model import Header, Image
 
@@ -92,14 +93,6 @@ def images_of(messages: Messages) -> list[Image]:
         )
         for i, m in enumerate(messages)
     ]
-
-
-def _fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 # ---------------------------------------------------------------- writers
@@ -164,7 +157,7 @@ def rosbags_mcap(folder: Path, msgs: Messages, _: list[Image]) -> tuple[float, f
         busy += clock() - t
     w.close()
     for p in out.iterdir():
-        _fsync_path(p)
+        fsync_path(p)
     return busy, clock() - t_run
 
 
