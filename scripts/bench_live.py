@@ -19,7 +19,10 @@ A rate passes when every published message was received and stored (no drop in t
 no sequence gap upstream). The two sinks run side by side: at each rate ours, then the MCAP
 sink, and each stops climbing at its first failure. The offered rate is checked too:
 ``publish MiB/s`` is what the simulator achieved (on 2 cores the publisher competes with the
-sink for CPU).
+sink for CPU), and a rate whose simulator published less than 95 % of the offered image
+MiB/s is not a pass ("no drops, publisher behind"): the sink was not offered that rate.
+
+The ladder keeps Lero's 640x480 rgb8 images and adds cameras (see :func:`ladder`).
 
 Each ladder runs once per storage: ``disk`` (the benchmark's work folder, the disk a robot
 would record to) and ``tmpfs`` (``/dev/shm``: no disk below, so the software's own limit).
@@ -29,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import signal
@@ -47,13 +51,20 @@ from bench_report import Table
 
 MIB = 1 << 20
 LERO_MIB_S = 3 * 15 * 640 * 480 * 3 / MIB
+PACED_SHARE = 0.95  # a rate counts only if the simulator published >= 95 % of its images' MiB/s
 
 
 def ladder(multiple: float) -> tuple[int, float, int, int]:
-    """(cameras, Hz, width, height) for ``multiple`` x the Lero image load."""
+    """(cameras, Hz, width, height) for ``multiple`` x the Lero image load.
+
+    Lero's own images (640x480 rgb8) throughout: up to 2 x the three cameras run faster (up
+    to 30 Hz), above that more cameras at <= 30 Hz carry the load (5 x: 8 cameras x 28.1 Hz).
+    Images per second = 45 x ``multiple`` exactly.
+    """
     if multiple <= 2:
         return 3, 15.0 * multiple, 640, 480
-    return 3, 15.0 * multiple / 4, 1280, 960  # 4 x the pixels of 640x480
+    cameras = math.ceil(1.5 * multiple)
+    return cameras, 45.0 * multiple / cameras, 640, 480
 
 
 def _free_port() -> int:
@@ -211,7 +222,16 @@ def run_rate(sink: str, multiple: float, seconds: float, base: Path) -> dict[str
         "lost": lost + dropped,
         "queue_peak_mib": rec.get("queue_high_water_bytes", 0) / MIB,
         "ok": lost == 0 and dropped == 0 and stored_ok,
+        # A publisher that fell behind offered less than the rate claims: not a pass.
+        "paced": published["bytes"] / MIB / max(published["elapsed_s"], 1e-9)
+        >= PACED_SHARE * image_mib,
     }
+
+
+def _verdict(r: dict[str, Any]) -> str:
+    if not r["ok"]:
+        return "no"
+    return "yes" if r["paced"] else "no drops, publisher behind"
 
 
 def disk_probe(folder: Path, mib: int = 256) -> float:
@@ -278,10 +298,10 @@ def run(
                     r = run_rate(sink, m, seconds, base)
                     table.add(storage, sink, m, r["config"], r["offered_mib_s"],
                               r["published_mib_s"], r["max_late_s"], r["published"], r["lost"],
-                              r["queue_peak_mib"], "yes" if r["ok"] else "no")
+                              r["queue_peak_mib"], _verdict(r))
                     log(f"  live {storage} {sink} {m:g} x: published "
                         f"{r['published_mib_s']:.0f} MiB/s, lost {r['lost']}")
-                    if r["ok"]:
+                    if r["ok"] and r["paced"]:
                         best[sink] = m
                     else:
                         failed.add(sink)

@@ -18,6 +18,7 @@ sys.path.insert(0, str(SCRIPTS))
 
 import bench  # noqa: E402
 import bench_fig4  # noqa: E402
+import bench_live  # noqa: E402
 from bench_report import Spread, Table, markdown  # noqa: E402
 
 
@@ -99,3 +100,17 @@ def test_quick_run_writes_every_table(tmp_path: Path) -> None:
     summary = (out / "SUMMARY.md").read_text()
     assert "Machine:" in summary and "### Write throughput" in summary
     assert not list(tmp_path.glob("bench_*")), "scratch folders left behind"
+
+
+@pytest.mark.parametrize("multiple", [0.5, 1, 2, 3, 5, 7, 8, 10, 12])
+def test_live_ladder_keeps_lero_images_and_scales_images_per_second(multiple: float) -> None:
+    cameras, hz, width, height = bench_live.ladder(multiple)
+    assert (width, height) == (640, 480)
+    assert cameras * hz == pytest.approx(45.0 * multiple)
+    assert cameras >= 3 and hz <= 30.0
+
+
+def test_live_rate_without_drops_counts_only_when_the_publisher_kept_pace() -> None:
+    assert bench_live._verdict({"ok": True, "paced": True}) == "yes"
+    assert bench_live._verdict({"ok": True, "paced": False}) == "no drops, publisher behind"
+    assert bench_live._verdict({"ok": False, "paced": True}) == "no"
