@@ -5,6 +5,7 @@ costs the messages of earlier flushes."""
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import random
 import shutil
@@ -19,6 +20,7 @@ import pytest
 
 from recorder import journal as J
 from recorder import layout as L
+from recorder.cli import main as cli_main
 from recorder.errors import RecoverError
 from recorder.h5reader import ProjectReader
 from recorder.h5writer import ProjectWriter
@@ -324,6 +326,24 @@ def test_a_complete_repair_is_verified_and_the_journal_removed(tmp_path: Path) -
     assert not L.journal_path(m.path).exists()
     assert m.kept(m.path) == (len(m.flushed), m.flushed_tf)
     assert not list(tmp_path.glob("*" + L.DAMAGED_SUFFIX))
+
+
+def test_info_tells_a_journal_lies_beside_a_killed_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    m = Mission(tmp_path)
+    m.write(4)
+    m.flush()
+    m.kill()
+    assert cli_main(["info", str(m.path), "--json"]) == 0
+    before = json.loads(capsys.readouterr().out)
+    assert before["journal"] is True and before["closed_cleanly"] is False
+    assert cli_main(["info", str(m.path)]) == 0
+    assert "its journal lies beside it" in capsys.readouterr().out
+    assert L.journal_path(m.path).exists()  # info only reads
+    recover(m.path)
+    assert cli_main(["info", str(m.path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["journal"] is False
 
 
 def test_a_leftover_journal_of_a_cleanly_closed_file_is_removed(tmp_path: Path) -> None:

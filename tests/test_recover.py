@@ -497,6 +497,7 @@ def test_recover_and_info_commands(tmp_path: Path, capsys: pytest.CaptureFixture
     assert cli_main(["info", str(path), "--json"]) == 0
     before = json.loads(capsys.readouterr().out)
     assert before["closed_cleanly"] is False and before["recovered"] is False
+    assert before["journal"] is False  # this writer ran without its journal
     assert before["summary_tables"] is False
     assert cli_main(["recover", str(path), "--json"]) == 0
     rec = json.loads(capsys.readouterr().out)

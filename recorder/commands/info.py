@@ -43,8 +43,13 @@ def _iso(ns: int | None) -> str | None:
     return datetime.fromtimestamp(ns / 1e9, tz=UTC).isoformat(timespec="milliseconds")
 
 
-def describe(summary: Summary, *, recovered: bool = False) -> dict[str, Any]:
-    """Everything ``info`` prints, as a JSON-ready dict (pure: no file access)."""
+def describe(
+    summary: Summary, *, recovered: bool = False, journal: bool = False
+) -> dict[str, Any]:
+    """Everything ``info`` prints, as a JSON-ready dict (pure: no file access).
+
+    ``journal``: whether the writer's sidecar journal (``<file>.journal``) lies beside the
+    file: the file is being written, or its writer died and ``recover`` should run."""
     info = summary.info
     stamps: list[np.ndarray] = []
     for table in (summary.images, summary.pointclouds):
@@ -71,6 +76,7 @@ def describe(summary: Summary, *, recovered: bool = False) -> dict[str, Any]:
         "part": info.part,
         "closed_cleanly": info.closed_cleanly,
         "recovered": recovered,
+        "journal": journal,
         "summary_tables": summary.from_summary_tables,
         "counts": {
             "images": len(summary.images),
@@ -94,6 +100,15 @@ def describe(summary: Summary, *, recovered: bool = False) -> dict[str, Any]:
     }
 
 
+def _journal_text(closed_cleanly: bool) -> str:
+    if closed_cleanly:
+        return "; a leftover journal lies beside it (sensorvault recover removes it)"
+    return (
+        "; its journal lies beside it: being written, or run sensorvault recover "
+        "(it uses the journal)"
+    )
+
+
 def format_text(d: dict[str, Any]) -> str:
     c = d["counts"]
     lines = [
@@ -101,7 +116,8 @@ def format_text(d: dict[str, Any]) -> str:
         f"mission   {d['mission'] or '-'} part {d['part']}",
         "state     "
         + ("closed cleanly" if d["closed_cleanly"] else "NOT closed cleanly")
-        + (", recovered" if d["recovered"] else ""),
+        + (", recovered" if d["recovered"] else "")
+        + (_journal_text(d["closed_cleanly"]) if d.get("journal") else ""),
         f"data      {c['images']} images, {c['pointclouds']} point clouds, "
         f"{c['cameraintrinsics']} camera intrinsics, {c['labels']} labels",
         f"tf        {c['transforms']} transforms in {c['tf_series']} tf + "
@@ -127,6 +143,6 @@ def run(args: argparse.Namespace) -> int:
     with ProjectReader(args.file) as reader:
         summary = reader.index_tables()
         recovered = bool(reader.root_attr(L.ATTR_RECOVERED, False))
-    d = describe(summary, recovered=recovered)
+    d = describe(summary, recovered=recovered, journal=L.journal_path(args.file).exists())
     print(json.dumps(d, indent=2, sort_keys=True) if args.json else format_text(d))
     return 0
