@@ -76,3 +76,35 @@ class UploadResponse(_message.Message):
     already_present: bool
     received_bytes: int
     def __init__(self, project: _Optional[_Union[_meta_pb2.ProjectSummary, _Mapping]] = ..., already_present: _Optional[bool] = ..., received_bytes: _Optional[int] = ...) -> None: ...
+
+class BulkOpenRequest(_message.Message):
+    __slots__ = ("header", "offset")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    OFFSET_FIELD_NUMBER: _ClassVar[int]
+    header: UploadHeader
+    offset: int
+    def __init__(self, header: _Optional[_Union[UploadHeader, _Mapping]] = ..., offset: _Optional[int] = ...) -> None: ...
+
+class BulkOpenResponse(_message.Message):
+    __slots__ = ("port", "ticket", "expires_in_seconds", "tls", "done")
+    PORT_FIELD_NUMBER: _ClassVar[int]
+    TICKET_FIELD_NUMBER: _ClassVar[int]
+    EXPIRES_IN_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    TLS_FIELD_NUMBER: _ClassVar[int]
+    DONE_FIELD_NUMBER: _ClassVar[int]
+    port: int
+    ticket: bytes
+    expires_in_seconds: float
+    tls: bool
+    done: UploadResponse
+    def __init__(self, port: _Optional[int] = ..., ticket: _Optional[bytes] = ..., expires_in_seconds: _Optional[float] = ..., tls: _Optional[bool] = ..., done: _Optional[_Union[UploadResponse, _Mapping]] = ...) -> None: ...
+
+class BulkCommitRequest(_message.Message):
+    __slots__ = ("ticket", "sha256", "digest")
+    TICKET_FIELD_NUMBER: _ClassVar[int]
+    SHA256_FIELD_NUMBER: _ClassVar[int]
+    DIGEST_FIELD_NUMBER: _ClassVar[int]
+    ticket: bytes
+    sha256: str
+    digest: str
+    def __init__(self, ticket: _Optional[bytes] = ..., sha256: _Optional[str] = ..., digest: _Optional[str] = ...) -> None: ...

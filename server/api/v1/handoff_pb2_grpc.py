@@ -44,6 +44,16 @@ class HandoffServiceStub:
                 request_serializer=server_dot_api_dot_v1_dot_handoff__pb2.UploadChunk.SerializeToString,
                 response_deserializer=server_dot_api_dot_v1_dot_handoff__pb2.UploadResponse.FromString,
                 _registered_method=True)
+        self.OpenBulk = channel.unary_unary(
+                '/sensorvault.v1.HandoffService/OpenBulk',
+                request_serializer=server_dot_api_dot_v1_dot_handoff__pb2.BulkOpenRequest.SerializeToString,
+                response_deserializer=server_dot_api_dot_v1_dot_handoff__pb2.BulkOpenResponse.FromString,
+                _registered_method=True)
+        self.CommitBulk = channel.unary_unary(
+                '/sensorvault.v1.HandoffService/CommitBulk',
+                request_serializer=server_dot_api_dot_v1_dot_handoff__pb2.BulkCommitRequest.SerializeToString,
+                response_deserializer=server_dot_api_dot_v1_dot_handoff__pb2.UploadResponse.FromString,
+                _registered_method=True)
 
 
 class HandoffServiceServicer:
@@ -63,6 +73,19 @@ class HandoffServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def OpenBulk(self, request, context):
+        """Bulk transfer: a ticket for a side connection, then the commit once its bytes arrived.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def CommitBulk(self, request, context):
+        """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_HandoffServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -74,6 +97,16 @@ def add_HandoffServiceServicer_to_server(servicer, server):
             'Upload': grpc.stream_unary_rpc_method_handler(
                     servicer.Upload,
                     request_deserializer=server_dot_api_dot_v1_dot_handoff__pb2.UploadChunk.FromString,
+                    response_serializer=server_dot_api_dot_v1_dot_handoff__pb2.UploadResponse.SerializeToString,
+            ),
+            'OpenBulk': grpc.unary_unary_rpc_method_handler(
+                    servicer.OpenBulk,
+                    request_deserializer=server_dot_api_dot_v1_dot_handoff__pb2.BulkOpenRequest.FromString,
+                    response_serializer=server_dot_api_dot_v1_dot_handoff__pb2.BulkOpenResponse.SerializeToString,
+            ),
+            'CommitBulk': grpc.unary_unary_rpc_method_handler(
+                    servicer.CommitBulk,
+                    request_deserializer=server_dot_api_dot_v1_dot_handoff__pb2.BulkCommitRequest.FromString,
                     response_serializer=server_dot_api_dot_v1_dot_handoff__pb2.UploadResponse.SerializeToString,
             ),
     }
@@ -130,6 +163,60 @@ class HandoffService:
             target,
             '/sensorvault.v1.HandoffService/Upload',
             server_dot_api_dot_v1_dot_handoff__pb2.UploadChunk.SerializeToString,
+            server_dot_api_dot_v1_dot_handoff__pb2.UploadResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def OpenBulk(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/sensorvault.v1.HandoffService/OpenBulk',
+            server_dot_api_dot_v1_dot_handoff__pb2.BulkOpenRequest.SerializeToString,
+            server_dot_api_dot_v1_dot_handoff__pb2.BulkOpenResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def CommitBulk(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/sensorvault.v1.HandoffService/CommitBulk',
+            server_dot_api_dot_v1_dot_handoff__pb2.BulkCommitRequest.SerializeToString,
             server_dot_api_dot_v1_dot_handoff__pb2.UploadResponse.FromString,
             options,
             channel_credentials,
