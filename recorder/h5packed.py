@@ -1,9 +1,9 @@
 """HDF5 I/O of the packed small-image store (``recorder.layout``, packed small images).
 
 Writer side: :func:`append_block` stores one :class:`recorder.packing.PackedBlock` (its new
-strings, a contiguous payload dataset written with one pwritev, its index rows). Reader side:
-:class:`PackedImages` loads the index and strings once and returns rows and payloads by uuid.
-Call everything under :data:`recorder.h5lock.H5_LOCK`.
+strings, a contiguous payload dataset written with a few large pwrite calls, its index
+rows). Reader side: :class:`PackedImages` loads the index and strings once and returns rows
+and payloads by uuid. Call everything under :data:`recorder.h5lock.H5_LOCK`.
 """
 
 from __future__ import annotations
@@ -21,47 +21,60 @@ from recorder.packing import PackedBlock, summary_rows, view
 
 # Payload blocks: contiguous, file space allocated when the dataset is created and never
 # filled by libhdf5, so the payloads can be written straight to their place in the file with
-# one gathering pwritev (no copy into a block buffer first). libhdf5 never caches or writes
+# pwrite (see pwrite_all). libhdf5 never caches or writes
 # raw data of a dataset nobody H5Dwrites.
 _DCPL = h5p.create(h5p.DATASET_CREATE)
 _DCPL.set_obj_track_times(False)
 _DCPL.set_alloc_time(h5d.ALLOC_TIME_EARLY)
 _DCPL.set_fill_time(h5d.FILL_TIME_NEVER)
-_IOV_MAX = 1024
-_PWRITEV_MAX_PART = 32 << 10  # parts this large are written one pwrite each (see pwrite_all)
+_PWRITE_ALONE = 32 << 10  # parts this large are written one pwrite each (see pwrite_all)
+_STAGING_BYTES = 1 << 20  # smaller parts are copied into a staging buffer of this size
+_staging: bytearray | None = None  # allocated at first use; calls are under H5_LOCK
 
 
 def pwrite_all(fd: int, parts: Sequence[bytes | np.ndarray], offset: int) -> None:
     """Write ``parts`` back to back at ``offset`` of ``fd``; short writes are resumed.
 
-    Runs of small parts go out in one ``pwritev`` each; a part of ``_PWRITEV_MAX_PART`` or more
-    gets a ``pwrite`` of its own. Measured on the benchmark VM (ext4, Linux 6.18): a
-    ``pwritev`` of 80 x 100 KiB buffers into the page cache ran at ~90 MiB/s, the same bytes
-    as 80 ``pwrite`` calls at ~2.6 GiB/s, while ``pwritev`` of 10 KiB buffers was the fastest
-    (~3.6 GiB/s)."""
+    A part of ``_PWRITE_ALONE`` or more gets a ``pwrite`` of its own, straight from its
+    buffer; runs of smaller parts are copied into one reused 1 MiB staging buffer and written
+    with one ``pwrite`` per MiB. Measured on the benchmark VM (ext4 in the page cache, Linux
+    6.18, 250 MiB of 10 KiB parts in 8 MiB blocks, 5 interleaved runs): one ``pwritev`` of
+    the ~800 parts of a block ran at a median 0.47 GiB/s (0.07-2.67), copy + ``pwrite`` per
+    MiB at 2.51 GiB/s (2.08-2.68); on tmpfs 2.07 vs 2.06 GiB/s. A ``pwritev`` of 100 KiB
+    buffers had been slower still (~90 MiB/s), hence the ``pwrite`` per large part."""
+    global _staging
     views = [v for v in (view(p) for p in parts) if v.nbytes]
     i = 0
     while i < len(views):
-        if len(views[i]) >= _PWRITEV_MAX_PART:
-            n = os.pwrite(fd, views[i], offset)
-            batch = 1
-        else:
-            batch = 1
-            while (batch < _IOV_MAX and i + batch < len(views)
-                   and len(views[i + batch]) < _PWRITEV_MAX_PART):
-                batch += 1
-            n = os.pwritev(fd, views[i : i + batch], offset)
+        v = views[i]
+        if v.nbytes >= _PWRITE_ALONE:
+            _pwrite_full(fd, v, offset)
+            offset += v.nbytes
+            i += 1
+            continue
+        if _staging is None:
+            _staging = bytearray(_STAGING_BYTES)
+        stage = memoryview(_staging)
+        pos = 0
+        while i < len(views) and views[i].nbytes < _PWRITE_ALONE:
+            n = views[i].nbytes
+            if pos + n > _STAGING_BYTES:
+                break
+            stage[pos : pos + n] = views[i]
+            pos += n
+            i += 1
+        _pwrite_full(fd, stage[:pos], offset)
+        offset += pos
+
+
+def _pwrite_full(fd: int, data: memoryview, offset: int) -> None:
+    """pwrite all of ``data`` at ``offset``, resuming short writes."""
+    while data.nbytes:
+        n = os.pwrite(fd, data, offset)
         if n <= 0:
             raise OSError(f"pwrite wrote {n} bytes")
+        data = data[n:]
         offset += n
-        while n and i < len(views):
-            size = len(views[i])
-            if n >= size:
-                n -= size
-                i += 1
-            else:
-                views[i] = views[i][n:]
-                n = 0
 
 
 def _extendible(grp: h5py.Group, name: str, dtype: np.dtype) -> h5py.Dataset:

@@ -284,8 +284,10 @@ def _tables(
     ratios.notes += [
         "ours = the recorder's default, what `sensorvault record` / `import` write "
         "(`layout.DEFAULT_PACK_BELOW` = 256 KiB): images below 256 KiB go to the packed "
-        "small-image store (`sensorvault/packed/images`: 8 MiB blocks written straight from the "
-        "message buffers with one pwritev each, ~10 us of Python per image), 256 KiB and up get "
+        "small-image store (`sensorvault/packed/images`: 8 MiB blocks; parts >= 32 KiB written "
+        "straight from the message buffers with a pwrite each, smaller ones copied into a 1 MiB "
+        "staging buffer written with one pwrite per MiB; ~10 us of Python per image), 256 KiB "
+        "and up get "
         "SEEREP's group per message; ours SEEREP only = `--pack-below 0`, a group at every size",
         "a SEEREP group (group + 10 attributes + `rawdata` dataset) costs ~150 us of libhdf5 per "
         "message even with direct libhdf5 calls (recorder/h5capi.py; profiled: group ~15 us, "

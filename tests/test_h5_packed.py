@@ -6,6 +6,7 @@ import os
 import subprocess
 import uuid as uuid_mod
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -44,8 +45,8 @@ def test_mutable_payloads_are_copied_immutable_ones_referenced() -> None:
 
 
 def test_pwrite_all_writes_mixed_part_sizes_back_to_back(tmp_path: Path) -> None:
-    # small parts go out batched in one pwritev, large ones in a pwrite each: the bytes must
-    # land back to back at the offset either way, with empty parts skipped
+    # small parts go out copied into a staging buffer, large ones in a pwrite each: the bytes
+    # must land back to back at the offset either way, with empty parts skipped
     from recorder.h5packed import pwrite_all
 
     rng = np.random.default_rng(7)
@@ -62,6 +63,38 @@ def test_pwrite_all_writes_mixed_part_sizes_back_to_back(tmp_path: Path) -> None
     want = b"".join(bytes(p) for p in parts)
     got = path.read_bytes()
     assert got[:100] == b"x" * 100 and got[100:] == want
+
+
+def test_pwrite_all_stages_runs_longer_than_its_buffer_and_resumes_short_writes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # 2.5 MiB of odd-sized small parts (several staging buffers' worth, split between parts)
+    # around one large part, through a pwrite that writes at most 7000 bytes per call
+    from recorder import h5packed
+
+    rng = np.random.default_rng(11)
+    sizes = [int(n) for n in rng.integers(1, 32 << 10, 150)]
+    sizes.insert(70, 200 << 10)
+    parts: list[bytes | np.ndarray] = [bytes(rng.integers(0, 256, n, dtype=np.uint8))
+                                       for n in sizes]
+    real = os.pwrite
+    calls = []
+
+    def short(fd: int, data: Any, offset: int) -> int:
+        calls.append(len(data))
+        return real(fd, memoryview(data)[:7000], offset)
+
+    monkeypatch.setattr(h5packed.os, "pwrite", short)
+    path = tmp_path / "blob.bin"
+    path.write_bytes(b"")
+    fd = os.open(path, os.O_RDWR)
+    try:
+        h5packed.pwrite_all(fd, parts, 3)
+    finally:
+        os.close(fd)
+    assert path.read_bytes() == b"\0" * 3 + b"".join(bytes(p) for p in parts)
+    assert max(calls) <= h5packed._STAGING_BYTES  # small parts went out via the buffer
+    assert max(calls) > 32 << 10
 
 
 def test_should_pack_only_small_unlabelled_images_when_enabled() -> None:
