@@ -160,3 +160,9 @@ class Result(_message.Message):
     pointcloud: PointCloudPayload
     intrinsics: CameraIntrinsics
     def __init__(self, uuid: _Optional[str] = ..., project: _Optional[str] = ..., type: _Optional[_Union[_common_pb2.DataType, str]] = ..., stamp: _Optional[_Union[_common_pb2.Timestamp, _Mapping]] = ..., stamp_ns: _Optional[int] = ..., frame_id: _Optional[str] = ..., labels: _Optional[_Iterable[_Union[_common_pb2.Label, _Mapping]]] = ..., extent: _Optional[_Union[Extent, _Mapping]] = ..., missing_tf: _Optional[bool] = ..., intrinsics_uuid: _Optional[str] = ..., image: _Optional[_Union[ImagePayload, _Mapping]] = ..., pointcloud: _Optional[_Union[PointCloudPayload, _Mapping]] = ..., intrinsics: _Optional[_Union[CameraIntrinsics, _Mapping]] = ...) -> None: ...
+
+class ResultBatch(_message.Message):
+    __slots__ = ("results",)
+    RESULTS_FIELD_NUMBER: _ClassVar[int]
+    results: _containers.RepeatedCompositeFieldContainer[Result]
+    def __init__(self, results: _Optional[_Iterable[_Union[Result, _Mapping]]] = ...) -> None: ...

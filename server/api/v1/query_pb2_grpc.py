@@ -49,6 +49,21 @@ class QueryServiceStub:
                 request_serializer=server_dot_api_dot_v1_dot_query__pb2.Query.SerializeToString,
                 response_deserializer=server_dot_api_dot_v1_dot_query__pb2.Result.FromString,
                 _registered_method=True)
+        self.QueryBatched = channel.unary_stream(
+                '/sensorvault.v1.QueryService/QueryBatched',
+                request_serializer=server_dot_api_dot_v1_dot_query__pb2.Query.SerializeToString,
+                response_deserializer=server_dot_api_dot_v1_dot_query__pb2.ResultBatch.FromString,
+                _registered_method=True)
+        self.QueryImagesBatched = channel.unary_stream(
+                '/sensorvault.v1.QueryService/QueryImagesBatched',
+                request_serializer=server_dot_api_dot_v1_dot_query__pb2.Query.SerializeToString,
+                response_deserializer=server_dot_api_dot_v1_dot_query__pb2.ResultBatch.FromString,
+                _registered_method=True)
+        self.QueryPointCloudsBatched = channel.unary_stream(
+                '/sensorvault.v1.QueryService/QueryPointCloudsBatched',
+                request_serializer=server_dot_api_dot_v1_dot_query__pb2.Query.SerializeToString,
+                response_deserializer=server_dot_api_dot_v1_dot_query__pb2.ResultBatch.FromString,
+                _registered_method=True)
 
 
 class QueryServiceServicer:
@@ -73,6 +88,26 @@ class QueryServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def QueryBatched(self, request, context):
+        """The same results as the three rpcs above, in the same order, several per message: far
+        less per-result overhead. Servers without them answer UNIMPLEMENTED (clients fall back).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def QueryImagesBatched(self, request, context):
+        """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def QueryPointCloudsBatched(self, request, context):
+        """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_QueryServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -90,6 +125,21 @@ def add_QueryServiceServicer_to_server(servicer, server):
                     servicer.QueryPointClouds,
                     request_deserializer=server_dot_api_dot_v1_dot_query__pb2.Query.FromString,
                     response_serializer=server_dot_api_dot_v1_dot_query__pb2.Result.SerializeToString,
+            ),
+            'QueryBatched': grpc.unary_stream_rpc_method_handler(
+                    servicer.QueryBatched,
+                    request_deserializer=server_dot_api_dot_v1_dot_query__pb2.Query.FromString,
+                    response_serializer=server_dot_api_dot_v1_dot_query__pb2.ResultBatch.SerializeToString,
+            ),
+            'QueryImagesBatched': grpc.unary_stream_rpc_method_handler(
+                    servicer.QueryImagesBatched,
+                    request_deserializer=server_dot_api_dot_v1_dot_query__pb2.Query.FromString,
+                    response_serializer=server_dot_api_dot_v1_dot_query__pb2.ResultBatch.SerializeToString,
+            ),
+            'QueryPointCloudsBatched': grpc.unary_stream_rpc_method_handler(
+                    servicer.QueryPointCloudsBatched,
+                    request_deserializer=server_dot_api_dot_v1_dot_query__pb2.Query.FromString,
+                    response_serializer=server_dot_api_dot_v1_dot_query__pb2.ResultBatch.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -173,6 +223,87 @@ class QueryService:
             '/sensorvault.v1.QueryService/QueryPointClouds',
             server_dot_api_dot_v1_dot_query__pb2.Query.SerializeToString,
             server_dot_api_dot_v1_dot_query__pb2.Result.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def QueryBatched(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_stream(
+            request,
+            target,
+            '/sensorvault.v1.QueryService/QueryBatched',
+            server_dot_api_dot_v1_dot_query__pb2.Query.SerializeToString,
+            server_dot_api_dot_v1_dot_query__pb2.ResultBatch.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def QueryImagesBatched(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_stream(
+            request,
+            target,
+            '/sensorvault.v1.QueryService/QueryImagesBatched',
+            server_dot_api_dot_v1_dot_query__pb2.Query.SerializeToString,
+            server_dot_api_dot_v1_dot_query__pb2.ResultBatch.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def QueryPointCloudsBatched(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_stream(
+            request,
+            target,
+            '/sensorvault.v1.QueryService/QueryPointCloudsBatched',
+            server_dot_api_dot_v1_dot_query__pb2.Query.SerializeToString,
+            server_dot_api_dot_v1_dot_query__pb2.ResultBatch.FromString,
             options,
             channel_credentials,
             insecure,
