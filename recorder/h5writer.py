@@ -63,6 +63,7 @@ from recorder.journal import (
     intrinsics_record,
     labels_record,
     pointcloud_record,
+    stats_record,
     tf_record,
 )
 from recorder.model import CameraIntrinsics, Header, Image, Label, PointCloud, Transform
@@ -1085,13 +1086,16 @@ class ProjectWriter:
         self._label_rows.extend(label_rows(uid, kind, labels))
 
     # ------------------------------------------------------------ flush / close
-    def flush(self) -> None:
-        """Make everything written so far durable: raw data, pending tf rows, metadata."""
+    def flush(self, stats: dict[str, Any] | None = None) -> None:
+        """Make everything written so far durable: raw data, pending tf rows, metadata.
+
+        ``stats``: the session's counters so far (as for :meth:`close`); journaled, so a
+        file recovered after a crash keeps them."""
         with H5_LOCK:
             self._ensure_open()
-            self._guard("flush", self._flush_locked)
+            self._guard("flush", lambda: self._flush_locked(stats))
 
-    def _flush_locked(self) -> None:
+    def _flush_locked(self, stats: dict[str, Any] | None = None) -> None:
         tf_records = self._journal_tf()  # before the pending rows are written (and cleared)
         self._write_pending_packed()
         self._write_pending_tf()
@@ -1106,6 +1110,8 @@ class ProjectWriter:
             self._jpending = []
             records.extend(self._journal_blocks())
             records.extend(tf_records)
+            if stats is not None:
+                records.append(stats_record(stats))
             self._journal.append(records)
 
     def _journal_tf(self) -> list[bytes]:

@@ -43,7 +43,8 @@ from recorder.errors import RecoverError
 from recorder.fsync import fsync_path
 from recorder.model import CameraIntrinsics, Header, Image, Label, PointCloud, PointField
 
-VERSION: Final = 1
+VERSION: Final = 2  # 2 added K_STATS (a version-1 reader refuses it instead of misreading)
+READS: Final = (1, 2)
 MAGIC: Final = b"SVJRNL" + struct.pack("<H", VERSION)
 _MAGIC_STEM: Final = MAGIC[:6]
 
@@ -54,6 +55,7 @@ K_INTRINSICS: Final = 3
 K_TF: Final = 4
 K_PACKED_BLOCK: Final = 5
 K_LABELS: Final = 6
+K_STATS: Final = 7
 
 _FRAME = struct.Struct("<II")  # length, crc32
 _IMAGE = struct.Struct("<BqIIIIBQQHB")
@@ -101,6 +103,12 @@ def frame(payload: bytes) -> bytes:
 
 def header_record(info: dict[str, Any]) -> bytes:
     return frame(bytes([K_HEADER]) + json.dumps(info, sort_keys=True).encode())
+
+
+def stats_record(stats: dict[str, Any]) -> bytes:
+    """The session's per-topic counters at a flush (received, dropped, ...): the last one in
+    a journal becomes the recovered file's stats, so a crash does not lose the drop counts."""
+    return frame(bytes([K_STATS]) + json.dumps(stats, sort_keys=True).encode())
 
 
 def _offset(offset: int | None) -> int:
@@ -218,6 +226,7 @@ class Journal:
     header: dict[str, Any]
     entries: list[Entry] = field(default_factory=list)
     torn_bytes: int = 0  # bytes at the end that did not frame (a write cut by a kill)
+    stats: dict[str, Any] | None = None  # the last K_STATS record's counters
     torn_reason: str = ""
 
     @property
@@ -365,9 +374,12 @@ def parse(data: bytes, where: str = "journal") -> Journal:
     A tail that does not frame or decode is ignored and reported in ``torn_bytes``."""
     if len(data) < len(MAGIC) or data[:6] != _MAGIC_STEM:
         raise RecoverError(f"{where}: not a sensorvault journal (bad magic)")
-    if data[: len(MAGIC)] != MAGIC:
-        (version,) = struct.unpack_from("<H", data, 6)
-        raise RecoverError(f"{where}: journal version {version}, this sensorvault reads {VERSION}")
+    (version,) = struct.unpack_from("<H", data, 6)
+    if version not in READS:
+        raise RecoverError(
+            f"{where}: journal version {version}, this sensorvault reads "
+            f"{', '.join(map(str, READS))}"
+        )
     payloads, end, reason = _records(data, len(MAGIC))
     if not payloads or payloads[0][0] != K_HEADER:
         raise RecoverError(f"{where}: journal has no header record ({reason or 'empty'})")
@@ -390,6 +402,13 @@ def parse(data: bytes, where: str = "journal") -> Journal:
     for p in payloads[1:]:
         try:
             kind = p[0]
+            if kind == K_STATS:
+                counters = json.loads(p[1:])
+                if not isinstance(counters, dict):
+                    raise ValueError("stats record is not an object")
+                journal.stats = counters
+                good += _FRAME.size + len(p)
+                continue
             entry: Entry = (
                 _decode_block(p, strings) if kind == K_PACKED_BLOCK else decoders[kind](p)
             )

@@ -21,6 +21,7 @@ flushed message, even when a kill tore the file's metadata inside a flush.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -76,6 +77,7 @@ def recover_with_journal(p: Path, repair: Callable[[Path], RecoverResult]) -> Re
         result, why = None, f"the repair failed: {err}"
     missing = _missing(p, journal) if result is not None else []
     if result is not None and not missing:
+        _restore_stats(p, journal)
         fsync_path(p)
         jpath.unlink()
         fsync_path(p.parent)
@@ -89,6 +91,25 @@ def recover_with_journal(p: Path, repair: Callable[[Path], RecoverResult]) -> Re
     if not why:
         why = f"the repair missed {len(missing)} journaled messages (first: {missing[0]})"
     return _rebuild(p, journal, salvage=result is not None, why=why)
+
+
+def _restore_stats(p: Path, journal: Journal) -> None:
+    """Give a repaired file the session's counters of its last journaled flush, unless the
+    file has its own (a clean close wrote them)."""
+    if not journal.stats:
+        return
+    with H5_LOCK:
+        f = open_crash_safe(p)
+        try:
+            held = f.attrs.get(L.ATTR_STATS)
+            text = held.decode() if isinstance(held, bytes) else str(held or "")
+            if text in ("", "{}"):
+                f.attrs.create(
+                    L.ATTR_STATS, json.dumps(journal.stats, sort_keys=True), dtype=L.STR_DTYPE
+                )
+                f.flush()
+        finally:
+            f.close()
 
 
 def _torn_note(journal: Journal) -> str:
@@ -314,11 +335,11 @@ def _rebuild(p: Path, journal: Journal, *, salvage: bool, why: str) -> RecoverRe
             _replay(w, journal.entries, fd, size, lost)
             if salvage:
                 extra = _salvage(w, p, journal)
-            w.close(stats={})
+            w.close(stats=journal.stats or {})
         finally:
             if not w.closed:
                 with contextlib.suppress(Exception):
-                    w.close(stats={})
+                    w.close(stats=journal.stats or {})
         with H5_LOCK:
             f = open_crash_safe(tmp)
             try:

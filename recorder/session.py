@@ -71,7 +71,7 @@ class Writer(Protocol):
     @property
     def messages_written(self) -> int: ...
 
-    def flush(self) -> None: ...
+    def flush(self, stats: dict[str, dict[str, int]] | None = None) -> None: ...
 
     def close(self, stats: dict[str, dict[str, int]]) -> None: ...
 
@@ -428,7 +428,7 @@ class RecordingSession:
                     if tick is not None:
                         tick()  # write images held too long (a camera that went quiet)
                     if self._writer is not None:
-                        self._writer.flush()
+                        self._writer.flush(self._counts_so_far())
                         self._report_flush()
                     next_flush = now + flush_every
             self._router.close()  # releases held records into the current file
@@ -440,6 +440,11 @@ class RecordingSession:
                 self._close_part()
             except BaseException as err:
                 self._fail(_as_writer_error(err), "writer")
+
+    def _counts_so_far(self) -> dict[str, dict[str, int]] | None:
+        """The current file's counters so far (journaled at each flush)."""
+        fp = self._current
+        return None if fp is None else _delta(self.stats.snapshot(), fp.start_counts)
 
     def _report_flush(self) -> None:
         """Tell ``on_flush`` what the current file durably holds (evidence for crash tests:

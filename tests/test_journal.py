@@ -228,6 +228,14 @@ def test_a_torn_tail_is_ignored_and_bad_journals_are_refused() -> None:
         J.parse(b"\x89HDF\r\n\x1a\n" + head)
     with pytest.raises(RecoverError, match="journal version 9"):
         J.parse(b"SVJRNL\x09\x00" + head[8:])
+    assert J.parse(b"SVJRNL\x01\x00" + head[8:] + rec).entries[0].parent == "a"  # version 1
+    stats = J.stats_record({"/x": {"dropped": 2}})
+    assert J.parse(head + rec + stats + J.stats_record({"/x": {"dropped": 5}})).stats == {
+        "/x": {"dropped": 5}}  # fmt: skip
+    bad_stats = J.frame(bytes([J.K_STATS]) + b"[1, 2]")
+    torn = J.parse(head + stats + bad_stats + rec)
+    assert torn.stats == {"/x": {"dropped": 2}} and torn.entries == []
+    assert torn.torn_bytes == len(bad_stats) + len(rec) and "stats" in torn.torn_reason
     with pytest.raises(RecoverError, match="no header"):
         J.parse(J.MAGIC + rec)
     with pytest.raises(RecoverError, match="no header"):
@@ -346,6 +354,30 @@ def test_info_tells_a_journal_lies_beside_a_killed_file(
     assert json.loads(capsys.readouterr().out)["journal"] is False
 
 
+@pytest.mark.parametrize("torn", [False, True])
+def test_the_drop_counts_of_the_last_flush_survive_a_kill(tmp_path: Path, torn: bool) -> None:
+    (tmp_path / "w").mkdir()
+    m = Mission(tmp_path / "w")
+    m.write(5)
+    m.w.flush(stats={"/cam": {"received": 5, "dropped": 1}})
+    m.write(3)
+    counts = {"/cam": {"received": 9, "dropped": 4}, "/tf": {"received": 7, "dropped": 0}}
+    m.w.flush(stats=counts)
+    m.flush()  # no counters this time: the last journaled ones stay
+    m.write(2)
+    if torn:  # the repair fails: rebuilt from the journal
+        path, _ = torn_copy(m, tmp_path)
+    else:  # the repair succeeds, the journal verifies it
+        m.kill()
+        path = m.path
+        with ProjectReader(path) as r:
+            assert r.info().stats == {}  # the counters are written at close: not reached
+    result = recover(path)
+    assert result.journal == ("rebuilt" if torn else "verified")
+    with ProjectReader(path) as r:
+        assert r.info().stats == counts
+
+
 def test_a_leftover_journal_of_a_cleanly_closed_file_is_removed(tmp_path: Path) -> None:
     m = Mission(tmp_path)
     m.write(3)
@@ -399,7 +431,7 @@ def test_bad_journals_are_refused_and_nothing_changes(tmp_path: Path) -> None:
         "random bytes": bytes(rng.getrandbits(8) for _ in range(300)),
         "empty": b"",
         "truncated header": good[:20],
-        "wrong version": b"SVJRNL\x02\x00" + good[8:],
+        "wrong version": b"SVJRNL\x09\x00" + good[8:],
         "another project": other,
     }
     digest = sha(m.path)

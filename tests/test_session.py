@@ -44,6 +44,7 @@ class FakeWriter:
         self.pack_below = pack_below
         self.records: list[Any] = []
         self.flushes = 0
+        self.flushed_with: dict[str, dict[str, int]] | None = None
         self.closed_with: dict[str, dict[str, int]] | None = None
         self._fail_after = fail_after
         self._delay = delay_s
@@ -71,8 +72,9 @@ class FakeWriter:
     def write_transform(self, tf: Transform) -> None:
         self._write(tf, 72)
 
-    def flush(self) -> None:
+    def flush(self, stats: dict[str, dict[str, int]] | None = None) -> None:
         self.flushes += 1
+        self.flushed_with = stats
 
     def close(self, stats: dict[str, dict[str, int]]) -> None:
         self.closed_with = stats
@@ -344,6 +346,11 @@ def test_duration_stops_an_endless_source(tmp_path: Path) -> None:
     assert writers[0].closed_with is not None
     assert writers[0].flushes >= 1
     assert result["topics"]["/live"]["written"] == len(writers[0].records)  # type: ignore[index]
+    # each flush hands the writer the file's counters so far (journaled for a crash)
+    flushed = writers[0].flushed_with
+    assert flushed is not None and set(flushed) <= set(writers[0].closed_with)
+    for topic, counts in flushed.items():
+        assert all(n <= writers[0].closed_with[topic][k] for k, n in counts.items())
 
 
 def test_request_stop_from_another_thread(tmp_path: Path) -> None:
