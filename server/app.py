@@ -13,6 +13,7 @@ import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -32,6 +33,15 @@ DEFAULT_GRACE_SECONDS = 2.0
 # A hook that registers more services on the server (e.g. the handoff) and returns their
 # full names, so health and reflection list them too.
 ExtraServices = Callable[[grpc.aio.Server, Vault], Sequence[str]]
+
+
+class SideListener(Protocol):
+    """A port served beside gRPC (the handoff's bulk transfers): bound on the gRPC server's
+    host once it is up, stopped with it."""
+
+    async def start(self, host: str) -> None: ...
+
+    async def stop(self) -> None: ...
 
 
 def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
@@ -58,6 +68,7 @@ class RunningServer:
     port: int
     health: health.aio.HealthServicer
     services: list[str] = field(default_factory=list)
+    listeners: list[SideListener] = field(default_factory=list)
 
     @property
     def address(self) -> str:
@@ -66,6 +77,8 @@ class RunningServer:
     async def stop(self, grace: float | None = DEFAULT_GRACE_SECONDS) -> None:
         for name in ("", *self.services):
             await self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+        for listener in self.listeners:
+            await listener.stop()
         await self.server.stop(grace)
 
 
@@ -77,10 +90,12 @@ async def start(
     interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
     extra_services: Sequence[ExtraServices] = (),
     credentials: grpc.ServerCredentials | None = None,
+    listeners: Sequence[SideListener] = (),
 ) -> RunningServer:
     """Build, bind and start the server; ``listen`` port 0 picks a free port.
 
     With ``credentials`` (``server.auth.server_credentials``) the port speaks TLS only.
+    ``listeners`` are started on the same host after the server, and stopped before it.
     """
     host, _ = parse_listen(listen)
     limit = vault.max_message_bytes if max_message_bytes is None else max_message_bytes
@@ -115,9 +130,19 @@ async def start(
     if port == 0:
         raise UsageError(f"cannot listen on {listen} (address in use or not available)")
     await server.start()
+    started: list[SideListener] = []
+    try:
+        for listener in listeners:
+            await listener.start(host)
+            started.append(listener)
+    except BaseException:
+        for listener in started:
+            await listener.stop()
+        await server.stop(0)
+        raise
     for name in ("", *services):
         await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
-    return RunningServer(server, vault, host, port, health_servicer, services)
+    return RunningServer(server, vault, host, port, health_servicer, services, started)
 
 
 async def serve(
@@ -131,6 +156,7 @@ async def serve(
     extra_services: Sequence[ExtraServices] = (),
     grace: float = DEFAULT_GRACE_SECONDS,
     credentials: grpc.ServerCredentials | None = None,
+    listeners: Sequence[SideListener] = (),
 ) -> LoadReport:
     """Load ``data_dir``, serve it until ``stop`` is set, stop gracefully; returns the report."""
     vault, report = await asyncio.to_thread(
@@ -143,6 +169,7 @@ async def serve(
         interceptors=interceptors,
         extra_services=extra_services,
         credentials=credentials,
+        listeners=listeners,
     )
     log.info("serving %s on %s", report.describe(), running.address)
     if on_ready is not None:

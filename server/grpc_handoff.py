@@ -13,6 +13,7 @@ import importlib
 import logging
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING
 
 import grpc
 
@@ -28,6 +29,9 @@ from server.handoff import (
     UploadSession,
 )
 from server.handoff_wire import IncomingChunk, decode_chunk
+
+if TYPE_CHECKING:
+    from server.bulk_listener import BulkListener
 from server.malloc_tuning import keep_large_buffers
 from server.vault import Vault
 
@@ -45,9 +49,20 @@ def _response(result: HandoffResult) -> handoff_pb2.UploadResponse:
     )
 
 
+def _header_of(h: handoff_pb2.UploadHeader) -> UploadHeader:
+    return UploadHeader(
+        name=h.name,
+        sha256=h.sha256,
+        size=int(h.size),
+        digest_algorithm=h.digest_algorithm,
+        resume_digest=h.resume_digest,
+    )
+
+
 class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
-    def __init__(self, service: HandoffService) -> None:
+    def __init__(self, service: HandoffService, bulk: BulkListener | None = None) -> None:
         self._service = service
+        self._bulk = bulk
 
     @_unary
     async def GetUploadStatus(
@@ -94,13 +109,7 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
                     h = chunk.header
                     if h is None:
                         raise InvalidArgument("the first UploadChunk must carry the header")
-                    header = UploadHeader(
-                        name=h.name,
-                        sha256=h.sha256,
-                        size=int(h.size),
-                        digest_algorithm=h.digest_algorithm,
-                        resume_digest=h.resume_digest,
-                    )
+                    header = _header_of(h)
                     present = await asyncio.to_thread(self._service.already_present, header)
                     if present is not None:
                         return _response(present)
@@ -141,14 +150,66 @@ class HandoffServicer(handoff_pb2_grpc.HandoffServiceServicer):
             if session is not None:
                 session.close()
 
+    @_unary
+    async def OpenBulk(
+        self, request: handoff_pb2.BulkOpenRequest, context: grpc.aio.ServicerContext
+    ) -> handoff_pb2.BulkOpenResponse:
+        """Checks the header and offset as the first UploadChunk would (same errors), begins
+        the session and registers it with the bulk listener under a one-time ticket."""
+        bulk = self._bulk
+        assert bulk is not None  # registered only with a listener
+        header = _header_of(request.header)
+        try:
+            present = await asyncio.to_thread(self._service.already_present, header)
+            if present is not None:
+                return handoff_pb2.BulkOpenResponse(done=_response(present))
+            session = await asyncio.to_thread(self._service.begin, header, int(request.offset))
+            try:
+                ticket = bulk.issue(session)
+            except BaseException:
+                session.close()
+                raise
+        except ServerError as err:
+            self._service.record_rejection(header, err)
+            raise
+        return handoff_pb2.BulkOpenResponse(
+            port=bulk.port,
+            ticket=ticket,
+            expires_in_seconds=bulk.ticket_seconds,
+            tls=bulk.tls,
+        )
 
-def add_handoff_servicer(server: grpc.aio.Server, service: HandoffService) -> str:
+    @_unary
+    async def CommitBulk(
+        self, request: handoff_pb2.BulkCommitRequest, context: grpc.aio.ServicerContext
+    ) -> handoff_pb2.UploadResponse:
+        """Verifies, places and loads the file whose bytes arrived with the ticket."""
+        bulk = self._bulk
+        assert bulk is not None
+        session = await asyncio.to_thread(bulk.finish, bytes(request.ticket))
+        try:
+            result = await asyncio.to_thread(session.commit, request.sha256, request.digest)
+        except ServerError as err:
+            self._service.record_rejection(session.header, err)
+            raise
+        finally:
+            session.close()
+        return _response(result)
+
+
+def _code_name(err: Exception) -> str:
+    return (status_for(err) or grpc.StatusCode.INTERNAL).name
+
+
+def add_handoff_servicer(
+    server: grpc.aio.Server, service: HandoffService, bulk: BulkListener | None = None
+) -> str:
     """Registers the servicer; returns the service's full name (for health/reflection).
 
     Upload's chunks are parsed by :func:`server.handoff_wire.decode_chunk` (the payload stays
     a view into the received bytes) instead of the generated protobuf deserializer.
     """
-    servicer = HandoffServicer(service)
+    servicer = HandoffServicer(service, bulk)
     handlers = {
         "GetUploadStatus": grpc.unary_unary_rpc_method_handler(
             servicer.GetUploadStatus,
@@ -161,6 +222,18 @@ def add_handoff_servicer(server: grpc.aio.Server, service: HandoffService) -> st
             response_serializer=handoff_pb2.UploadResponse.SerializeToString,
         ),
     }
+    if bulk is not None:  # without it OpenBulk is UNIMPLEMENTED: clients stream UploadChunks
+        bulk.attach(_code_name, lambda session, err: service.record_rejection(session.header, err))
+        handlers["OpenBulk"] = grpc.unary_unary_rpc_method_handler(
+            servicer.OpenBulk,
+            request_deserializer=handoff_pb2.BulkOpenRequest.FromString,
+            response_serializer=handoff_pb2.BulkOpenResponse.SerializeToString,
+        )
+        handlers["CommitBulk"] = grpc.unary_unary_rpc_method_handler(
+            servicer.CommitBulk,
+            request_deserializer=handoff_pb2.BulkCommitRequest.FromString,
+            response_serializer=handoff_pb2.UploadResponse.SerializeToString,
+        )
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
     return SERVICE_NAME
 
@@ -168,9 +241,12 @@ def add_handoff_servicer(server: grpc.aio.Server, service: HandoffService) -> st
 def handoff_services(
     max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
     digest_algorithms: tuple[str, ...] = DIGEST_ALGORITHMS,
+    bulk: BulkListener | None = None,
 ) -> Callable[[grpc.aio.Server, Vault], list[str]]:
     """An ``extra_services`` hook for ``server.app.start``: the handoff into the vault's folder
-    (``digest_algorithms=("sha256",)``: a server as before BLAKE3, for tests)."""
+    (``digest_algorithms=("sha256",)``: a server as before BLAKE3, for tests). With ``bulk``
+    (give the same listener to ``server.app.start(listeners=...)``, which binds and stops it)
+    the server offers bulk transfers; without, OpenBulk is UNIMPLEMENTED."""
 
     def hook(server: grpc.aio.Server, vault: Vault) -> list[str]:
         keep_large_buffers()  # received chunks reuse heap memory (see server.malloc_tuning)
@@ -183,6 +259,6 @@ def handoff_services(
         )
         for name in service.remove_stale():
             log.info("removed abandoned partial upload %s", name)
-        return [add_handoff_servicer(server, service)]
+        return [add_handoff_servicer(server, service, bulk)]
 
     return hook

@@ -637,15 +637,19 @@ class UploadSession:
         self.close()
         self._service.storage.discard(self.key, self.header.size)
 
-    def write(self, offset: int, data: bytes | memoryview, crc32: int) -> None:
+    def write(self, offset: int, data: bytes | memoryview, crc32: int | None) -> None:
         """Appends one chunk; its sha256 update runs in the session's hash thread, beside
-        this crc32 check and file write and the next ones (up to :data:`HASH_BACKLOG`)."""
+        this crc32 check and file write and the next ones (up to :data:`HASH_BACKLOG`).
+
+        ``crc32`` None: no per-chunk check (bulk transfers: the whole-file digest is checked
+        at commit). ``data`` is hashed after this returns: it must stay unchanged until
+        :data:`HASH_BACKLOG` more writes returned (or the session closed)."""
         with self._slot.lock:
             f = self._own()
             end = check_position(self.offset, self.header.size, offset, len(data))
             self._hashing.append(self._hash_thread.submit(self._update, data))
             try:
-                if self._check_crc:
+                if self._check_crc and crc32 is not None:
                     check_crc(offset, data, crc32)
                 f.write(data)
                 f.flush()

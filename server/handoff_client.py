@@ -23,8 +23,12 @@ payload) and the process keeps chunk-sized buffers (:mod:`server.malloc_tuning`)
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hashlib
 import inspect
+import logging
+import socket
+import threading
 import time
 import zlib
 from collections.abc import Awaitable, Callable, Iterator
@@ -37,10 +41,12 @@ import grpc
 
 from recorder import layout
 from recorder.errors import UsageError
+from server import bulk_sender
 from server.api.v1 import handoff_pb2, handoff_pb2_grpc, meta_pb2
 from server.auth import bearer_metadata, channel_credentials
+from server.bulk_protocol import BulkProtocolError, Reply
 from server.errors import ServerError
-from server.handoff import BLAKE3, CHUNK_SIZE, SHA256, Hasher, new_hasher
+from server.handoff import BLAKE3, CHUNK_SIZE, MIB, SHA256, Hasher, new_hasher
 from server.handoff_wire import OutgoingChunk, encode_chunk
 from server.malloc_tuning import keep_large_buffers
 
@@ -61,6 +67,11 @@ BOUNDED: frozenset[grpc.StatusCode] = frozenset(
 )
 MAX_BOUNDED_RETRIES = 5
 _MESSAGE_OVERHEAD = 64 * 1024
+# A bulk transfer sends the file in pieces of this size (progress is reported per piece);
+# with a chunk_hook (tests), in chunk_size pieces.
+BULK_SEGMENT = 8 * MIB
+
+log = logging.getLogger("sensorvault.handoff")
 
 
 class HandoffFailed(ServerError):
@@ -106,6 +117,7 @@ class HandoffOutcome:
     attempts: list[Attempt] = field(default_factory=list)
     digest_algorithm: str = ""  # what the server verified: "sha256" or "blake3"
     digest: str = ""  # the file's digest in that algorithm
+    transport: str = ""  # how the last attempt's bytes went: "bulk" or "grpc"
 
     @property
     def bytes_sent(self) -> int:
@@ -128,6 +140,7 @@ class HandoffOutcome:
             "mib_per_s": round(self.mib_per_s, 3),
             "already_present": self.already_present,
             "attempts": len(self.attempts),
+            "transport": self.transport,
             "resumed_from": self.attempts[0].offset if self.attempts else 0,
         }
 
@@ -170,6 +183,33 @@ class _ResumeRejected(Exception):
     """The server refused a resumed upload's held bytes (DATA_LOSS) and discarded them."""
 
 
+class _BulkError(Exception):
+    """A bulk transfer that failed after its ticket was accepted: the server's error reply,
+    or the connection cut (``UNAVAILABLE``: retried and resumed like a broken stream)."""
+
+    def __init__(self, code: grpc.StatusCode, details: str) -> None:
+        super().__init__(f"{code.name}: {details}")
+        self._code = code
+        self._details = details
+
+    def code(self) -> grpc.StatusCode:
+        return self._code
+
+    def details(self) -> str:
+        return self._details
+
+
+def target_host(target: str) -> str | None:
+    """The host part of a ``HOST:PORT`` target (brackets of ``[v6]`` removed); None for other
+    target forms (``dns:///...``, ``unix:...``), which get no bulk transfer."""
+    if "/" in target or target.startswith("unix:"):
+        return None
+    host, sep, port = target.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return None
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
+
+
 class HandoffClient:
     """Hands project files to the server at ``target`` (``HOST:PORT``)."""
 
@@ -184,9 +224,12 @@ class HandoffClient:
         tls_ca: Path | None = None,
         rpc_timeout: float = 30.0,
         digest: str = "auto",
+        bulk: bool = True,
     ) -> None:
         """``digest``: "auto" verifies by BLAKE3 when the server lists it (else sha256),
-        "sha256" always by sha256 with a crc32 per chunk (as clients before BLAKE3)."""
+        "sha256" always by sha256 with a crc32 per chunk (as clients before BLAKE3).
+        ``bulk``: send the bytes over the server's bulk port when it offers one (else, and
+        when that connection cannot be made, as UploadChunks over gRPC)."""
         if chunk_size <= 0:
             raise UsageError(f"chunk size must be positive, got {chunk_size}")
         self.target = target
@@ -197,6 +240,9 @@ class HandoffClient:
         if digest not in ("auto", SHA256):
             raise UsageError(f"digest must be 'auto' or 'sha256', got {digest!r}")
         self.digest = digest
+        self.bulk = bulk
+        self._bulk_unsupported = False  # the server answered OpenBulk with UNIMPLEMENTED
+        self._tls_ca = tls_ca
         self._metadata = bearer_metadata(token)
         self._credentials = channel_credentials(tls_ca) if tls_ca is not None else None
         keep_large_buffers()  # chunk buffers reused, not faulted in afresh (malloc_tuning)
@@ -251,10 +297,11 @@ class HandoffClient:
                 restarted, follow_up = True, False
                 outcome.sha256 = outcome.digest = ""
                 continue
-            except grpc.aio.AioRpcError as err:
+            except (grpc.aio.AioRpcError, _BulkError) as err:
                 outcome.attempts.append(Attempt(offset[0], sent[0], err.code().name))
                 code = err.code()
-                follow_up = code is grpc.StatusCode.INTERNAL
+                # a broken stream or bulk connection: the server's reason may be in the status
+                follow_up = code is grpc.StatusCode.INTERNAL or isinstance(err, _BulkError)
                 if code is grpc.StatusCode.DATA_LOSS and offset[0] > 0 and not restarted:
                     # A resumed upload whose whole-file digest did not match: the file changed
                     # since the server's part was sent (same name and size). The server
@@ -365,6 +412,26 @@ class HandoffClient:
             outcome.digest_algorithm = algorithm
             if progress is not None:
                 progress(offset, size)
+            if (
+                self.bulk
+                and not self._bulk_unsupported
+                and not by_digest
+                and not status.complete
+                and hasher is not None
+            ):
+                header_msg = handoff_pb2.UploadHeader(
+                    name=name,
+                    size=size,
+                    digest_algorithm=algorithm if algorithm != SHA256 else "",
+                    resume_digest=resume_digest,
+                )
+                done = await self._bulk_attempt(
+                    stub, outcome, header_msg, offset, hasher, sent, progress, chunk_hook
+                )
+                if done is not None:
+                    outcome.transport = "bulk"
+                    return done
+            outcome.transport = "grpc"
             upload = channel.stream_unary(  # chunks encoded by hand: one copy less
                 UPLOAD_METHOD,
                 request_serializer=encode_chunk,
@@ -426,6 +493,131 @@ class HandoffClient:
                 call.cancel()
                 raise
             return await call
+
+    async def _bulk_attempt(
+        self,
+        stub: handoff_pb2_grpc.HandoffServiceStub,
+        outcome: HandoffOutcome,
+        header: handoff_pb2.UploadHeader,
+        offset: int,
+        hasher: Hasher,
+        sent: list[int],
+        progress: Progress | None,
+        chunk_hook: ChunkHook | None,
+    ) -> handoff_pb2.UploadResponse | None:
+        """Sends the bytes from ``offset`` over the server's bulk port and commits them; None
+        when the server offers no bulk transfer or its port cannot be reached (the caller
+        then streams UploadChunks). Other errors are raised as the gRPC path raises them."""
+        host = target_host(self.target)
+        if host is None:
+            return None
+        try:
+            opened = await stub.OpenBulk(
+                handoff_pb2.BulkOpenRequest(header=header, offset=offset),
+                metadata=self._metadata,
+                timeout=self.rpc_timeout,
+            )
+        except grpc.aio.AioRpcError as err:
+            if err.code() is grpc.StatusCode.UNIMPLEMENTED:  # an older server, or --no-bulk
+                self._bulk_unsupported = True
+                return None
+            raise
+        if opened.HasField("done"):
+            return opened.done
+        if not opened.port or not opened.ticket or (opened.tls and self._tls_ca is None):
+            return None
+        tls = bulk_sender.tls_context(self._tls_ca) if opened.tls and self._tls_ca else None
+        try:
+            sock = await asyncio.to_thread(
+                bulk_sender.open_connection, host, opened.port, opened.ticket, tls=tls
+            )
+        except (OSError, BulkProtocolError, bulk_sender.BulkRefused) as err:
+            log.info("bulk port %s:%s not reached (%s): over gRPC", host, opened.port, err)
+            return None
+        path, size = outcome.path, outcome.size
+        stop = threading.Event()
+        hashing = asyncio.ensure_future(
+            asyncio.to_thread(_hash_range, path, offset, size, hasher, stop)
+        )
+        segment = self.chunk_size if chunk_hook is not None else max(self.chunk_size, BULK_SEGMENT)
+        reply: Reply | None = None
+        try:
+            try:
+                with open(path, "rb") as f:
+                    pos, index = offset, 0
+                    while pos < size:
+                        n = min(segment, size - pos)
+                        k = await asyncio.to_thread(bulk_sender.send_range, sock, f, pos, n)
+                        if k < n:
+                            raise UsageError(f"{path}: file shrank during the handoff")
+                        pos += k
+                        sent[0] += k
+                        index += 1
+                        if progress is not None:
+                            progress(pos, size)
+                        if chunk_hook is not None:
+                            maybe = chunk_hook(pos, index)
+                            if inspect.isawaitable(maybe):
+                                await maybe
+                reply = await asyncio.to_thread(bulk_sender.read_reply, sock)
+            except (OSError, BulkProtocolError) as err:
+                reply = await asyncio.to_thread(_late_reply, sock)
+                if reply is None:
+                    raise _BulkError(
+                        grpc.StatusCode.UNAVAILABLE, f"bulk connection cut: {err}"
+                    ) from err
+        finally:
+            with contextlib.suppress(OSError):
+                sock.close()
+            if not hashing.done():
+                stop.set()
+            await asyncio.wait([hashing])
+        assert reply is not None
+        if not reply.ok:
+            code = grpc.StatusCode.__members__.get(reply.code, grpc.StatusCode.INTERNAL)
+            raise _BulkError(code, reply.message)
+        digest = hashing.result()
+        outcome.digest = digest
+        if outcome.digest_algorithm == SHA256:
+            outcome.sha256 = digest
+        is_sha = outcome.digest_algorithm == SHA256
+        return await stub.CommitBulk(
+            handoff_pb2.BulkCommitRequest(
+                ticket=opened.ticket,
+                sha256=digest if is_sha else "",
+                digest="" if is_sha else digest,
+            ),
+            metadata=self._metadata,
+            timeout=max(self.rpc_timeout, 600.0),  # verify + place + load a large file
+        )
+
+
+def _late_reply(sock: socket.socket) -> Reply | None:
+    """After a failed send: the server's error reply if it sent one before closing."""
+    try:
+        sock.settimeout(2.0)
+        return bulk_sender.read_reply(sock)
+    except (OSError, BulkProtocolError):
+        return None
+
+
+def _hash_range(path: Path, offset: int, size: int, hasher: Hasher, stop: threading.Event) -> str:
+    """Feeds bytes ``offset..size`` of ``path`` to ``hasher`` (which holds the ones before);
+    the hex digest of the whole file. Stops early (returns "") when ``stop`` is set."""
+    with open(path, "rb") as f:
+        f.seek(offset)
+        block = bytearray(4 << 20)
+        view = memoryview(block)
+        left = size - offset
+        while left:
+            if stop.is_set():
+                return ""
+            n = f.readinto(view[: min(len(block), left)])
+            if not n:
+                raise UsageError(f"{path}: file shrank during the handoff")
+            hasher.update(view[:n])
+            left -= n
+    return hasher.hexdigest()
 
 
 def _hash_prefix(path: Path, length: int, algorithm: str = SHA256) -> Hasher:

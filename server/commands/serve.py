@@ -50,6 +50,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-handoff", action="store_true", help="do not accept project files over gRPC"
     )
+    parser.add_argument(
+        "--no-bulk",
+        action="store_true",
+        help="do not offer bulk handoff transfers (a side TCP port on the same host); "
+        "clients then stream the file over gRPC",
+    )
     parser.add_argument("--tls-cert", type=Path, default=None, help="TLS certificate (PEM)")
     parser.add_argument("--tls-key", type=Path, default=None, help="TLS private key (PEM)")
     parser.add_argument(
@@ -94,16 +100,23 @@ def run(args: argparse.Namespace) -> int:
 
     from server.auth import TokenInterceptor, token_from
 
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise UsageError("--tls-cert and --tls-key go together")
     extra = []
+    listeners = []
     if not args.no_handoff:
         from server.grpc_handoff import handoff_services
 
         if args.max_upload_gib <= 0:
             raise UsageError("--max-upload-gib must be positive")
-        extra.append(handoff_services(int(args.max_upload_gib * (1 << 30))))
+        bulk = None
+        if not args.no_bulk:
+            from server.bulk_listener import BulkListener
+
+            bulk = BulkListener(tls_cert=args.tls_cert, tls_key=args.tls_key)
+            listeners.append(bulk)
+        extra.append(handoff_services(int(args.max_upload_gib * (1 << 30)), bulk=bulk))
     interceptors = [TokenInterceptor(token_from(args.token))]
-    if (args.tls_cert is None) != (args.tls_key is None):
-        raise UsageError("--tls-cert and --tls-key go together")
     credentials = None
     if args.tls_cert is not None:
         from server.auth import server_credentials
@@ -124,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
             interceptors=interceptors,
             extra_services=extra,
             credentials=credentials,
+            listeners=listeners,
         )
 
     asyncio.run(main())
