@@ -1,7 +1,8 @@
 """Handoff throughput beside a plain socket copy of the same file over loopback, same run.
 
 Usage: ``python scripts/bench_handoff.py [--mib 200] [--chunk-mib 1] [--repeat 3]
-[--modes cache,durable] [--digests auto,sha256] [--cache-dir /dev/shm] [--durable-dir DIR]``
+[--modes cache,durable] [--digests auto,sha256] [--transports bulk,grpc]
+[--cache-dir /dev/shm] [--durable-dir DIR]``
 
 Writes a recorder project of about ``--mib`` MiB (random rgb8 images) into a temp folder
 (on the cache dir, so reading it costs the same in every mode), then, ``--repeat`` times,
@@ -9,11 +10,14 @@ interleaved (floors, then socket copy and handoff per mode -- in alternating ord
 again):
 
 * handoff: ``sensorvault serve`` runs as a separate process on 127.0.0.1 with an empty data
-  folder; :class:`server.handoff_client.HandoffClient` streams the file, once per
-  ``--digests`` mode in the same interleaved run: ``auto`` (BLAKE3 negotiated, no chunk
-  crc32) and ``sha256`` (a crc32 per chunk and the sha256, as clients before BLAKE3); the
-  digest is computed while streaming and sent last; the server hashes, fsyncs, verifies
-  the project, places it and indexes it;
+  folder; :class:`server.handoff_client.HandoffClient` hands the file off, once per
+  ``--transports`` x ``--digests`` in the same interleaved run. Transports: ``bulk`` (the
+  default handoff: the bytes go over the server's bulk port, negotiated by OpenBulk, sent
+  with ``socket.sendfile``, committed by CommitBulk) and ``grpc`` (``handoff (grpc data)``:
+  the bytes as UploadChunks in the gRPC stream, as before the bulk port). Digests: ``auto``
+  (BLAKE3 negotiated, no chunk crc32) and ``sha256`` (sha256, and a crc32 per chunk on the
+  gRPC path, as clients before BLAKE3); the digest is computed while sending and sent last;
+  the server hashes, fsyncs, verifies the project, places it and indexes it;
 * socket copy: a separate receiver process writes what arrives on a loopback TCP socket to a
   file in a temp folder, fsyncs and acknowledges with one byte; the sender uses
   ``socket.sendfile``;
@@ -239,7 +243,7 @@ def grpc_floor_untuned(path: Path, chunk: int) -> float:
 
 
 def handoff_once(
-    path: Path, workdir: Path, chunk: int, digest: str = "auto"
+    path: Path, workdir: Path, chunk: int, digest: str = "auto", bulk: bool = True
 ) -> dict[str, float]:
     """One handoff of ``path`` to a fresh ``sensorvault serve`` whose data folder is in
     ``workdir``: seconds in total and per part, and the CPU seconds of client and server."""
@@ -252,7 +256,7 @@ def handoff_once(
     try:
         assert proc.stdout is not None
         address = json.loads(proc.stdout.readline())["address"]
-        client = HandoffClient(address, chunk_size=chunk, digest=digest)
+        client = HandoffClient(address, chunk_size=chunk, digest=digest, bulk=bulk)
         marks: list[float] = []  # [status answered, last chunk written to the stream]
 
         def progress(done: int, total: int) -> None:
@@ -269,6 +273,8 @@ def handoff_once(
             out.digest_algorithm != want
         ):
             raise RuntimeError("not one full upload")
+        if out.transport != ("bulk" if bulk else "grpc"):
+            raise RuntimeError(f"handoff went over {out.transport!r}")
         return {
             "total": ended - started,
             "hash": out.hash_seconds,
@@ -309,9 +315,17 @@ def main() -> int:
     ap.add_argument("--digests", default="auto,sha256", help=(
         "comma list of client digest modes run side by side: auto (BLAKE3, no chunk crc32), "
         "sha256 (sha256 + crc32 per chunk, as clients before BLAKE3)"))
+    ap.add_argument("--transports", default="bulk,grpc", help=(
+        "comma list run side by side: bulk (the default handoff, bytes over the bulk port), "
+        "grpc (the bytes as UploadChunks over gRPC)"))
     args = ap.parse_args()
     modes = [m for m in args.modes.split(",") if m]
-    digests = [d for d in args.digests.split(",") if d]
+    # (transport, digest) variants, each a row
+    digests = [
+        (t, d)
+        for t in args.transports.split(",") if t
+        for d in args.digests.split(",") if d
+    ]
     chunk = int(args.chunk_mib * MIB)
     dirs = {"cache": args.cache_dir, "durable": args.durable_dir}
     with contextlib.ExitStack() as stack:
@@ -332,7 +346,7 @@ def main() -> int:
               + ", ".join(f"{m} -> {dirs[m]}" for m in modes), flush=True)
         sock: dict[str, list[float]] = {m: [] for m in modes}
         sock_cpu: dict[str, list[list[float]]] = {m: [] for m in modes}
-        hand: dict[tuple[str, str], list[dict[str, float]]] = {
+        hand: dict[tuple[str, tuple[str, str]], list[dict[str, float]]] = {
             (m, d): [] for m in modes for d in digests
         }
         floor: list[float] = []
@@ -348,7 +362,10 @@ def main() -> int:
                 if i % 2 == 0:
                     sock[m].append(socket_copy(path, work[m], cpu))
                 for d in order:
-                    hand[m, d].append(handoff_once(path, work[m], chunk, d))
+                    transport, digest = d
+                    hand[m, d].append(
+                        handoff_once(path, work[m], chunk, digest, transport == "bulk")
+                    )
                 if i % 2 == 1:
                     sock[m].append(socket_copy(path, work[m], cpu))
                 sock_cpu[m].append(cpu)
@@ -370,14 +387,20 @@ def main() -> int:
                 h = Spread.of([mib / x["total"] for x in runs])
                 st = Spread.of([mib / x["stream"] for x in runs])
                 part = {k: Spread.of([x[k] for x in runs]) for k in runs[0]}
-                label = {"auto": "blake3", "sha256": "sha256+crc32"}.get(d, d)
-                print(f"  handoff [{label}] end to end (stream + digest + verify/place/index): "
-                      f"{h.text()}; streaming part only: {st.text()}")
+                transport, digest = d
+                if transport == "bulk":
+                    label = "handoff " + {"auto": "[blake3]", "sha256": "[sha256]"}.get(
+                        digest, digest)
+                else:
+                    label = "handoff (grpc data) " + {
+                        "auto": "[blake3]", "sha256": "[sha256+crc32]"}.get(digest, digest)
+                print(f"  {label} end to end (send + digest + verify/place/index): "
+                      f"{h.text()}; sending part only: {st.text()}")
                 print("    parts, s: " + ", ".join(
                     f"{k} {part[k].text(3)}" for k in ("hash", "stream", "finish")))
                 print(f"    CPU s: client {part['client_cpu'].text(2)}, "
                       f"server {part['server_cpu'].text(2)}")
-                print(f"    ratio handoff / socket copy (medians): end to end "
+                print("    ratio to the socket copy (medians): end to end "
                       f"{h.median / s.median:.2f}, streaming only {st.median / s.median:.2f}; "
                       f"floor / socket copy {f.median / s.median:.2f}")
     return 0

@@ -541,6 +541,7 @@ class HandoffClient:
         )
         segment = self.chunk_size if chunk_hook is not None else max(self.chunk_size, BULK_SEGMENT)
         reply: Reply | None = None
+        failed = True
         try:
             try:
                 with open(path, "rb") as f:
@@ -566,17 +567,20 @@ class HandoffClient:
                     raise _BulkError(
                         grpc.StatusCode.UNAVAILABLE, f"bulk connection cut: {err}"
                     ) from err
+            failed = False
         finally:
             with contextlib.suppress(OSError):
                 sock.close()
-            if not hashing.done():
-                stop.set()
+            if failed:
+                stop.set()  # the digest is not needed: end the hashing early
             await asyncio.wait([hashing])
         assert reply is not None
         if not reply.ok:
             code = grpc.StatusCode.__members__.get(reply.code, grpc.StatusCode.INTERNAL)
             raise _BulkError(code, reply.message)
         digest = hashing.result()
+        if not digest:
+            raise UsageError(f"{path}: could not hash the file")  # not reached: stop unset
         outcome.digest = digest
         if outcome.digest_algorithm == SHA256:
             outcome.sha256 = digest

@@ -52,6 +52,7 @@ from server.auth import (
     token_from,
     token_matches,
 )
+from server.bulk_listener import BulkListener
 from server.client import Client
 from server.errors import InvalidArgument, ResourceExhausted
 from server.grpc_handoff import handoff_services
@@ -131,9 +132,11 @@ class Server:
         token: str | None = None,
         max_upload: int = 1 << 30,
         digests: tuple[str, ...] = ("sha256", "blake3"),
+        bulk: bool = True,
     ):
         self.data = data
         self.digests = digests
+        self.bulk = bulk  # offer the bulk port (as `serve` does); False: as `serve --no-bulk`
         self.token = token
         self.max_upload = max_upload
         self.running: app.RunningServer | None = None
@@ -141,11 +144,13 @@ class Server:
 
     async def start(self) -> Server:
         vault, _ = await asyncio.to_thread(Vault.open, self.data)
+        bulk = BulkListener() if self.bulk else None
         self.running = await app.start(
             vault,
             f"127.0.0.1:{self.port}",
             interceptors=[TokenInterceptor(self.token)],
-            extra_services=[handoff_services(self.max_upload, self.digests)],
+            extra_services=[handoff_services(self.max_upload, self.digests, bulk=bulk)],
+            listeners=[bulk] if bulk is not None else [],
         )
         self.port = self.running.port
         return self

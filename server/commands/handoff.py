@@ -8,7 +8,9 @@ exponential backoff and resumes from what the server already holds. ``--watch DI
 polling DIR and hands off each recording once it is closed and settled (never one that is
 still being written), remembering what it handed off in ``DIR/.sensorvault-handoff.json``.
 A progress bar with MiB/s goes to stderr when it is a terminal; ``--json`` prints one summary
-object on stdout at the end.
+object on stdout at the end. The bytes go over the server's bulk port when it offers one
+(``--no-bulk``: always as gRPC messages); the control, the digest and the verification stay
+on gRPC either way.
 """
 
 from __future__ import annotations
@@ -72,6 +74,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="SECONDS",
         help="stop waiting for an unreachable server after this long (default: never)",
+    )
+    parser.add_argument(
+        "--no-bulk",
+        action="store_true",
+        help="stream the bytes over gRPC even when the server offers its bulk port",
     )
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
@@ -315,6 +322,7 @@ def run(args: argparse.Namespace) -> int:
         backoff=Backoff(),
         give_up_after=args.give_up_after,
         tls_ca=args.tls_ca,
+        bulk=not args.no_bulk,
     )
     outcomes: list[HandoffOutcome] = []
     started = time.perf_counter()
