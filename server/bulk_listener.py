@@ -56,6 +56,7 @@ DEFAULT_BUFFER_BYTES = 4 * MIB  # one recv_into buffer (HASH_BACKLOG + 1 of them
 FLUSH_WAIT_MS = 20  # a partly filled buffer is written when no byte arrives for this long
 DRAIN_SECONDS = 2.0  # after an error reply: how long the rest of a transfer is discarded
 MAX_CONNECTIONS = 16
+SWEEP_SECONDS = 1.0  # how often expired tickets are looked for while no connection comes
 MAX_ENTRIES = 1024
 
 ErrorCode = Callable[[Exception], str]  # exception -> grpc status code name
@@ -189,7 +190,9 @@ class BulkListener:
                 conn.shutdown(socket.SHUT_RDWR)
         if self._accepter is not None:
             self._accepter.join(timeout=5)
-        for t in list(self._threads):
+        with self._lock:
+            threads = list(self._threads)
+        for t in threads:
             t.join(timeout=5)
         with self._lock:
             entries = list(self._entries.values())
@@ -282,9 +285,13 @@ class BulkListener:
     def _accept_loop(self) -> None:
         sock = self._sock
         assert sock is not None
+        sock.settimeout(SWEEP_SECONDS)
         while True:
             try:
                 conn, _ = sock.accept()
+            except TimeoutError:
+                self._sweep()  # tickets never used, transfers never committed
+                continue
             except OSError:
                 return  # closed by stop()
             with self._lock:
@@ -301,7 +308,8 @@ class BulkListener:
                 conn.close()
                 continue
             t = threading.Thread(target=self._serve, args=(conn,), name="sv-bulk", daemon=True)
-            self._threads.add(t)
+            with self._lock:
+                self._threads.add(t)
             t.start()
 
     def _serve(self, raw: socket.socket) -> None:

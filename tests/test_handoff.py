@@ -4,7 +4,10 @@ Covers: a full upload is served; a cut mid-upload resumes without re-sending wha
 (client stopped; server stopped and started again); corrupted chunk / wrong digest / not a
 project are rejected and nothing is served; the same file twice is one project; the bearer
 token guards the writing RPCs only; path-like names or digests cannot write outside the data
-folder; the size limit; the pure --watch decisions and the auth helpers.
+folder; the size limit; the pure --watch decisions and the auth helpers. The test server
+offers the bulk port as ``serve`` does, so the client's bytes go over it; the upload, cut and
+restart cases also run with ``bulk=False`` (the gRPC data path). Bulk specifics:
+tests/test_handoff_bulk.py.
 """
 
 from __future__ import annotations
@@ -274,14 +277,18 @@ def data(tmp_path: Path) -> Path:
 # ---------------------------------------------------------------- full upload, resume
 
 
-def test_full_upload_is_loaded_indexed_and_served(recording: Path, data: Path) -> None:
+@pytest.mark.parametrize("bulk", [True, False], ids=["bulk", "grpc-data"])
+def test_full_upload_is_loaded_indexed_and_served(
+    recording: Path, data: Path, bulk: bool
+) -> None:
     async def main() -> None:
-        async with serving(data) as srv:
+        async with serving(data, bulk=bulk) as srv:
             assert await srv.projects() == []
             seen: list[int] = []
             client = HandoffClient(srv.address, chunk_size=CHUNK, backoff=FAST)
             out = await client.handoff(recording, progress=lambda done, _t: seen.append(done))
             size = recording.stat().st_size
+            assert out.transport == ("bulk" if bulk else "grpc")
             assert out.bytes_sent == size
             assert out.summary is not None and out.summary.uuid == out.project_uuid
             assert out.summary.image_count == 6
@@ -298,7 +305,10 @@ def test_full_upload_is_loaded_indexed_and_served(recording: Path, data: Path) -
     run(main)
 
 
-def test_client_cut_mid_upload_resumes_with_only_the_rest(recording: Path, data: Path) -> None:
+@pytest.mark.parametrize("bulk", [True, False], ids=["bulk", "grpc-data"])
+def test_client_cut_mid_upload_resumes_with_only_the_rest(
+    recording: Path, data: Path, bulk: bool
+) -> None:
     size = recording.stat().st_size
     name = recording.name  # the client's upload is known by name and size (digest sent last)
 
@@ -306,7 +316,7 @@ def test_client_cut_mid_upload_resumes_with_only_the_rest(recording: Path, data:
         pass
 
     async def main() -> None:
-        async with serving(data) as srv:
+        async with serving(data, bulk=bulk) as srv:
 
             async def cut_after_three(offset: int, index: int) -> None:
                 if index == 3:
@@ -322,6 +332,7 @@ def test_client_cut_mid_upload_resumes_with_only_the_rest(recording: Path, data:
             assert not (data / recording.name).exists()
 
             out = await HandoffClient(srv.address, chunk_size=CHUNK).handoff(recording)
+            assert out.transport == ("bulk" if bulk else "grpc")
             assert [(a.offset, a.sent) for a in out.attempts] == [(3 * CHUNK, size - 3 * CHUNK)]
             assert out.bytes_sent == size - 3 * CHUNK
             assert [p.uuid for p in await srv.projects()] == [out.project_uuid]
@@ -330,14 +341,17 @@ def test_client_cut_mid_upload_resumes_with_only_the_rest(recording: Path, data:
     run(main)
 
 
-def test_server_stopped_and_restarted_mid_upload_resumes(recording: Path, data: Path) -> None:
+@pytest.mark.parametrize("bulk", [True, False], ids=["bulk", "grpc-data"])
+def test_server_stopped_and_restarted_mid_upload_resumes(
+    recording: Path, data: Path, bulk: bool
+) -> None:
     size = recording.stat().st_size
     name, key = recording.name, recording.name[: -len(layout.FILE_SUFFIX)]  # key: the uuid
     storage = IncomingStorage(data)
     held_at_restart: list[int] = []
 
     async def main() -> None:
-        srv = await Server(data).start()
+        srv = await Server(data, bulk=bulk).start()
         tasks: list[asyncio.Task[None]] = []
 
         async def restart_later() -> None:
@@ -364,6 +378,7 @@ def test_server_stopped_and_restarted_mid_upload_resumes(recording: Path, data: 
             assert last.error == ""
             assert last.offset == held_at_restart[0]
             assert last.sent == size - held_at_restart[0]
+            assert out.transport == ("bulk" if bulk else "grpc")
             assert [p.uuid for p in await srv.projects()] == [out.project_uuid]
             assert (data / recording.name).read_bytes() == recording.read_bytes()
             assert parts(data) == []
