@@ -23,6 +23,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING
 
 import grpc
+from grpc.experimental import ChannelOptions
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from server.api.v1 import (
@@ -118,19 +119,29 @@ class Client:
         metadata: Sequence[tuple[str, str]] = (),
         tls_ca: str | os.PathLike[str] | None = None,
         stream_timeout: float | None = None,
+        batched: bool = True,
     ) -> None:
         """``timeout``: deadline of unary calls and of the connection a stream waits for;
         ``stream_timeout``: overall deadline of a streaming call (None: a stream may be
-        long, but it only starts once the server answered the HTTP/2 handshake)."""
+        long, but it only starts once the server answered the HTTP/2 handshake);
+        ``batched``: query with ``QueryBatched`` (falling back to ``Query`` on a server
+        without it); False: always ``Query``, one result per message."""
         self.target = target
         self.timeout = timeout
         self.stream_timeout = stream_timeout
         self._connected = False
+        # Does the server have QueryBatched? None: not known yet.
+        self._batched: bool | None = None if batched else False
         self._metadata = tuple(metadata)
         self._tls_ca = tls_ca
         options = [
             ("grpc.max_send_message_length", max_message_bytes),
             ("grpc.max_receive_message_length", max_message_bytes),
+            # Streams are read by the thread iterating them, not by a helper "channel spin"
+            # thread started per call: that start and the hand-offs between the two threads
+            # cost more than a small query itself (profiled). Every stream here is consumed
+            # by the caller's own iteration, which is all this option requires.
+            (ChannelOptions.SingleThreadedUnaryStream, 1),
         ]
         if tls_ca is None:
             self._channel = grpc.insecure_channel(target, options=options)
@@ -230,10 +241,29 @@ class Client:
             raise _remote(err) from None
 
     def query(self, q: Query | query_pb2.Query) -> Iterator[query_pb2.Result]:
-        """Stream the results of ``q`` (a domain Query or a wire message), in server order."""
+        """Stream the results of ``q`` (a domain Query or a wire message), in server order.
+
+        Asks ``QueryBatched`` (several results per message); a server without it answers
+        UNIMPLEMENTED before any result, and this client then uses ``Query`` (one result per
+        message) from then on."""
         msg = q if isinstance(q, query_pb2.Query) else query_to_wire(q)
         self._await_connection()
         try:
+            if self._batched is not False:
+                batches = self._query.QueryBatched(msg, timeout=self.stream_timeout)
+                try:
+                    first = next(batches, None)
+                except grpc.RpcError as err:
+                    if err.code() != grpc.StatusCode.UNIMPLEMENTED:
+                        raise
+                    self._batched = False  # an older server: one result per message
+                else:
+                    self._batched = True
+                    if first is not None:
+                        yield from first.results
+                        for batch in batches:
+                            yield from batch.results
+                    return
             yield from self._query.Query(msg, timeout=self.stream_timeout)
         except grpc.RpcError as err:
             raise _remote(err) from None

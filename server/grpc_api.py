@@ -6,9 +6,11 @@ and encode its answers. They hold no logic of their own. Every domain error is m
 subclasses map like their base); anything else is a bug: it is logged with its traceback and
 the client gets INTERNAL with a generic message, and the server keeps running.
 
-Blocking work (HDF5 reads and writes, index queries) runs in worker threads via
-``asyncio.to_thread``; the vault serializes index access with its own lock and h5py calls
-with ``recorder.h5lock.H5_LOCK``.
+Blocking work (HDF5 reads and writes, index queries, encoding query results into batches)
+runs in worker threads via ``asyncio.to_thread``; the vault serializes index access with its
+own lock and h5py calls with ``recorder.h5lock.H5_LOCK``. Query results are cut into batches
+by :func:`server.batching.batched`; the ``*Batched`` rpcs send one batch per message, the old
+rpcs the same results one per message.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import asyncio
 import functools
 import logging
 import math
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable, Iterator
 from typing import Any, TypeVar
 
 import grpc
@@ -35,8 +37,9 @@ from server.api.v1 import (
     query_pb2,
     query_pb2_grpc,
 )
+from server.batching import BatchLimits, batched
 from server.query import DataKind, LabelFilter, Polygon, Query, TimeInterval
-from server.vault import NewLabel, ProjectStats, QueryResult, Vault
+from server.vault import MESSAGE_OVERHEAD_BYTES, NewLabel, ProjectStats, QueryResult, Vault
 
 log = logging.getLogger("sensorvault.server")
 
@@ -212,84 +215,108 @@ def label_to_wire(label: Label) -> common_pb2.Label:
     return msg
 
 
-def _image_payload(img: Image) -> query_pb2.ImagePayload:
-    return query_pb2.ImagePayload(
-        height=img.height,
-        width=img.width,
-        encoding=img.encoding,
-        step=img.step,
-        is_bigendian=bool(img.is_bigendian),
-        data=bytes(img.data),
-        compressed_format=img.compressed_format,
-    )
+def _fill_image(msg: query_pb2.ImagePayload, img: Image) -> None:
+    msg.height = img.height
+    msg.width = img.width
+    msg.encoding = img.encoding
+    msg.step = img.step
+    msg.is_bigendian = bool(img.is_bigendian)
+    msg.data = bytes(img.data)  # no copy when the reader gave bytes; set in place: one copy
+    msg.compressed_format = img.compressed_format
 
 
-def _cloud_payload(pc: PointCloud) -> query_pb2.PointCloudPayload:
-    return query_pb2.PointCloudPayload(
-        height=pc.height,
-        width=pc.width,
-        fields=[
-            query_pb2.PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
-            for f in pc.fields
-        ],
-        is_bigendian=bool(pc.is_bigendian),
-        point_step=pc.point_step,
-        row_step=pc.row_step,
-        is_dense=bool(pc.is_dense),
-        data=bytes(pc.data),
-        boundingbox=[float(v) for v in np.asarray(pc.boundingbox).reshape(-1)],
-    )
+def _fill_cloud(msg: query_pb2.PointCloudPayload, pc: PointCloud) -> None:
+    msg.height = pc.height
+    msg.width = pc.width
+    add = msg.fields.add
+    for f in pc.fields:
+        add(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
+    msg.is_bigendian = bool(pc.is_bigendian)
+    msg.point_step = pc.point_step
+    msg.row_step = pc.row_step
+    msg.is_dense = bool(pc.is_dense)
+    msg.data = bytes(pc.data)
+    msg.boundingbox.extend(np.asarray(pc.boundingbox, dtype=np.float64).reshape(-1).tolist())
 
 
-def _intrinsics(ci: CameraIntrinsics) -> query_pb2.CameraIntrinsics:
-    return query_pb2.CameraIntrinsics(
-        uuid=ci.uuid,
-        frame_id=ci.header.frame_id,
-        height=ci.height,
-        width=ci.width,
-        distortion_model=ci.distortion_model,
-        distortion=np.asarray(ci.distortion, dtype=np.float64).tolist(),
-        k=np.asarray(ci.k, dtype=np.float64).tolist(),
-        r=np.asarray(ci.r, dtype=np.float64).tolist(),
-        p=np.asarray(ci.p, dtype=np.float64).tolist(),
-        max_viewing_distance=float(ci.max_viewing_distance),
-    )
+def _fill_intrinsics(msg: query_pb2.CameraIntrinsics, ci: CameraIntrinsics) -> None:
+    msg.uuid = ci.uuid
+    msg.frame_id = ci.header.frame_id
+    msg.height = ci.height
+    msg.width = ci.width
+    msg.distortion_model = ci.distortion_model
+    msg.distortion.extend(np.asarray(ci.distortion, dtype=np.float64).reshape(-1).tolist())
+    msg.k.extend(np.asarray(ci.k, dtype=np.float64).reshape(-1).tolist())
+    msg.r.extend(np.asarray(ci.r, dtype=np.float64).reshape(-1).tolist())
+    msg.p.extend(np.asarray(ci.p, dtype=np.float64).reshape(-1).tolist())
+    msg.max_viewing_distance = float(ci.max_viewing_distance)
 
 
-def result_to_wire(res: QueryResult) -> query_pb2.Result:
+def fill_result(msg: query_pb2.Result, res: QueryResult) -> query_pb2.Result:
+    """Encode ``res`` into the empty ``msg`` in place (e.g. a batch's ``results.add()``:
+    building a result inside its batch saves copying it, payload included); returns ``msg``."""
     rec = res.record
-    sec, nsec = divmod(int(rec.stamp_ns), 1_000_000_000)
-    msg = query_pb2.Result(
-        uuid=rec.uuid,
-        project=rec.project,
-        type=_TYPE_BY_KIND[rec.kind],
-        stamp=common_pb2.Timestamp(seconds=sec, nanos=nsec),
-        stamp_ns=int(rec.stamp_ns),
-        frame_id=rec.frame_id,
-        labels=[label_to_wire(lb) for lb in rec.labels],
-        missing_tf=not rec.has_tf,
-        intrinsics_uuid=rec.intrinsics_uuid or "",
-    )
+    stamp_ns = int(rec.stamp_ns)
+    msg.uuid = rec.uuid
+    msg.project = rec.project
+    msg.type = _TYPE_BY_KIND[rec.kind]
+    stamp = msg.stamp
+    stamp.seconds, stamp.nanos = divmod(stamp_ns, 1_000_000_000)
+    msg.stamp_ns = stamp_ns
+    msg.frame_id = rec.frame_id
+    add_label = msg.labels.add
+    for lb in rec.labels:
+        if math.isnan(lb.confidence):
+            add_label(category=lb.category, name=lb.name, instance_uuid=lb.instance_uuid)
+        else:
+            add_label(category=lb.category, name=lb.name, instance_uuid=lb.instance_uuid,
+                      confidence=float(lb.confidence))
+    msg.missing_tf = not rec.has_tf
+    msg.intrinsics_uuid = rec.intrinsics_uuid or ""
     extent = msg.extent
     if rec.extent is not None:
         add = extent.points.add
-        for x, y, z in np.asarray(rec.extent, dtype=np.float64).tolist():
+        for x, y, z in np.asarray(rec.extent, dtype=np.float64).reshape(-1, 3).tolist():
             add(x=x, y=y, z=z)
     if rec.aabb is not None:
         x0, y0, z0, x1, y1, z1 = np.asarray(rec.aabb, dtype=np.float64).reshape(6).tolist()
-        box = extent.aabb
-        box.min.x, box.min.y, box.min.z = x0, y0, z0
-        box.max.x, box.max.y, box.max.z = x1, y1, z1
+        lo, hi = extent.aabb.min, extent.aabb.max
+        lo.x, lo.y, lo.z = x0, y0, z0
+        hi.x, hi.y, hi.z = x1, y1, z1
     if rec.sensor_position is not None:
         sp = extent.sensor_position
         sp.x, sp.y, sp.z = np.asarray(rec.sensor_position, dtype=np.float64).reshape(3).tolist()
     if isinstance(res.payload, Image):
-        msg.image.CopyFrom(_image_payload(res.payload))
+        _fill_image(msg.image, res.payload)
     elif isinstance(res.payload, PointCloud):
-        msg.pointcloud.CopyFrom(_cloud_payload(res.payload))
+        _fill_cloud(msg.pointcloud, res.payload)
     if res.intrinsics is not None:
-        msg.intrinsics.CopyFrom(_intrinsics(res.intrinsics))
+        _fill_intrinsics(msg.intrinsics, res.intrinsics)
     return msg
+
+
+def result_to_wire(res: QueryResult) -> query_pb2.Result:
+    return fill_result(query_pb2.Result(), res)
+
+
+# An encoded result's metadata is a few hundred bytes: uuids, stamp, extent (<= 8 points),
+# aabb, sensor position; each label adds its strings and a few bytes of tags.
+_RESULT_BYTES = 640
+_LABEL_BYTES = 24
+_PAYLOAD_BYTES = 1024  # a payload's own fields and the intrinsics beside it
+
+
+def wire_size(res: QueryResult) -> int:
+    """A generous estimate of ``res``'s encoded size, for the byte bound of result batches."""
+    rec = res.record
+    size = _RESULT_BYTES + len(rec.frame_id)
+    for lb in rec.labels:
+        size += _LABEL_BYTES + len(lb.category) + len(lb.name) + len(lb.instance_uuid)
+    if res.payload is not None:
+        data = res.payload.data
+        size += _PAYLOAD_BYTES + (data.nbytes if isinstance(data, np.ndarray)
+                                  else memoryview(data).nbytes)
+    return size
 
 
 def project_to_wire(st: ProjectStats) -> meta_pb2.ProjectSummary:
@@ -317,42 +344,92 @@ def project_to_wire(st: ProjectStats) -> meta_pb2.ProjectSummary:
 
 # ------------------------------------------------------------------ servicers
 class QueryServicer(query_pb2_grpc.QueryServiceServicer):
-    def __init__(self, vault: Vault) -> None:
-        self._vault = vault
+    """Query rpcs. The blocking work of a query (select, payload loads, encoding into result
+    batches) runs in worker threads, one ``asyncio.to_thread`` hop per batch, so the event
+    loop only ships finished messages (and stays free for health checks and other calls)."""
 
-    async def _run(self, request: query_pb2.Query, forced: DataKind | None) -> AsyncIterator[
-        query_pb2.Result
-    ]:
+    def __init__(self, vault: Vault, limits: BatchLimits | None = None) -> None:
+        self._vault = vault
+        # A batch must fit a message beside the slack the vault leaves for one result.
+        self._limits = (limits or BatchLimits()).within(
+            vault.max_message_bytes - MESSAGE_OVERHEAD_BYTES
+        )
+
+    def _batches(self, query: Query) -> Iterator[tuple[query_pb2.ResultBatch, bool]]:
+        """(batch, last) pairs of ``query``'s results; blocking, run it in a worker thread."""
+        records = self._vault.select(query)
+        results: Iterable[QueryResult] = (
+            (self._vault.load(rec) for rec in records)
+            if query.with_data
+            else [QueryResult(rec) for rec in records]
+        )
+        for run, last in batched(results, wire_size, self._limits):
+            batch = query_pb2.ResultBatch()
+            add = batch.results.add
+            for res in run:
+                fill_result(add(), res)
+            yield batch, last
+
+    async def _run(
+        self, request: query_pb2.Query, forced: DataKind | None
+    ) -> AsyncIterator[query_pb2.ResultBatch]:
         query = query_from_wire(request, forced)
-        # In a worker thread: a large query must not stall the event loop (health, others).
-        records = await asyncio.to_thread(self._vault.select, query)
-        for rec in records:
-            if query.with_data:
-                res = await asyncio.to_thread(self._vault.load, rec)
-            else:
-                res = QueryResult(rec)
-            yield result_to_wire(res)
+        batches = self._batches(query)
+        while True:
+            batch, last = await asyncio.to_thread(next, batches, (None, True))
+            if batch is not None:
+                yield batch
+            if last:
+                return
+
+    async def _run_each(
+        self, request: query_pb2.Query, forced: DataKind | None
+    ) -> AsyncIterator[query_pb2.Result]:
+        async for batch in self._run(request, forced):
+            for msg in batch.results:
+                yield msg
 
     @_stream
     async def Query(
         self, request: query_pb2.Query, context: grpc.aio.ServicerContext
     ) -> AsyncIterator[query_pb2.Result]:
-        async for item in self._run(request, None):
+        async for item in self._run_each(request, None):
             yield item
 
     @_stream
     async def QueryImages(
         self, request: query_pb2.Query, context: grpc.aio.ServicerContext
     ) -> AsyncIterator[query_pb2.Result]:
-        async for item in self._run(request, DataKind.IMAGE):
+        async for item in self._run_each(request, DataKind.IMAGE):
             yield item
 
     @_stream
     async def QueryPointClouds(
         self, request: query_pb2.Query, context: grpc.aio.ServicerContext
     ) -> AsyncIterator[query_pb2.Result]:
-        async for item in self._run(request, DataKind.POINTCLOUD):
+        async for item in self._run_each(request, DataKind.POINTCLOUD):
             yield item
+
+    @_stream
+    async def QueryBatched(
+        self, request: query_pb2.Query, context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[query_pb2.ResultBatch]:
+        async for batch in self._run(request, None):
+            yield batch
+
+    @_stream
+    async def QueryImagesBatched(
+        self, request: query_pb2.Query, context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[query_pb2.ResultBatch]:
+        async for batch in self._run(request, DataKind.IMAGE):
+            yield batch
+
+    @_stream
+    async def QueryPointCloudsBatched(
+        self, request: query_pb2.Query, context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[query_pb2.ResultBatch]:
+        async for batch in self._run(request, DataKind.POINTCLOUD):
+            yield batch
 
 
 class MetaServicer(meta_pb2_grpc.MetaServiceServicer):

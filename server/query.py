@@ -46,6 +46,7 @@ Without ``sort_by_time`` results are ordered by (uuid, project uuid); with it by
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import operator
 from dataclasses import dataclass, replace
@@ -86,38 +87,55 @@ class Polygon:
     height: float
 
     def validate(self) -> Polygon:
-        """The normalized polygon (float tuples, no closing vertex); raises InvalidArgument."""
+        """The normalized polygon (float tuples, no closing vertex); raises InvalidArgument.
+
+        Valid results are cached: a query is validated where it is decoded and again by the
+        catalog, and the simplicity test is quadratic in the vertex count."""
         try:
-            verts = tuple((float(x), float(y)) for x, y in self.vertices)
-        except (TypeError, ValueError) as err:
-            raise InvalidArgument(f"polygon vertices must be (x, y) number pairs: {err}") from err
-        if len(verts) > 3 and verts[0] == verts[-1]:
-            verts = verts[:-1]
-        if not (math.isfinite(self.z) and math.isfinite(self.height)):
-            raise InvalidArgument("polygon z and height must be finite")
-        if self.height < 0:
-            raise InvalidArgument(f"polygon height must not be negative, got {self.height}")
-        if abs(self.z) > MAX_COORDINATE or abs(self.z + self.height) > MAX_COORDINATE:
-            raise InvalidArgument(
-                f"polygon z ({self.z}) and z + height ({self.z + self.height}) must be "
-                f"within +-{MAX_COORDINATE:g}"
-            )
-        big = next(
-            (v for v in verts if any(math.isfinite(c) and abs(c) > MAX_COORDINATE for c in v)),
-            None,
+            return _validated_polygon(self.vertices, self.z, self.height)
+        except TypeError:  # unhashable parts (lists): validate without the cache
+            return _validate_polygon(self.vertices, self.z, self.height)
+
+
+@functools.lru_cache(maxsize=1024)
+def _validated_polygon(vertices: tuple[tuple[float, float], ...], z: float,
+                       height: float) -> Polygon:
+    return _validate_polygon(vertices, z, height)
+
+
+def _validate_polygon(vertices: tuple[tuple[float, float], ...], z: float,
+                      height: float) -> Polygon:
+    try:
+        verts = tuple((float(x), float(y)) for x, y in vertices)
+    except (TypeError, ValueError) as err:
+        raise InvalidArgument(f"polygon vertices must be (x, y) number pairs: {err}") from err
+    if len(verts) > 3 and verts[0] == verts[-1]:
+        verts = verts[:-1]
+    if not (math.isfinite(z) and math.isfinite(height)):
+        raise InvalidArgument("polygon z and height must be finite")
+    if height < 0:
+        raise InvalidArgument(f"polygon height must not be negative, got {height}")
+    if abs(z) > MAX_COORDINATE or abs(z + height) > MAX_COORDINATE:
+        raise InvalidArgument(
+            f"polygon z ({z}) and z + height ({z + height}) must be "
+            f"within +-{MAX_COORDINATE:g}"
         )
-        if big is not None:  # before the geometry, whose arithmetic would overflow
-            raise InvalidArgument(
-                f"polygon vertex {big} is outside +-{MAX_COORDINATE:g} (coordinates in metres)"
-            )
-        problem = geometry.polygon_problem(verts)
-        if problem is not None:
-            raise InvalidArgument(problem)
-        try:
-            geometry.triangulate(verts)
-        except ValueError as err:
-            raise InvalidArgument(str(err)) from err
-        return Polygon(verts, float(self.z), float(self.height))
+    big = next(
+        (v for v in verts if any(math.isfinite(c) and abs(c) > MAX_COORDINATE for c in v)),
+        None,
+    )
+    if big is not None:  # before the geometry, whose arithmetic would overflow
+        raise InvalidArgument(
+            f"polygon vertex {big} is outside +-{MAX_COORDINATE:g} (coordinates in metres)"
+        )
+    problem = geometry.polygon_problem(verts)
+    if problem is not None:
+        raise InvalidArgument(problem)
+    try:
+        geometry.triangulate(verts)
+    except ValueError as err:
+        raise InvalidArgument(str(err)) from err
+    return Polygon(verts, float(z), float(height))
 
 
 @dataclass(frozen=True, slots=True)
