@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+from collections.abc import Sequence
 from typing import Any, Final
 
 import h5py
@@ -75,6 +76,8 @@ def _declare(lib: Any) -> None:
         ("H5Dget_offset", ctypes.c_uint64, [_HID]),
         ("H5Dwrite", _HERR, [_HID, _HID, _HID, _HID, _HID, ctypes.c_void_p]),
         ("H5Dclose", _HERR, [_HID]),
+        ("H5Sselect_hyperslab", _HERR,
+         [_HID, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]),
     ):
         fn = getattr(lib, name)
         fn.restype = res
@@ -88,6 +91,11 @@ if LIB is not None:
         _SCALAR_SPACE: int = int(LIB.H5Screate(_S_SCALAR))
         if _SCALAR_SPACE < 0:
             raise H5CallError("H5Screate failed")
+        _ONE = ctypes.c_uint64(1)
+        _ZERO = ctypes.c_uint64(0)
+        _ONE_SPACE: int = int(LIB.H5Screate_simple(1, ctypes.byref(_ONE), None))  # 1 element
+        if _ONE_SPACE < 0:
+            raise H5CallError("H5Screate_simple failed")
     except (AttributeError, H5CallError):
         LIB = None
 
@@ -166,3 +174,107 @@ def raw_dataset(loc: int, name: bytes, nbytes: int, dcpl: int, data: int = 0) ->
     finally:
         LIB.H5Dclose(did)
     return None if offset == _HADDR_UNDEF or nbytes == 0 else offset
+
+
+def raw_dataset_allocated(loc: int, name: bytes, nbytes: int, dcpl: int, first: int
+                          ) -> tuple[int, int]:
+    """Like :func:`raw_dataset` with ``nbytes`` > 0, but H5Dwrite writes only the first byte
+    (value ``first``): that allocates the whole contiguous storage exactly where a full write
+    would (after the group's and the dataset's metadata); the caller writes all ``nbytes``
+    at the returned file offset itself (pwrite). Returns (dataset handle, offset): the byte
+    waits in the dataset's sieve buffer (no system call) until :func:`close_dataset`, which
+    must come before the caller's own write of the range."""
+    dflt = _C_DEFAULT
+    _DIMS.value = nbytes
+    space = int(_RAW["H5Screate_simple"](_C_ONE_RANK, _DIMS_REF, None))
+    if space < 0:
+        raise H5CallError(f"cannot create a dataspace of {nbytes} bytes")
+    cspace = _HID(space)
+    try:
+        did = int(_RAW["H5Dcreate2"](_HID(loc), name, _C_U8, cspace, dflt, _HID(dcpl), dflt))
+        if did < 0:
+            raise H5CallError(f"cannot create dataset {name.decode(errors='replace')!r}")
+        cdid = _HID(did)
+        try:
+            _FIRST.value = first
+            if (_RAW["H5Sselect_hyperslab"](cspace, _C_SELECT_SET, _ZERO_REF, None, _ONE_REF,
+                                            None) < 0
+                    or _RAW["H5Dwrite"](cdid, _C_U8, _C_ONE_SPACE, cspace, dflt, _FIRST_REF) < 0):
+                raise H5CallError(f"cannot write dataset {name.decode(errors='replace')!r}")
+            offset = int(_RAW["H5Dget_offset"](cdid))
+            if offset == _HADDR_UNDEF:
+                raise H5CallError(f"dataset {name.decode(errors='replace')!r} has no space")
+        except BaseException:
+            LIB.H5Dclose(did)
+            raise
+    finally:
+        LIB.H5Sclose(space)
+    return did, offset
+
+
+def close_dataset(did: int) -> None:
+    """Close a dataset handle (writing what its sieve buffer holds)."""
+    if LIB.H5Dclose(did) < 0:
+        raise H5CallError("cannot close a dataset")
+
+
+# The per-message path below passes ctypes instances to function pointers declared without
+# argtypes (ctypes then converts nothing: ~40% less time per call than ints through argtypes);
+# every argument is a c_int64 / c_void_p instance or bytes (char*), so no int is ever
+# narrowed to a C int.
+if LIB is not None:
+    _RAW = {}
+    for _name, _res in (("H5Gcreate2", _HID), ("H5Acreate2", _HID), ("H5Awrite", _HERR),
+                        ("H5Aclose", _HERR), ("H5Screate_simple", _HID), ("H5Dcreate2", _HID),
+                        ("H5Sselect_hyperslab", _HERR), ("H5Dwrite", _HERR),
+                        ("H5Dget_offset", ctypes.c_uint64)):
+        _RAW[_name] = LIB[_name]
+        _RAW[_name].restype = _res
+    _C_DEFAULT = _HID(_P_DEFAULT)
+    _C_ONE_RANK = ctypes.c_int(1)
+    _C_SELECT_SET = ctypes.c_int(0)  # H5S_SELECT_SET
+    _C_U8 = _HID(U8)
+    _C_ONE_SPACE = _HID(_ONE_SPACE)
+    _DIMS = ctypes.c_uint64()
+    _DIMS_REF = ctypes.byref(_DIMS)
+    _ZERO_REF = ctypes.byref(_ZERO)
+    _ONE_REF = ctypes.byref(_ONE)
+    _FIRST = ctypes.c_uint8()
+    _FIRST_REF = ctypes.c_void_p(ctypes.addressof(_FIRST))
+    _C_SCALAR = _HID(_SCALAR_SPACE)
+    # file type -> (its handle as an argument, the memory buffer, the buffer's address)
+    _ARG: dict[int, tuple[Any, Any, Any]] = {
+        tid: (_HID(tid), buf, ctypes.c_void_p(ctypes.addressof(buf))) for tid, buf in _BUF.items()
+    }
+
+Attr = tuple[bytes, int, int | float | bytes]  # (name, file type constant, value)
+
+
+def group_with_attrs(loc: int, name: bytes, gcpl: int, attrs: Sequence[Attr]) -> int:
+    """A new group ``name`` under ``loc`` with scalar attributes ``attrs`` (as
+    :func:`scalar_attr` writes them, in order); returns its handle (close with
+    :func:`close_group`)."""
+    gcreate, acreate, awrite, aclose = (
+        _RAW["H5Gcreate2"], _RAW["H5Acreate2"], _RAW["H5Awrite"], _RAW["H5Aclose"]
+    )
+    dflt = _C_DEFAULT
+    gid = int(gcreate(_HID(loc), name, dflt, _HID(gcpl), dflt))
+    if gid < 0:
+        raise H5CallError(f"cannot create group {name.decode(errors='replace')!r}")
+    g, space, arg = _HID(gid), _C_SCALAR, _ARG
+    try:
+        for aname, tid, value in attrs:
+            ctid, buf, ref = arg[tid]
+            buf.value = value
+            aid = acreate(g, aname, ctid, space, dflt, dflt)
+            if aid < 0:
+                raise H5CallError(f"cannot create attribute {aname.decode(errors='replace')!r}")
+            caid = _HID(aid)
+            ok = awrite(caid, ctid, ref) >= 0
+            aclose(caid)
+            if not ok:
+                raise H5CallError(f"cannot write attribute {aname.decode(errors='replace')!r}")
+    except BaseException:
+        LIB.H5Gclose(gid)
+        raise
+    return gid

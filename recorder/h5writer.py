@@ -67,8 +67,9 @@ from recorder.journal import (
     tf_record,
 )
 from recorder.model import CameraIntrinsics, Header, Image, Label, PointCloud, Transform
-from recorder.packing import PackBuffer, should_pack, summary_rows
+from recorder.packing import PackBuffer, immutable, should_pack, summary_rows
 from recorder.superblock import clear_status_flags, read_superblock
+from recorder.writebehind import WriteBehind
 
 _T = TypeVar("_T")
 
@@ -189,22 +190,73 @@ _N_ROW_STEP: Final = L.ATTR_ROW_STEP.encode()
 _N_IS_DENSE: Final = L.ATTR_IS_DENSE.encode()
 
 
-def _raw_dataset(gid: Any, name: str, data: np.ndarray) -> int | None:
+_BEHIND_MIN: int = 64 << 10  # raw datasets from this size on are written behind (below)
+
+
+@dataclass(slots=True)
+class _Behind:
+    """Where a writer's raw bytes go when written behind: its file's fd and its thread."""
+
+    fd: int
+    queue: WriteBehind
+
+
+def _raw_dataset(gid: Any, name: str, data: np.ndarray, behind: _Behind | None = None
+                 ) -> int | None:
     """A contiguous, unfiltered uint8 1-D dataset holding ``data``; returns the file offset
     of its raw bytes (None when empty), which the journal records.
 
     The space is allocated when the bytes are written (H5Dwrite, straight from ``data``), so
-    a message's raw bytes follow its metadata in the file, as before. (Allocating at creation
-    and writing with pwrite saves ~30 us more per message, but puts the group's symbol-table
-    node behind the raw bytes.)"""
-    n = int(data.size)
+    a message's raw bytes follow its metadata in the file (allocating at creation instead
+    would put the group's symbol-table node, allocated when ``rawdata`` is linked into the
+    group, behind them). With ``behind``, an immutable payload of ``_BEHIND_MIN`` bytes or
+    more is written behind: H5Dwrite writes its first byte only (allocating the same space
+    at the same point), and the whole payload goes out with pwrite on the write-behind
+    thread while the caller creates the next message's metadata; the previous payload's
+    write is waited for first (one outstanding), and every flush waits for all of them."""
     if _FAST:
-        return C.raw_dataset(gid.id, name.encode(), n, _DCPL.id, data.ctypes.data if n else 0)
+        return _raw_dataset_at(gid.id, name, data, behind)
+    n = int(data.size)
     dset = h5d.create(gid, name.encode(), _Types.U8, h5s.create_simple((n,)), dcpl=_DCPL)
     if n:
         dset.write(h5s.ALL, h5s.ALL, data)
         return dset.get_offset()
     return None
+
+
+def _raw_dataset_at(loc: int, name: str, data: np.ndarray, behind: _Behind | None) -> int | None:
+    """:func:`_raw_dataset` under the group handle ``loc`` (direct libhdf5 calls)."""
+    n = int(data.size)
+    if behind is not None and n >= _BEHIND_MIN and immutable(data):
+        did, offset = C.raw_dataset_allocated(loc, name.encode(), n, _DCPL.id, int(data[0]))
+        try:  # the previous payload's pwrite ran while the metadata above was made
+            behind.queue.make_room()
+        finally:  # its first byte (held in the sieve buffer) is written now: a write
+            C.close_dataset(did)  # during that pwrite would wait for the inode lock
+        behind.queue.submit(behind.fd, data, offset)
+        return offset
+    return C.raw_dataset(loc, name.encode(), n, _DCPL.id, data.ctypes.data if n else 0)
+
+
+def _image_attrs(img: Image) -> list[C.Attr]:
+    """An image group's attributes, in the order :func:`_image_body` writes them."""
+    h = img.header
+    sec, nsec = L.ns_to_stamp(h.stamp_ns)
+    attrs: list[C.Attr] = [
+        (_N_STAMP_SECONDS, C.I64, sec),
+        (_N_STAMP_NANOS, C.I32, nsec),
+        (_N_FRAME_ID, C.STR, L.normalize_frame(h.frame_id).encode()),
+        (_N_HEADER_SEQ, C.U32, int(h.seq) & 0xFFFFFFFF),
+        (_N_HEIGHT, C.U32, int(img.height) & 0xFFFFFFFF),
+        (_N_WIDTH, C.U32, int(img.width) & 0xFFFFFFFF),
+        (_N_STEP, C.U32, int(img.step) & 0xFFFFFFFF),
+        (_N_ENCODING, C.STR, img.encoding.encode()),
+        (_N_IS_BIGENDIAN, C.BOOL, 1 if img.is_bigendian else 0),
+        (_N_INTRINSICS, C.STR, img.camera_intrinsics_uuid.encode()),
+    ]
+    if img.compressed_format:
+        attrs.append((_N_FORMAT, C.STR, img.compressed_format.encode()))
+    return attrs
 
 
 def _header_attrs(gid: Any, stamp_ns: int, frame_id: str, seq: int) -> None:
@@ -416,7 +468,8 @@ def _label_texts(labels: Iterable[Label]) -> list[str]:
     return [t for lb in labels for t in (lb.category, lb.name, lb.instance_uuid)]
 
 
-def _image_body(gid: Any, img: Image, data: np.ndarray) -> int | None:
+def _image_body(gid: Any, img: Image, data: np.ndarray, behind: _Behind | None = None
+                ) -> int | None:
     """The attributes and raw dataset of an image group; returns the raw bytes' offset."""
     h = img.header
     _header_attrs(gid, h.stamp_ns, h.frame_id, h.seq)
@@ -439,7 +492,7 @@ def _image_body(gid: Any, img: Image, data: np.ndarray) -> int | None:
         _a_str(gid, L.ATTR_CAMERA_INTRINSICS_UUID, img.camera_intrinsics_uuid)
         if img.compressed_format:
             _a_str(gid, L.ATTR_FORMAT, img.compressed_format)
-    return _raw_dataset(gid, L.DATASET_RAWDATA, data)
+    return _raw_dataset(gid, L.DATASET_RAWDATA, data, behind)
 
 
 def _packed_as_image(uid: str, row: dict[str, Any], strings: Sequence[str], data: Any) -> Image:
@@ -574,6 +627,7 @@ class ProjectWriter:
         self._jblocks = 0  # packed blocks journaled
         self._jstrings = 0  # packed-store strings journaled
         self._raw_at: int | None = None  # file offset of the last raw dataset written
+        self._behind: _Behind | None = None  # raw data written behind (_raw_dataset)
         if self._path.exists():
             raise WriterError(f"{self._path}: file exists; the writer never overwrites a file")
         with H5_LOCK:
@@ -585,6 +639,8 @@ class ProjectWriter:
                 raise WriterError(f"{self._path}: cannot create HDF5 file: {err}") from err
             try:
                 self._fd = int(self._f.id.get_vfd_handle())
+                if _FAST:
+                    self._behind = _Behind(self._fd, WriteBehind())
                 root = self._f.id
                 _a_str(root, L.ATTR_PROJECT_NAME, name)
                 _a_str(root, L.ATTR_PROJECT_FRAME, L.normalize_frame(frame_id))
@@ -726,6 +782,7 @@ class ProjectWriter:
         """After a failed write: point libhdf5's fd at /dev/null (read-only) so it cannot
         change the file any more, then release the handle. The file keeps its last flush."""
         self._broken = True
+        self._stop_behind()
         with contextlib.suppress(OSError):
             self._devnull_fd = os.open(os.devnull, os.O_RDONLY)
             os.dup2(self._devnull_fd, self._fd)
@@ -733,8 +790,15 @@ class ProjectWriter:
         with contextlib.suppress(OSError):
             clear_status_flags(self._path)  # the open-for-write mark of our own open
 
+    def _stop_behind(self) -> None:
+        """Wait for the raw data still being written (errors dropped) and end the thread."""
+        if self._behind is not None:
+            self._behind.queue.close()
+            self._behind = None
+
     def _abandon(self) -> None:
         self._closed = True
+        self._stop_behind()
         if self._journal is not None:
             self._journal.close()  # kept: the file did not close cleanly
         with contextlib.suppress(Exception):
@@ -894,9 +958,22 @@ class ProjectWriter:
 
     def _write_image(self, img: Image, data: np.ndarray) -> None:
         uid = L.canonical_uuid(img.uuid)
-        gid = self._new_data_group(L.GROUP_IMAGES, uid, KIND_IMAGE)
         h = img.header
-        self._raw_at = _image_body(gid, img, data)
+        gid: Any = None
+        if _FAST:  # group and attributes in one call, the group closed here
+            if uid in self._kinds:
+                raise WriterError(f"{self._path}: uuid {uid} already written "
+                                  f"({self._kinds[uid]})")
+            g = C.group_with_attrs(self._g[L.GROUP_IMAGES].id, uid.encode(), _GCPL.id,
+                                   _image_attrs(img))
+            self._kinds[uid] = KIND_IMAGE
+            try:
+                self._raw_at = _raw_dataset_at(g, L.DATASET_RAWDATA, data, self._behind)
+            finally:
+                C.close_group(g)
+        else:
+            gid = self._new_data_group(L.GROUP_IMAGES, uid, KIND_IMAGE)
+            self._raw_at = _image_body(gid, img, data, self._behind)
         intr = img.camera_intrinsics_uuid
         self._image_rows.append(
             (
@@ -971,7 +1048,7 @@ class ProjectWriter:
         if bbox.size != 6:
             raise WriterError(f"point cloud {uid}: boundingbox needs 6 values, got {bbox.size}")
         _a_arr(gid, L.ATTR_BOUNDINGBOX, _Types.F32, bbox)
-        self._raw_at = _raw_dataset(gid, L.DATASET_POINTS, data)
+        self._raw_at = _raw_dataset(gid, L.DATASET_POINTS, data, self._behind)
         self._pc_rows.append(
             (
                 uid.encode(),
@@ -1097,6 +1174,8 @@ class ProjectWriter:
 
     def _flush_locked(self, stats: dict[str, Any] | None = None) -> None:
         tf_records = self._journal_tf()  # before the pending rows are written (and cleared)
+        if self._behind is not None:
+            self._behind.queue.drain()  # raw data written behind is in the file
         self._write_pending_packed()
         self._write_pending_tf()
         os.fsync(self._fd)  # raw data first
@@ -1177,6 +1256,7 @@ class ProjectWriter:
         self._g = {}
         self._f.close()
         self._closed = True
+        self._stop_behind()
         if self._journal is not None:
             self._journal.remove()  # the file is complete and fsynced (by _flush_locked)
 

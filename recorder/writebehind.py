@@ -1,0 +1,102 @@
+"""One background thread that writes raw bytes into space already allocated in a file.
+
+The writer creates a message's HDF5 metadata (libhdf5 through ctypes, which releases the GIL)
+while the raw bytes of the previous message go out with ``os.pwrite`` (which releases it
+too), so on two cores the two overlap. At most ``depth`` writes are outstanding: the writer
+calls :meth:`WriteBehind.make_room` before it submits the next one and :meth:`drain` before
+every flush and close, so a write call has done its work by the time the file is flushed.
+A failed write is raised by the next :meth:`make_room` / :meth:`drain` (the writer maps it
+like a failed libhdf5 write). Only immutable buffers may be submitted (the caller may reuse
+a mutable one as soon as its write call returns).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+from typing import Any
+
+_Job = tuple[int, Any, int] | None  # (fd, buffer, file offset); None ends the thread
+
+
+def pwrite_full(fd: int, data: Any, offset: int) -> None:
+    """pwrite all of ``data`` (a buffer) at ``offset`` of ``fd``, resuming short writes."""
+    view = memoryview(data).cast("B")
+    while view.nbytes:
+        n = os.pwrite(fd, view, offset)
+        if n <= 0:
+            raise OSError(f"pwrite wrote {n} bytes")
+        view = view[n:]
+        offset += n
+
+
+class WriteBehind:
+    """Positional writes done by one daemon thread, in order, ``depth`` at most pending."""
+
+    def __init__(self, depth: int = 1) -> None:
+        self._depth = max(1, depth)
+        self._jobs: queue.SimpleQueue[_Job] = queue.SimpleQueue()
+        self._done: queue.SimpleQueue[BaseException | None] = queue.SimpleQueue()
+        self._pending = 0
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def pending(self) -> int:
+        return self._pending
+
+    def submit(self, fd: int, data: Any, offset: int) -> None:
+        """Queue ``data`` to be written at ``offset`` (call :meth:`make_room` first)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="sensorvault-rawdata",
+                                            daemon=True)
+            self._thread.start()
+        self._pending += 1
+        self._jobs.put((fd, data, offset))
+
+    def make_room(self) -> None:
+        """Wait until fewer than ``depth`` writes are pending (room for one more); raise the
+        first error of a finished write."""
+        self._wait_until(self._depth - 1)
+
+    def drain(self) -> None:
+        """Wait for every pending write; raise the first error among them."""
+        self._wait_until(0)
+
+    def _wait_until(self, most: int) -> None:
+        while self._pending > most:
+            self._collect()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+    def close(self) -> None:
+        """Wait for pending writes (errors dropped: the caller is abandoning the file) and
+        end the thread."""
+        while self._pending:
+            self._collect()
+        self._error = None
+        if self._thread is not None:
+            self._jobs.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def _collect(self) -> None:
+        err = self._done.get()
+        self._pending -= 1
+        if err is not None and self._error is None:
+            self._error = err
+
+    def _run(self) -> None:
+        jobs, done = self._jobs, self._done
+        while True:
+            job = jobs.get()
+            if job is None:
+                return
+            try:
+                pwrite_full(*job)
+            except BaseException as err:  # handed to the writer's thread
+                done.put(err)
+            else:
+                done.put(None)
