@@ -27,6 +27,7 @@ import contextlib
 import hashlib
 import inspect
 import logging
+import mmap
 import socket
 import threading
 import time
@@ -70,6 +71,7 @@ _MESSAGE_OVERHEAD = 64 * 1024
 # A bulk transfer sends the file in pieces of this size (progress is reported per piece);
 # with a chunk_hook (tests), in chunk_size pieces.
 BULK_SEGMENT = 8 * MIB
+_HASH_STEP = 4 * MIB  # the bulk client's hashing checks for a cancelled attempt this often
 
 log = logging.getLogger("sensorvault.handoff")
 
@@ -608,19 +610,20 @@ def _late_reply(sock: socket.socket) -> Reply | None:
 def _hash_range(path: Path, offset: int, size: int, hasher: Hasher, stop: threading.Event) -> str:
     """Feeds bytes ``offset..size`` of ``path`` to ``hasher`` (which holds the ones before);
     the hex digest of the whole file. Stops early (returns "") when ``stop`` is set."""
-    with open(path, "rb") as f:
-        f.seek(offset)
-        block = bytearray(4 << 20)
-        view = memoryview(block)
-        left = size - offset
-        while left:
-            if stop.is_set():
-                return ""
-            n = f.readinto(view[: min(len(block), left)])
-            if not n:
-                raise UsageError(f"{path}: file shrank during the handoff")
-            hasher.update(view[:n])
-            left -= n
+    if size <= offset:
+        return hasher.hexdigest()
+    # hashed straight from the page cache through a mapping: no copy into a read buffer
+    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+        if len(mm) < size:
+            raise UsageError(f"{path}: file shrank during the handoff")
+        view = memoryview(mm)
+        try:
+            for start in range(offset, size, _HASH_STEP):
+                if stop.is_set():
+                    return ""
+                hasher.update(view[start : min(start + _HASH_STEP, size)])
+        finally:
+            view.release()
     return hasher.hexdigest()
 
 
