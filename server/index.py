@@ -47,7 +47,7 @@ from server.tf import TfTree
 KIND_CODE = {DataKind.IMAGE: layout.SUMMARY_KIND_IMAGE,
              DataKind.POINTCLOUD: layout.SUMMARY_KIND_POINTCLOUD}
 KIND_OF_CODE = {v: k for k, v in KIND_CODE.items()}
-_TF_CHUNK = 131_072
+_TF_CHUNK = 16_384  # rows per tf batch: its temporaries fit in reused heap memory
 _EXACT_CHUNK = 4096
 # A non-spatial filter with at most this many candidates generates them; above it an
 # R-tree search does (then every other filter is a vectorized test on its candidates).
@@ -167,6 +167,44 @@ def _apply(r: np.ndarray, t: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return out
 
 
+def _points_bounds(world: np.ndarray) -> np.ndarray:
+    """(n, 6) min xyz, max xyz of points (n, p, 3) (element-wise, no short-axis reduce)."""
+    out = np.empty((world.shape[0], 6))
+    for i in range(3):
+        lo = hi = world[:, 0, i]
+        for k in range(1, world.shape[1]):
+            lo, hi = np.minimum(lo, world[:, k, i]), np.maximum(hi, world[:, k, i])
+        out[:, i], out[:, 3 + i] = lo, hi
+    return out
+
+
+def _box_bounds(r: np.ndarray, t: np.ndarray, bb: np.ndarray) -> np.ndarray:
+    """(n, 6) min xyz, max xyz of the 8 corners of boxes ``bb`` (n, 6) transformed by
+    ``r``, ``t``, exactly as the min/max of :func:`_apply` on the corners but without them.
+
+    Each world coordinate is ``((r0 x + r1 y) + r2 z) + t`` with x, y, z chosen from the box's
+    bounds; rounded products and sums are monotonic in each operand, so the minimum over
+    the corners is the same expression of the smaller product of each term (and likewise
+    the maximum). A row whose result is not finite (overflow) takes the corners' way.
+    """
+    out = np.empty((bb.shape[0], 6))
+    for i in range(3):
+        lo = hi = None
+        for k in range(3):
+            a = r[:, i, k] * bb[:, k]
+            b = r[:, i, k] * bb[:, 3 + k]
+            mn, mx = np.minimum(a, b), np.maximum(a, b)
+            lo = mn if lo is None else lo + mn
+            hi = mx if hi is None else hi + mx
+        assert lo is not None and hi is not None
+        out[:, i] = lo + t[:, i]
+        out[:, 3 + i] = hi + t[:, i]
+    if not np.isfinite(out).all():
+        bad = np.flatnonzero(~np.all(np.isfinite(out), axis=1))
+        out[bad] = _points_bounds(_apply(r[bad], t[bad], geometry.boxes_corners(bb[bad])))
+    return out
+
+
 def _member(cands: np.ndarray, sorted_rows: np.ndarray) -> np.ndarray:
     """Mask of ``cands`` found in the sorted array ``sorted_rows``."""
     if sorted_rows.size == 0 or cands.size == 0:
@@ -216,8 +254,11 @@ class ProjectIndex:
         self.intr_code = np.zeros(0, dtype=np.int64)
         self.intr_names: list[str] = []
         self.kidx = np.zeros(0, dtype=np.int64)  # position among the rows of its kind
-        self.pyramids = np.zeros((0, 5, 3))
-        self.boxes = np.zeros((0, 8, 3))
+        self._local_pyr = np.zeros((0, 5, 3))  # the distinct local view pyramids
+        self._pyr_id = np.zeros(0, dtype=np.int64)  # image position -> _local_pyr row
+        self._bb = np.zeros((0, 6))  # cloud position -> local bounding box
+        self._pyramids_all: np.ndarray | None = None
+        self._boxes_all: np.ndarray | None = None
         self.has_tf = np.zeros(0, dtype=bool)
         self.has_extent = np.zeros(0, dtype=bool)
         self.aabb = np.zeros((0, 6))
@@ -289,9 +330,9 @@ class ProjectIndex:
         norm = [layout.normalize_frame(f) for f in names]
         ncodes, self.frame_names = _factorize(norm)
         self.frame_code = ncodes[codes] if n else np.zeros(0, dtype=np.int64)
-        self._build_extents(summary, is_img, img_src, pc_src)
-        self._t_order = np.argsort(self.stamp, kind="stable")
+        self._t_order = np.argsort(self.stamp)  # ties in any order: users sort rows again
         self._t_sorted = self.stamp[self._t_order]
+        self._build_extents(summary, is_img, img_src, pc_src)
         self._build_labels(summary)
         ext_rows = np.flatnonzero(self.has_extent)
         self._rt = BoxTree(ext_rows, self.aabb[ext_rows, :3], self.aabb[ext_rows, 3:])
@@ -332,15 +373,15 @@ class ProjectIndex:
                 h = np.asarray(img[layout.COL_HEIGHT], dtype=np.float64)[img_src]
                 w = np.where(w > 0, w, np.asarray(intr[layout.COL_WIDTH], np.float64)[irow])
                 h = np.where(h > 0, h, np.asarray(intr[layout.COL_HEIGHT], np.float64)[irow])
-                kall = np.asarray(intr[layout.COL_INTRINSIC_MATRIX], dtype=np.float64)
-                k = kall.reshape(-1, 9)[irow]
-                dist = np.asarray(intr[layout.COL_MAX_VIEWING_DISTANCE], dtype=np.float64)[irow]
-                dist = np.where(np.isfinite(dist) & (dist > 0), dist,
-                                layout.DEFAULT_MAX_VIEWING_DISTANCE)
-                good = (found & (w > 0) & (h > 0) & np.all(np.isfinite(k), axis=1)
-                        & (k[:, 0] != 0) & (k[:, 4] != 0))
+                # K and the distance are per intrinsics row: test those once, not per image
+                kk = np.asarray(intr[layout.COL_INTRINSIC_MATRIX], np.float64).reshape(-1, 9)
+                dist_i = np.asarray(intr[layout.COL_MAX_VIEWING_DISTANCE], dtype=np.float64)
+                dist_i = np.where(np.isfinite(dist_i) & (dist_i > 0), dist_i,
+                                  layout.DEFAULT_MAX_VIEWING_DISTANCE)
+                k_ok = np.all(np.isfinite(kk), axis=1) & (kk[:, 0] != 0) & (kk[:, 4] != 0)
                 with np.errstate(all="ignore"):
-                    good &= np.abs(np.linalg.det(k.reshape(-1, 3, 3))) > 0
+                    k_ok &= np.abs(np.linalg.det(kk.reshape(-1, 3, 3))) > 0
+                good = found & (w > 0) & (h > 0) & k_ok[irow]
                 sel = np.flatnonzero(good)
                 if sel.size:
                     # one pyramid per distinct (intrinsics, width, height); dist follows irow
@@ -352,48 +393,102 @@ class ProjectIndex:
                         _, first, inv = np.unique(np.column_stack([irow[sel], iw, ih]), axis=0,
                                                   return_index=True, return_inverse=True)
                     u = sel[first]
-                    kk = np.asarray(intr[layout.COL_INTRINSIC_MATRIX], np.float64).reshape(-1, 9)
-                    local_pyr = geometry.view_pyramids(kk[irow[u]], w[u], h[u], dist[u])
+                    local_pyr = geometry.view_pyramids(kk[irow[u]], w[u], h[u], dist_i[irow[u]])
                     pyr_id[sel] = inv.reshape(-1)
                     img_ok[sel] = np.all(np.isfinite(local_pyr), axis=(1, 2))[pyr_id[sel]]
         npc = pc_src.size
         bb = (np.asarray(pc[layout.COL_BOUNDINGBOX], dtype=np.float64).reshape(-1, 6)[pc_src]
               if npc else np.zeros((0, 6)))
         pc_ok = np.all(np.isfinite(bb), axis=1) & np.all(bb[:, :3] <= bb[:, 3:], axis=1)
-        # --- transform per frame, in chunks; extents (and their boxes) only where usable
-        self.pyramids = np.full((ni, 5, 3), np.nan)
-        self.boxes = np.full((npc, 8, 3), np.nan)
+        # the local extents stay; world extents are made from them on demand (_world)
+        self._local_pyr, self._pyr_id, self._bb = local_pyr, pyr_id, bb
+        self._pyramids_all = self._boxes_all = None
+        # --- transform per frame, in chunks small enough that the temporaries are reused
+        # memory; only each datum's axis-aligned box and sensor origin are kept
         self.has_tf = np.zeros(n, dtype=bool)
-        self.sensor = np.full((n, 3), np.nan)
-        self.aabb = np.full((n, 6), np.nan)
+        self.sensor = np.empty((n, 3))
+        self.aabb = np.empty((n, 6))
         usable = np.zeros(n, dtype=bool)  # a local extent exists (intrinsics / bbox)
         usable[is_img] = img_ok[self.kidx[is_img]]
         usable[~is_img] = pc_ok[self.kidx[~is_img]]
-        by_frame = np.argsort(self.frame_code, kind="stable")
+        # rows by frame, each frame's by stamp: the tf lookups then walk the samples in order
+        by_frame = self._t_order[np.argsort(self.frame_code[self._t_order], kind="stable")]
         bounds = np.searchsorted(self.frame_code[by_frame], np.arange(len(self.frame_names) + 1))
         for code, frame in enumerate(self.frame_names):
             rows_f = by_frame[bounds[code]:bounds[code + 1]]
             for start in range(0, rows_f.size, _TF_CHUNK):
                 rows = rows_f[start:start + _TF_CHUNK]
-                r, t, ok = self.tf.rt_at(frame, self.stamp[rows])
+                r, t, ok = self.tf.pose_at(frame, self.stamp[rows])
+                m = rows.size
+                r, t = np.broadcast_to(r, (m, 3, 3)), np.broadcast_to(t, (m, 3))
                 self.has_tf[rows] = ok
-                self.sensor[rows[ok]] = t[ok]
+                self.sensor[rows] = t
                 krow = self.kidx[rows]
                 ri = is_img[rows]
                 good = ok & usable[rows]
-                im = np.flatnonzero(ri & good)
-                if im.size:
-                    world = _apply(r[im], t[im], local_pyr[pyr_id[krow[im]]])
-                    self.pyramids[krow[im]] = world
-                    self.aabb[rows[im], :3] = world.min(axis=1)
-                    self.aabb[rows[im], 3:] = world.max(axis=1)
-                cl = np.flatnonzero(~ri & good)
-                if cl.size:
-                    world = _apply(r[cl], t[cl], geometry.boxes_corners(bb[krow[cl]]))
-                    self.boxes[krow[cl]] = world
-                    self.aabb[rows[cl], :3] = world.min(axis=1)
-                    self.aabb[rows[cl], 3:] = world.max(axis=1)
+                for want_img in (True, False):
+                    sel = good & (ri if want_img else ~ri)
+                    if sel.all():  # the usual case: one kind per frame, all with tf
+                        rw, rr, tt, kr = rows, r, t, krow
+                    else:
+                        idx = np.flatnonzero(sel)
+                        if idx.size == 0:
+                            continue
+                        rw, rr, tt, kr = rows[idx], r[idx], t[idx], krow[idx]
+                    self.aabb[rw] = (_points_bounds(_apply(rr, tt, local_pyr[pyr_id[kr]]))
+                                     if want_img else _box_bounds(rr, tt, bb[kr]))
         self.has_extent = self.has_tf & usable
+        self.sensor[~self.has_tf] = np.nan
+        self.aabb[~self.has_extent] = np.nan
+
+    def _world(self, rows: np.ndarray) -> np.ndarray:
+        """World extents of ``rows`` (all images or all clouds, all with an extent): (m, 5, 3)
+        pyramids or (m, 8, 3) box corners, the same values the build's boxes came from."""
+        rows = np.asarray(rows, dtype=np.int64)
+        img = bool(rows.size) and int(self.kind[rows[0]]) == layout.SUMMARY_KIND_IMAGE
+        out = np.empty((rows.size, 5 if img else 8, 3))
+        if rows.size == 0:
+            return out
+        codes = self.frame_code[rows]
+        distinct = np.unique(codes).tolist()
+        for code in distinct:
+            sel = np.flatnonzero(codes == code) if len(distinct) > 1 else np.arange(rows.size)
+            for start in range(0, sel.size, _TF_CHUNK):
+                part = sel[start:start + _TF_CHUNK]
+                sub = rows[part]
+                m = sub.size
+                r, t, _ = self.tf.pose_at(self.frame_names[code], self.stamp[sub])
+                r, t = np.broadcast_to(r, (m, 3, 3)), np.broadcast_to(t, (m, 3))
+                k = self.kidx[sub]
+                local = (self._local_pyr[self._pyr_id[k]] if img
+                         else geometry.boxes_corners(self._bb[k]))
+                out[part] = _apply(r, t, local)
+        return out
+
+    def _all_world(self, code: int) -> np.ndarray:
+        """World extents of every datum of one kind by its position ``kidx`` (NaN where
+        there is none), made once on first use."""
+        rows = np.flatnonzero(self.kind == code)
+        out = np.full((rows.size, 5 if code == layout.SUMMARY_KIND_IMAGE else 8, 3), np.nan)
+        ext = rows[self.has_extent[rows]]
+        out[self.kidx[ext]] = self._world(ext)
+        return out
+
+    @property
+    def pyramids(self) -> np.ndarray:
+        """(images, 5, 3) world view pyramids by image position (NaN: no extent); made on
+        first use (the queries make only the ones they test)."""
+        if self._pyramids_all is None:
+            self._pyramids_all = self._all_world(layout.SUMMARY_KIND_IMAGE)
+        return self._pyramids_all
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """(clouds, 8, 3) world box corners by cloud position (NaN: no extent), made on
+        first use."""
+        if self._boxes_all is None:
+            self._boxes_all = self._all_world(layout.SUMMARY_KIND_POINTCLOUD)
+        return self._boxes_all
 
     def _build_labels(self, summary: Summary) -> None:
         labels = summary.labels
@@ -458,8 +553,7 @@ class ProjectIndex:
         extent: np.ndarray | None = None
         aabb: np.ndarray | None = None
         if self.has_extent[row]:
-            k = int(self.kidx[row])
-            extent = (self.pyramids[k] if kind is DataKind.IMAGE else self.boxes[k]).copy()
+            extent = self._world(np.asarray([row]))[0]
             aabb = self.aabb[row].copy()
         ic = int(self.intr_code[row])
         return DatumRecord(
@@ -674,11 +768,11 @@ class ProjectIndex:
             m &= self.has_extent[rows]
             test = geometry.solids_inside_prism if q.fully_inside else \
                 geometry.solids_intersect_prism
-            for code, arr, kind in ((layout.SUMMARY_KIND_IMAGE, self.pyramids, "pyramid"),
-                                    (layout.SUMMARY_KIND_POINTCLOUD, self.boxes, "box")):
+            for code, kind in ((layout.SUMMARY_KIND_IMAGE, "pyramid"),
+                               (layout.SUMMARY_KIND_POINTCLOUD, "box")):
                 sel = np.flatnonzero(m & (self.kind[rows] == code))
                 if sel.size:
-                    m[sel] = test(arr[self.kidx[rows[sel]]], q.polygon, kind)
+                    m[sel] = test(self._world(rows[sel]), q.polygon, kind)
         return m
 
     def query_rows(self, q: Query) -> np.ndarray:
@@ -732,12 +826,11 @@ class ProjectIndex:
         if rows.size == 0:
             return []
         kinds = self.kind[rows]
-        kidx = self.kidx[rows]
         ext = self.has_extent[rows]
         has_tf = self.has_tf[rows]
         img = kinds == layout.SUMMARY_KIND_IMAGE
-        pyr = self.pyramids[kidx[img & ext]]  # gathered copies: the records own them
-        box = self.boxes[kidx[~img & ext]]
+        pyr = self._world(rows[img & ext])  # fresh arrays: the records own them
+        box = self._world(rows[~img & ext])
         aabb = self.aabb[rows]
         sensor = self.sensor[rows]
         pi = bi = 0

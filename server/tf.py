@@ -49,8 +49,9 @@ def _series_of(e: _Edge) -> TransformSeries:
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of quaternions (..., 4) given as x, y, z, w."""
     q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    norm = np.sqrt(x * x + y * y + z * z + w * w)  # written out: a 4-long reduce is slow
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
     out = np.empty((*q.shape[:-1], 3, 3))
     out[..., 0, 0] = 1 - 2 * (y * y + z * z)
     out[..., 0, 1] = 2 * (x * y - z * w)
@@ -69,7 +70,8 @@ def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     q0 = np.asarray(q0, dtype=np.float64)
     q1 = np.array(q1, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)[:, None]
-    dot = np.sum(q0 * q1, axis=1, keepdims=True)
+    dot = (q0[:, 0] * q1[:, 0] + q0[:, 1] * q1[:, 1] + q0[:, 2] * q1[:, 2]
+           + q0[:, 3] * q1[:, 3])[:, None]
     q1 = np.where(dot < 0, -q1, q1)
     dot = np.abs(dot)
     close = dot > 0.9995
@@ -79,7 +81,9 @@ def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     w0 = np.where(close, 1.0 - t, np.sin((1.0 - t) * theta) / safe)
     w1 = np.where(close, t, np.sin(t * theta) / safe)
     q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
+    norm = np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2]
+                   + q[:, 3] * q[:, 3])
+    return q / norm[:, None]
 
 
 def to_matrix(r: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -89,6 +93,19 @@ def to_matrix(r: np.ndarray, t: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = t
     out[..., 3, 3] = 1.0
     return out
+
+
+def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` for (3,3) or (N,3,3) operands, written out element-wise (no BLAS: for
+    stacks of 3x3 matrices much faster, and a row's result does not depend on the others)."""
+    return (a[..., :, 0, None] * b[..., None, 0, :] + a[..., :, 1, None] * b[..., None, 1, :]
+            + a[..., :, 2, None] * b[..., None, 2, :])
+
+
+def _matvec(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``a @ v`` for (3,3) or (N,3,3) ``a`` and (3,) or (N,3) ``v``, element-wise."""
+    return a[..., :, 0] * v[..., 0, None] + a[..., :, 1] * v[..., 1, None] \
+        + a[..., :, 2] * v[..., 2, None]
 
 
 class TfTree:
@@ -131,6 +148,8 @@ class TfTree:
         for lst in self._adj.values():
             lst.sort()
         self._paths: dict[tuple[str, str], list[tuple[int, bool]] | None] = {}
+        self._const: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # edge -> R, t
+        self._identity: set[int] = set()  # static edges whose R, t are exactly I, 0
 
     # ------------------------------------------------------------ graph
     def frames(self) -> list[str]:
@@ -228,31 +247,80 @@ class TfTree:
         q = slerp(edge.rotations[j], edge.rotations[j + 1], frac)
         return quat_to_matrix(q), t, ok
 
+    def _edge_pose(self, ei: int, stamps: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """An edge's R, t at ``stamps`` and the validity mask: R (3,3), t (3,) when the
+        same at every stamp (a static edge, a one-sample dynamic one), else (N,3,3), (N,3);
+        ok None means valid everywhere. Constant matrices are computed once per edge."""
+        edge = self._edges[ei]
+        if edge.static or edge.stamps.shape[0] == 1:
+            const = self._const.get(ei)
+            if const is None:
+                k = -1 if edge.static else 0
+                const = self._const[ei] = (quat_to_matrix(edge.rotations[k]),
+                                           edge.translations[k].copy())
+                if edge.static and np.array_equal(const[0], np.eye(3)) \
+                        and not np.any(const[1]):
+                    self._identity.add(ei)
+            if edge.static:
+                return const[0], const[1], None
+            return const[0], const[1], stamps == edge.stamps[0]
+        r, t, ok = self._edge_at(edge, stamps)
+        return r, t, ok
+
+    def pose_at(self, source: str, stamps_ns: np.ndarray, target: str | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Batched ``target <- source`` transforms: R, t and ok (N,) bool, where R is (3,3)
+        and t (3,) when the pose is the same at every stamp (a static chain), else (N,3,3)
+        and (N,3) (broadcast those with ``np.broadcast_to`` for a per-row view).
+
+        Rows where ``ok`` is False hold garbage and must not be used. Each row's value
+        depends on its own stamp only (element-wise arithmetic, no BLAS and no reductions
+        across rows), so any subset of stamps gives bit-identical rows.
+        """
+        stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        n = stamps.shape[0]
+        p = self.path(self.project_frame if target is None else target, source)
+        r: np.ndarray = np.eye(3)
+        t: np.ndarray = np.zeros(3)
+        if p is None:
+            return r, t, np.zeros(n, dtype=bool)
+        ok = np.ones(n, dtype=bool)
+        first = True
+        for ei, up in p:  # from the source towards the target
+            re, te, oke = self._edge_pose(ei, stamps)
+            if oke is not None:
+                ok &= oke
+            elif ei in self._identity:
+                continue  # R = I, t = 0 (a static map -> odom, say): the product is r, t
+            if up:  # child -> parent: p_parent = Re p + te
+                if first:
+                    r, t = re, te
+                else:
+                    r, t = _matmul(re, r), _matvec(re, t) + te
+            else:  # parent -> child: p_child = Re^T (p - te)
+                ret = np.swapaxes(re, -1, -2)
+                if first:
+                    r, t = ret, _matvec(ret, -te)
+                else:
+                    r, t = _matmul(ret, r), _matvec(ret, t - te)
+            first = False
+        if r.ndim == 2:  # the cached matrices of an edge are not handed out
+            r, t = r.copy(), t.copy()
+        return r, t, ok
+
     def rt_at(self, source: str, stamps_ns: np.ndarray,
               target: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Batched ``target <- source`` transforms: R (N,3,3), t (N,3), ok (N,) bool.
+        """Batched ``target <- source`` transforms: R (N,3,3), t (N,3), ok (N,) bool
+        (:meth:`pose_at` with every array per row).
 
         Rows where ``ok`` is False hold garbage and must not be used.
         """
         stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
         n = stamps.shape[0]
-        p = self.path(self.project_frame if target is None else target, source)
-        r = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-        t = np.zeros((n, 3))
-        if p is None:
-            return r, t, np.zeros(n, dtype=bool)
-        ok = np.ones(n, dtype=bool)
-        for ei, up in p:  # from the source towards the target
-            re, te, oke = self._edge_at(self._edges[ei], stamps)
-            ok &= oke
-            if up:  # child -> parent: p_parent = Re p + te
-                t = np.einsum("nij,nj->ni", re, t) + te
-                r = re @ r
-            else:  # parent -> child: p_child = Re^T (p - te)
-                ret = np.swapaxes(re, 1, 2)
-                t = np.einsum("nij,nj->ni", ret, t - te)
-                r = ret @ r
-        return r, t, ok
+        r, t, ok = self.pose_at(source, stamps, target)
+        return (np.array(np.broadcast_to(r, (n, 3, 3))), np.array(np.broadcast_to(t, (n, 3))),
+                ok)
 
     def transforms_at(self, source: str, stamps_ns: np.ndarray,
                       target: str | None = None) -> tuple[np.ndarray, np.ndarray]:
