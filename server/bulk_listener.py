@@ -54,6 +54,7 @@ DEFAULT_TICKET_SECONDS = 30.0  # an issued ticket must be used within this long
 DEFAULT_IDLE_SECONDS = 60.0  # a connection silent this long is closed (kept for a resume)
 DEFAULT_BUFFER_BYTES = 4 * MIB  # one recv_into buffer (HASH_BACKLOG + 1 of them per connection)
 FLUSH_WAIT_MS = 20  # a partly filled buffer is written when no byte arrives for this long
+HELLO_SECONDS = 10.0  # TLS handshake and ticket must arrive within this long
 DRAIN_SECONDS = 2.0  # after an error reply: how long the rest of a transfer is discarded
 MAX_CONNECTIONS = 16
 SWEEP_SECONDS = 1.0  # how often expired tickets are looked for while no connection comes
@@ -315,7 +316,7 @@ class BulkListener:
     def _serve(self, raw: socket.socket) -> None:
         conn: socket.socket = raw
         try:
-            raw.settimeout(self._idle)
+            raw.settimeout(min(self._idle, HELLO_SECONDS))
             raw.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             if self._ssl is not None:
                 conn = self._ssl.wrap_socket(raw, server_side=True)
@@ -327,6 +328,7 @@ class BulkListener:
                 code = "INVALID_ARGUMENT" if bad else "PERMISSION_DENIED"
                 conn.sendall(encode_reply(Reply(False, code, str(err))))
                 return
+            conn.settimeout(self._idle)
             conn.sendall(encode_reply(Reply(True, message="accepted")))
             self._receive(conn, entry)
         except (OSError, ssl.SSLError) as err:

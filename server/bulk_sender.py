@@ -24,7 +24,7 @@ from server.bulk_protocol import (
     parse_reply_head,
 )
 
-CONNECT_TIMEOUT = 10.0
+CONNECT_TIMEOUT = 5.0
 IO_TIMEOUT = 120.0  # a send or the final reply (the server writes what it received first)
 
 

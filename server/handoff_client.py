@@ -13,6 +13,15 @@ first and asks again with the digest: the same file is "already present", anothe
 ALREADY_EXISTS. A resumed upload whose digest does not match (the file changed since the
 first part was sent) starts once more from byte 0.
 
+Bulk transfers: when the server offers them (``OpenBulk``), the bytes from the resume offset
+go over a plain TCP connection to the server's bulk port instead (TLS with the gRPC channel's
+CA when the server uses TLS) -- ``socket.sendfile``, no protobuf framing, no gRPC copies --
+while the client hashes the file through a read-only mapping beside it; then ``CommitBulk``
+carries the digest and the server verifies exactly as after an Upload. A server that answers
+UNIMPLEMENTED (older, or ``serve --no-bulk``), a bulk port that cannot be reached (then for
+:data:`BULK_RETRY_SECONDS`) or a refused ticket fall back to the UploadChunk stream; a bulk
+connection cut mid-transfer is retried and resumed like a broken stream.
+
 While the server is unreachable (UNAVAILABLE and the other transient codes in
 :data:`RETRYABLE`) it waits with capped exponential backoff and tries again -- a robot in the
 field keeps trying until it reaches its base station. Any other status ends the handoff with
@@ -71,6 +80,7 @@ _MESSAGE_OVERHEAD = 64 * 1024
 # A bulk transfer sends the file in pieces of this size (progress is reported per piece);
 # with a chunk_hook (tests), in chunk_size pieces.
 BULK_SEGMENT = 8 * MIB
+BULK_RETRY_SECONDS = 300.0  # a bulk port that could not be reached is tried again after this
 _HASH_STEP = 4 * MIB  # the bulk client's hashing checks for a cancelled attempt this often
 
 log = logging.getLogger("sensorvault.handoff")
@@ -244,6 +254,7 @@ class HandoffClient:
         self.digest = digest
         self.bulk = bulk
         self._bulk_unsupported = False  # the server answered OpenBulk with UNIMPLEMENTED
+        self._bulk_retry_at = 0.0  # after a bulk port could not be reached: gRPC until then
         self._tls_ca = tls_ca
         self._metadata = bearer_metadata(token)
         self._credentials = channel_credentials(tls_ca) if tls_ca is not None else None
@@ -511,7 +522,7 @@ class HandoffClient:
         when the server offers no bulk transfer or its port cannot be reached (the caller
         then streams UploadChunks). Other errors are raised as the gRPC path raises them."""
         host = target_host(self.target)
-        if host is None:
+        if host is None or time.monotonic() < self._bulk_retry_at:
             return None
         try:
             opened = await stub.OpenBulk(
@@ -535,6 +546,8 @@ class HandoffClient:
             )
         except (OSError, BulkProtocolError, bulk_sender.BulkRefused) as err:
             log.info("bulk port %s:%s not reached (%s): over gRPC", host, opened.port, err)
+            if not isinstance(err, bulk_sender.BulkRefused):  # e.g. a firewall: not each time
+                self._bulk_retry_at = time.monotonic() + BULK_RETRY_SECONDS
             return None
         path, size = outcome.path, outcome.size
         stop = threading.Event()

@@ -440,9 +440,11 @@ def test_client_falls_back_to_grpc_when_bulk_is_not_offered_or_unreachable(
             with socket.socket() as s:  # a port where nothing listens (e.g. a firewall)
                 s.bind(("127.0.0.1", 0))
                 listener.port = s.getsockname()[1]
-            out = await HandoffClient(srv.address, chunk_size=CHUNK).handoff(recording)
+            client = HandoffClient(srv.address, chunk_size=CHUNK)
+            out = await client.handoff(recording)
             assert out.transport == "grpc" and out.bytes_sent == len(blob)
             assert (other / recording.name).read_bytes() == blob
+            assert client._bulk_retry_at > 0  # not tried again at once for the next file
 
     run(main)
 
