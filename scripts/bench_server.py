@@ -15,7 +15,9 @@ Query latency at the largest N (in this process): the index (``ProjectIndex.quer
 beside a brute-force numpy scan of the same columnar arrays (:class:`bench_index.Brute`,
 results checked equal), for spatial, temporal, semantic and combined queries; then the same
 queries through gRPC to a ``sensorvault serve`` subprocess with 1 and 8 concurrent clients
-(metadata only, ``max_results`` capped so the stream size does not dominate).
+(metadata only, ``max_results`` capped so the stream size does not dominate), with the
+client's default rpc (``QueryBatched``) and the original one (``Query``, one result per
+message) side by side in alternating blocks.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -158,44 +161,66 @@ def _ms(values: list[float], p: float) -> float:
     return float(np.percentile(np.asarray(values) * 1e3, p))
 
 
-def grpc_latency(folder: Path, queries: dict[str, list[Query]], clients: int,
-                 cap: int) -> dict[str, tuple[float, float]]:
-    """p50/p99 ms per kind through a `sensorvault serve` subprocess, `clients` threads."""
-    from dataclasses import replace
+# The query rpcs compared side by side: the client's default, QueryBatched (several results
+# per message), and the original Query (one result per message), which old clients use.
+RPCS = ("batched", "stream")
+ROOT = Path(__file__).resolve().parent.parent
 
+
+def _clients(address: str, qs: list[Query], clients: int, *, batched: bool) -> list[float]:
+    """Seconds per query of `clients` threads, each running all of `qs` (from its own
+    offset) with its own Client, connected (an untimed health check) before the first."""
     from server.client import Client
 
+    times: list[float] = []
+    lock = threading.Lock()
+
+    def worker(offset: int) -> None:
+        with Client(address, batched=batched) as c:
+            c.health()
+            local = []
+            for i in range(len(qs)):
+                q = qs[(i + offset) % len(qs)]
+                t0 = time.perf_counter()
+                for _ in c.query(q):
+                    pass
+                local.append(time.perf_counter() - t0)
+        with lock:
+            times.extend(local)
+
+    threads = [threading.Thread(target=worker, args=(k * 7,)) for k in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return times
+
+
+def grpc_latency(folder: Path, queries: dict[str, list[Query]], clients: int, cap: int,
+                 rounds: int = 4) -> dict[str, dict[str, list[float]]]:
+    """Seconds per query through a `sensorvault serve` subprocess with `clients` threads,
+    per kind and rpc (:data:`RPCS`). The rpcs alternate in blocks (A B B A ...): in each of
+    `rounds` blocks every client runs its share of the queries with one rpc, so a figure is
+    that of all clients using that rpc, and both see the same machine state."""
+    from dataclasses import replace
+
     proc = subprocess.Popen(
-        ["sensorvault", "serve", "--data", str(folder), "--listen", "127.0.0.1:0",
-         "--json-ready"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    out: dict[str, tuple[float, float]] = {}
+        [sys.executable, "-m", "recorder.cli", "serve", "--data", str(folder), "--listen",
+         "127.0.0.1:0", "--json-ready"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+        text=True, cwd=ROOT)
+    out: dict[str, dict[str, list[float]]] = {}
     try:
         assert proc.stdout is not None
         address = json.loads(proc.stdout.readline())["address"]
         for kind, qs in queries.items():
             capped = [replace(q, max_results=cap) for q in qs]
-            times: list[float] = []
-            lock = threading.Lock()
-
-            def worker(offset: int, qs: list[Query] = capped, times: list[float] = times,
-                       lock: threading.Lock = lock) -> None:
-                with Client(address) as c:
-                    local = []
-                    for i in range(len(qs)):
-                        q = qs[(i + offset) % len(qs)]
-                        t0 = time.perf_counter()
-                        for _ in c.query(q):
-                            pass
-                        local.append(time.perf_counter() - t0)
-                with lock:
-                    times.extend(local)
-
-            threads = [threading.Thread(target=worker, args=(k * 7,)) for k in range(clients)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-            out[kind] = (_ms(times, 50), _ms(times, 99))
+            times: dict[str, list[float]] = {rpc: [] for rpc in RPCS}
+            step = max(1, -(-len(capped) // rounds))
+            for r, lo in enumerate(range(0, len(capped), step)):
+                for rpc in (RPCS if r % 2 == 0 else RPCS[::-1]):
+                    times[rpc].extend(_clients(address, capped[lo:lo + step], clients,
+                                               batched=rpc == "batched"))
+            out[kind] = times
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
@@ -282,7 +307,8 @@ def run(
             f"gRPC to `sensorvault serve` with 1 and 8 concurrent clients (metadata only, "
             f"max_results {cap})",
             ["query", "results (mean)", "index p50", "index p99", "brute p50", "brute p99",
-             "speedup p50", "gRPC 1 client p50", "p99", "gRPC 8 clients p50", "p99"],
+             "speedup p50", "gRPC 1 client p50", "p99", "gRPC 8 clients p50", "p99",
+             "old rpc 1 client p50", "p99", "old rpc 8 clients p50", "p99"],
         )
         inproc: dict[str, tuple[float, float, float, float, float]] = {}
         for kind, qs in queries.items():
@@ -300,19 +326,32 @@ def run(
                 counts.append(rows.size)
             inproc[kind] = (float(np.mean(counts)), _ms(t_ix, 50), _ms(t_ix, 99),
                             _ms(t_bf, 50), _ms(t_bf, 99))
-        g1 = grpc_latency(base / f"synthetic_{top}", {k: v[:grpc_queries]
-                                                       for k, v in queries.items()}, 1, cap)
-        g8 = grpc_latency(base / f"synthetic_{top}", {k: v[:grpc_queries]
-                                                       for k, v in queries.items()}, 8, cap)
+        grpc_qs = {k: v[:grpc_queries] for k, v in queries.items()}
+        g1 = grpc_latency(base / f"synthetic_{top}", grpc_qs, 1, cap)
+        g8 = grpc_latency(base / f"synthetic_{top}", grpc_qs, 8, cap)
+
+        def pcts(g: dict[str, dict[str, list[float]]], kind: str, rpc: str) -> tuple[float, ...]:
+            return _ms(g[kind][rpc], 50), _ms(g[kind][rpc], 99)
+
         for kind in KINDS:
             mean, ix50, ix99, bf50, bf99 = inproc[kind]
-            lat.add(kind, mean, ix50, ix99, bf50, bf99, bf50 / ix50, *g1[kind], *g8[kind])
+            lat.add(kind, mean, ix50, ix99, bf50, bf99, bf50 / ix50,
+                    *pcts(g1, kind, "batched"), *pcts(g8, kind, "batched"),
+                    *pcts(g1, kind, "stream"), *pcts(g8, kind, "stream"))
         comb = inproc["combined"]
         speedup = comb[3] / comb[1]
+        c1 = _ms(g1["combined"]["batched"], 50)
         lat.notes.append(
             f"targets at {top:,} data: combined p50 <= 5 ms: index {comb[1]:.2f} ms, gRPC 1 client "
-            f"{g1['combined'][0]:.2f} ms ({'met' if g1['combined'][0] <= 5 else 'MISSED'}); "
+            f"{c1:.2f} ms ({'met' if c1 <= 5 else 'MISSED'}); "
             f">= 20 x brute force: {speedup:.1f} x ({'met' if speedup >= 20 else 'MISSED'})")
+        lat.notes.append(
+            "gRPC columns: the client's default rpc QueryBatched (several results per message); "
+            "old rpc: Query (one result per message, what older clients use), same server, "
+            "run in alternating blocks (A B B A) in this run. Spread (p25-p75 ms) of combined: "
+            + "; ".join(
+                f"{label} {rpc} {_ms(g['combined'][rpc], 25):.2f}-{_ms(g['combined'][rpc], 75):.2f}"
+                for label, g in (("1 client", g1), ("8 clients", g8)) for rpc in RPCS))
         return [load, lat], []
     finally:
         shutil.rmtree(base, ignore_errors=True)
