@@ -52,7 +52,10 @@ log = logging.getLogger("sensorvault.server.bulk")
 
 DEFAULT_TICKET_SECONDS = 30.0  # an issued ticket must be used within this long
 DEFAULT_IDLE_SECONDS = 60.0  # a connection silent this long is closed (kept for a resume)
-DEFAULT_BUFFER_BYTES = 4 * MIB  # one recv_into buffer (HASH_BACKLOG + 1 of them per connection)
+# One recv_into buffer (HASH_BACKLOG + 1 of them per connection). 1 MiB: on the benchmark VM's
+# ext4 disk, 4 MiB writes of a 200 MiB transfer cost 1-3 s of system CPU under writeback (50-100
+# MiB/s) where 1 MiB writes cost 0.1 s (300-550 MiB/s); on tmpfs both sizes run alike.
+DEFAULT_BUFFER_BYTES = 1 * MIB
 FLUSH_WAIT_MS = 20  # a partly filled buffer is written when no byte arrives for this long
 HELLO_SECONDS = 10.0  # TLS handshake and ticket must arrive within this long
 DRAIN_SECONDS = 2.0  # after an error reply: how long the rest of a transfer is discarded
