@@ -191,6 +191,9 @@ _N_IS_DENSE: Final = L.ATTR_IS_DENSE.encode()
 
 
 _BEHIND_MIN: int = 64 << 10  # raw datasets from this size on are written behind (below)
+_BEHIND_DEPTH: Final = 2  # payloads being written behind at most (the one before waits)
+_BEHIND_PIECE: Final = 256 << 10  # bytes per pwrite there (see _raw_dataset)
+_SIEVE_BYTES: Final = 1  # the file's data sieve buffer (see _raw_dataset)
 
 
 @dataclass(slots=True)
@@ -212,8 +215,16 @@ def _raw_dataset(gid: Any, name: str, data: np.ndarray, behind: _Behind | None =
     group, behind them). With ``behind``, an immutable payload of ``_BEHIND_MIN`` bytes or
     more is written behind: H5Dwrite writes its first byte only (allocating the same space
     at the same point), and the whole payload goes out with pwrite on the write-behind
-    thread while the caller creates the next message's metadata; the previous payload's
-    write is waited for first (one outstanding), and every flush waits for all of them."""
+    thread while the caller creates the next message's metadata (libhdf5 through ctypes and
+    pwrite both release the GIL). Up to ``_BEHIND_DEPTH`` payloads are pending (the writer
+    waits for the older ones first; every flush waits for all). That first byte is written
+    when the dataset is closed, from the file's 1-byte sieve buffer (``_SIEVE_BYTES``; with
+    libhdf5's default of 64 KiB it would be a 64 KiB write of the byte and zeros); a
+    buffered write waits for the file's inode lock, held by a pwrite in progress, so the
+    background pwrites go out in pieces of ``_BEHIND_PIECE`` bytes. Measured on /dev/shm
+    (60 MiB runs, 8 interleaved, median GiB/s at 600 KiB / 1 MiB / 4 MiB; write() 2.93 /
+    2.65 / 2.85): depth 1 with the 64 KiB sieve 1.97 / 1.82 / 2.38, depth 2 with a 1-byte
+    sieve and 256 KiB pieces 2.44 / 2.38 / 2.86."""
     if _FAST:
         return _raw_dataset_at(gid.id, name, data, behind)
     n = int(data.size)
@@ -229,10 +240,10 @@ def _raw_dataset_at(loc: int, name: str, data: np.ndarray, behind: _Behind | Non
     n = int(data.size)
     if behind is not None and n >= _BEHIND_MIN and immutable(data):
         did, offset = C.raw_dataset_allocated(loc, name.encode(), n, _DCPL.id, int(data[0]))
-        try:  # the previous payload's pwrite ran while the metadata above was made
+        try:  # older payloads were written while the metadata above was made
             behind.queue.make_room()
-        finally:  # its first byte (held in the sieve buffer) is written now: a write
-            C.close_dataset(did)  # during that pwrite would wait for the inode lock
+        finally:  # writes the first byte held in the sieve buffer (waits for the inode
+            C.close_dataset(did)  # lock while a piece of an older payload is written)
         behind.queue.submit(behind.fd, data, offset)
         return offset
     return C.raw_dataset(loc, name.encode(), n, _DCPL.id, data.ctypes.data if n else 0)
@@ -547,6 +558,7 @@ def _open_crash_safe(path: str, *, create: bool) -> h5py.File:
     """Open/create ``path`` with the crash-safe settings described in the module docstring."""
     fapl = h5p.create(h5p.FILE_ACCESS)
     fapl.set_libver_bounds(h5f.LIBVER_EARLIEST, h5f.LIBVER_V110)
+    fapl.set_sieve_buf_size(_SIEVE_BYTES)
     if create:
         fcpl = h5p.create(h5p.FILE_CREATE)
         fcpl.set_file_space_strategy(h5f.FSPACE_STRATEGY_NONE, False, 1)
@@ -640,7 +652,7 @@ class ProjectWriter:
             try:
                 self._fd = int(self._f.id.get_vfd_handle())
                 if _FAST:
-                    self._behind = _Behind(self._fd, WriteBehind())
+                    self._behind = _Behind(self._fd, WriteBehind(_BEHIND_DEPTH, _BEHIND_PIECE))
                 root = self._f.id
                 _a_str(root, L.ATTR_PROJECT_NAME, name)
                 _a_str(root, L.ATTR_PROJECT_FRAME, L.normalize_frame(frame_id))

@@ -5,26 +5,28 @@ while the raw bytes of the previous message go out with ``os.pwrite`` (which rel
 too), so on two cores the two overlap. At most ``depth`` writes are outstanding: the writer
 calls :meth:`WriteBehind.make_room` before it submits the next one and :meth:`drain` before
 every flush and close, so a write call has done its work by the time the file is flushed.
-A failed write is raised by the next :meth:`make_room` / :meth:`drain` (the writer maps it
-like a failed libhdf5 write). Only immutable buffers may be submitted (the caller may reuse
-a mutable one as soon as its write call returns).
+A failed write is raised, as an OSError, by the next :meth:`make_room` / :meth:`drain`
+(the writer maps it like a failed libhdf5 write). Only immutable buffers may be submitted
+(the caller may reuse a mutable one as soon as its write call returns).
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import queue
 import threading
 from typing import Any
 
-_Job = tuple[int, Any, int] | None  # (fd, buffer, file offset); None ends the thread
+_Job = tuple[int, Any, int, int] | None  # (fd, buffer, offset, piece); None ends the thread
 
 
-def pwrite_full(fd: int, data: Any, offset: int) -> None:
-    """pwrite all of ``data`` (a buffer) at ``offset`` of ``fd``, resuming short writes."""
+def pwrite_full(fd: int, data: Any, offset: int, piece: int = 1 << 62) -> None:
+    """pwrite all of ``data`` (a buffer) at ``offset`` of ``fd``, at most ``piece`` bytes per
+    call, resuming short writes."""
     view = memoryview(data).cast("B")
     while view.nbytes:
-        n = os.pwrite(fd, view, offset)
+        n = os.pwrite(fd, view[:piece], offset)
         if n <= 0:
             raise OSError(f"pwrite wrote {n} bytes")
         view = view[n:]
@@ -34,8 +36,9 @@ def pwrite_full(fd: int, data: Any, offset: int) -> None:
 class WriteBehind:
     """Positional writes done by one daemon thread, in order, ``depth`` at most pending."""
 
-    def __init__(self, depth: int = 1) -> None:
+    def __init__(self, depth: int = 1, piece: int = 1 << 62) -> None:
         self._depth = max(1, depth)
+        self._piece = piece
         self._jobs: queue.SimpleQueue[_Job] = queue.SimpleQueue()
         self._done: queue.SimpleQueue[BaseException | None] = queue.SimpleQueue()
         self._pending = 0
@@ -53,7 +56,7 @@ class WriteBehind:
                                             daemon=True)
             self._thread.start()
         self._pending += 1
-        self._jobs.put((fd, data, offset))
+        self._jobs.put((fd, data, offset, self._piece))
 
     def make_room(self) -> None:
         """Wait until fewer than ``depth`` writes are pending (room for one more); raise the
@@ -96,7 +99,9 @@ class WriteBehind:
                 return
             try:
                 pwrite_full(*job)
-            except BaseException as err:  # handed to the writer's thread
+            except OSError as err:  # handed to the writer's thread
                 done.put(err)
+            except BaseException as err:  # the bytes are not in the file either way
+                done.put(OSError(errno.EIO, f"raw data write failed: {err!r}"))
             else:
                 done.put(None)

@@ -126,7 +126,8 @@ def test_kill9_while_writing_behind_keeps_every_flushed_message(
 def test_payloads_written_behind_are_in_the_file_after_flush(tmp_path: Path) -> None:
     w = _new(tmp_path)
     rng = np.random.default_rng(3)
-    datas = [rng.integers(0, 256, SIZE + i, dtype=np.uint8).tobytes() for i in range(5)]
+    sizes = [SIZE + 1, 3 * SIZE + 7, W._BEHIND_PIECE, 2 * W._BEHIND_PIECE + 3, SIZE]  # pieces
+    datas = [rng.integers(0, 256, n, dtype=np.uint8).tobytes() for n in sizes]
     imgs = [_image(i, d) for i, d in enumerate(datas)]
     for img in imgs:
         w.write_image(img)
@@ -163,13 +164,14 @@ def test_a_failed_write_behind_is_raised_by_the_next_call_and_the_flush_is_kept(
     w.write_image(kept)
     w.flush()
 
-    def full(fd: int, data: object, offset: int) -> None:
+    def full(fd: int, data: object, offset: int, piece: int) -> None:
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(writebehind, "pwrite_full", full)
     w.write_image(_image(1, b"x" * SIZE))  # accepted; its bytes fail on the thread
-    with pytest.raises(DiskFullError, match="disk full"):
-        w.write_image(_image(2, b"y" * SIZE))
+    with pytest.raises(DiskFullError, match="disk full"):  # once it waits for them
+        for i in range(2, 3 + W._BEHIND_DEPTH):
+            w.write_image(_image(i, b"y" * SIZE))
     assert w.closed
     assert _behind_threads() == []
     w.close()  # nothing more to do
@@ -184,7 +186,7 @@ def test_a_failed_write_behind_is_raised_by_flush(
 ) -> None:
     w = _new(tmp_path)
 
-    def broken(fd: int, data: object, offset: int) -> None:
+    def broken(fd: int, data: object, offset: int, piece: int) -> None:
         raise OSError(errno.EIO, "Input/output error")
 
     monkeypatch.setattr(writebehind, "pwrite_full", broken)
