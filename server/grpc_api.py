@@ -38,6 +38,7 @@ from server.api.v1 import (
     query_pb2_grpc,
 )
 from server.batching import BatchLimits, batched
+from server.index import DatumRecord
 from server.query import DataKind, LabelFilter, Polygon, Query, TimeInterval
 from server.vault import MESSAGE_OVERHEAD_BYTES, NewLabel, ProjectStats, QueryResult, Vault
 
@@ -252,9 +253,74 @@ def _fill_intrinsics(msg: query_pb2.CameraIntrinsics, ci: CameraIntrinsics) -> N
     msg.max_viewing_distance = float(ci.max_viewing_distance)
 
 
-def fill_result(msg: query_pb2.Result, res: QueryResult) -> query_pb2.Result:
+# A batch's extents are written as protobuf wire bytes with numpy and merged into each result,
+# several times cheaper than setting 20-30 coordinates one attribute at a time (profiled).
+# Extent = {points: 1, aabb: 2 {min: 1, max: 2}, sensor_position: 3}, Point3 = {x, y, z:
+# doubles 1, 2, 3}; every point goes out as one length-delimited field holding all three
+# coordinates (explicit zeros parse like omitted ones).
+_POINT_FIELD = np.dtype([("tag", "u1"), ("len", "u1"), ("tx", "u1"), ("x", "<f8"),
+                         ("ty", "u1"), ("y", "<f8"), ("tz", "u1"), ("z", "<f8")])
+_POINT_BYTES = _POINT_FIELD.itemsize  # 29: field tag, length 27, three tagged doubles
+_TAG_POINTS, _TAG_SENSOR, _TAG_MIN, _TAG_MAX = 0x0A, 0x1A, 0x0A, 0x12
+_AABB_HEADER = bytes([0x12, 2 * _POINT_BYTES])  # field 2 (aabb), length 58
+
+
+def _point_fields(points: list[np.ndarray], tags: int | np.ndarray) -> bytes:
+    if not points:
+        return b""
+    xyz = np.concatenate(points).reshape(-1, 3)
+    out = np.empty(len(xyz), dtype=_POINT_FIELD)
+    out["tag"] = tags
+    out["len"] = _POINT_BYTES - 2
+    out["tx"], out["ty"], out["tz"] = 0x09, 0x11, 0x19
+    out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    return out.tobytes()
+
+
+def extent_fields(records: Iterable[DatumRecord]) -> list[bytes]:
+    """Each record's encoded ``Extent`` (b"" when it has none): what :func:`fill_result`
+    would set field by field, for many records at once."""
+    pts: list[np.ndarray] = []
+    boxes: list[np.ndarray] = []
+    sensors: list[np.ndarray] = []
+    shape: list[tuple[int, bool, bool]] = []
+    for rec in records:
+        n = 0
+        if rec.extent is not None:
+            e = np.asarray(rec.extent, dtype=np.float64)
+            pts.append(e)
+            n = e.size // 3
+        if rec.aabb is not None:
+            boxes.append(np.asarray(rec.aabb, dtype=np.float64))
+        if rec.sensor_position is not None:
+            sensors.append(np.asarray(rec.sensor_position, dtype=np.float64))
+        shape.append((n, rec.aabb is not None, rec.sensor_position is not None))
+    box_tags = np.tile(np.array([_TAG_MIN, _TAG_MAX], dtype=np.uint8), len(boxes))
+    pblob = _point_fields(pts, _TAG_POINTS)
+    bblob = _point_fields(boxes, box_tags)
+    sblob = _point_fields(sensors, _TAG_SENSOR)
+    out: list[bytes] = []
+    p = b = s = 0
+    for n, has_box, has_sensor in shape:
+        parts = [pblob[p:p + n * _POINT_BYTES]]
+        p += n * _POINT_BYTES
+        if has_box:
+            parts += (_AABB_HEADER, bblob[b:b + 2 * _POINT_BYTES])
+            b += 2 * _POINT_BYTES
+        if has_sensor:
+            parts.append(sblob[s:s + _POINT_BYTES])
+            s += _POINT_BYTES
+        out.append(b"".join(parts))
+    return out
+
+
+def fill_result(
+    msg: query_pb2.Result, res: QueryResult, extent_bytes: bytes | None = None
+) -> query_pb2.Result:
     """Encode ``res`` into the empty ``msg`` in place (e.g. a batch's ``results.add()``:
-    building a result inside its batch saves copying it, payload included); returns ``msg``."""
+    building a result inside its batch saves copying it, payload included); returns ``msg``.
+    ``extent_bytes``: the record's encoded extent from :func:`extent_fields` (None: set
+    the extent field by field)."""
     rec = res.record
     stamp_ns = int(rec.stamp_ns)
     msg.uuid = rec.uuid
@@ -273,6 +339,10 @@ def fill_result(msg: query_pb2.Result, res: QueryResult) -> query_pb2.Result:
                       confidence=float(lb.confidence))
     msg.missing_tf = not rec.has_tf
     msg.intrinsics_uuid = rec.intrinsics_uuid or ""
+    if extent_bytes is not None:
+        if extent_bytes:
+            msg.extent.MergeFromString(extent_bytes)
+        return _fill_data(msg, res)
     extent = msg.extent
     if rec.extent is not None:
         add = extent.points.add
@@ -286,6 +356,10 @@ def fill_result(msg: query_pb2.Result, res: QueryResult) -> query_pb2.Result:
     if rec.sensor_position is not None:
         sp = extent.sensor_position
         sp.x, sp.y, sp.z = np.asarray(rec.sensor_position, dtype=np.float64).reshape(3).tolist()
+    return _fill_data(msg, res)
+
+
+def _fill_data(msg: query_pb2.Result, res: QueryResult) -> query_pb2.Result:
     if isinstance(res.payload, Image):
         _fill_image(msg.image, res.payload)
     elif isinstance(res.payload, PointCloud):
@@ -366,8 +440,8 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
         for run, last in batched(results, wire_size, self._limits):
             batch = query_pb2.ResultBatch()
             add = batch.results.add
-            for res in run:
-                fill_result(add(), res)
+            for res, extent in zip(run, extent_fields(r.record for r in run), strict=True):
+                fill_result(add(), res, extent)
             yield batch, last
 
     async def _run(

@@ -7,17 +7,23 @@ cut into batches within the servicer's limits; errors map like the old rpcs'.
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
 import grpc
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from server import app, grpc_api
 from server.api.v1 import common_pb2, query_pb2, query_pb2_grpc
 from server.batching import BatchLimits
-from server.vault import Vault
+from server.index import DatumRecord
+from server.query import DataKind, Query
+from server.vault import QueryResult, Vault
 from tests.server_data import SEC, T0, Scene, write_scene
 
 SMALL = BatchLimits(first_count=2, max_count=5, max_bytes=1 << 30, growth=2)
@@ -199,3 +205,52 @@ def test_results_before_an_oversized_payload_arrive_then_resource_exhausted(
     assert [(r.stamp_ns, r.uuid) for r in results] == before  # everything before the big one
     assert err.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     assert scene.big_image in (err.details() or "")
+
+
+# ------------------------------------------------------------------ batch encoding
+coord = st.one_of(st.just(0.0), st.just(-0.0),
+                  st.floats(allow_nan=False, allow_infinity=True, width=64))
+
+
+@st.composite
+def records(draw: st.DrawFn) -> DatumRecord:
+    kind = draw(st.sampled_from(list(DataKind)))
+    n = 5 if kind is DataKind.IMAGE else 8
+    has_extent, has_tf = draw(st.booleans()), draw(st.booleans())
+
+    def arr(*shape: int) -> np.ndarray:
+        return np.array(draw(st.lists(coord, min_size=int(np.prod(shape)),
+                                      max_size=int(np.prod(shape)))), dtype=np.float64
+                        ).reshape(shape)
+
+    return DatumRecord(
+        uuid=str(draw(st.uuids())), project=str(draw(st.uuids())), kind=kind,
+        stamp_ns=draw(st.integers(-(2**62), 2**62)), frame_id=draw(st.text(max_size=8)),
+        labels=[], intrinsics_uuid="", extent=arr(n, 3) if has_extent else None,
+        aabb=arr(6) if has_extent else None, sensor_position=arr(3) if has_tf else None,
+        has_tf=has_tf)
+
+
+@settings(max_examples=150, deadline=None)
+@given(recs=st.lists(records(), max_size=6))
+def test_batch_extent_encoding_equals_field_by_field(recs: list[DatumRecord]) -> None:
+    blobs = grpc_api.extent_fields(recs)
+    for rec, blob in zip(recs, blobs, strict=True):
+        want = grpc_api.result_to_wire(QueryResult(rec))
+        got = grpc_api.fill_result(query_pb2.Result(), QueryResult(rec), blob)
+        assert got == want
+        assert got.HasField("extent") == want.HasField("extent")
+        for a, b in zip(got.extent.points, want.extent.points, strict=True):  # -0.0 kept
+            assert [math.copysign(1, v) for v in (a.x, a.y, a.z)] == [
+                math.copysign(1, v) for v in (b.x, b.y, b.z)]
+
+
+def test_batch_encoding_of_real_records(scenes: tuple[Path, Scene, Scene]) -> None:
+    vault, _ = Vault.open(scenes[0])
+    recs = vault.select(Query(sort_by_time=True))
+    assert any(r.extent is None for r in recs) and {len(r.extent) for r in recs if
+                                                   r.extent is not None} == {5, 8}
+    for rec, blob in zip(recs, grpc_api.extent_fields(recs), strict=True):
+        want = grpc_api.result_to_wire(QueryResult(rec))
+        assert grpc_api.fill_result(query_pb2.Result(), QueryResult(rec), blob) == want
+    assert grpc_api.extent_fields([]) == []
