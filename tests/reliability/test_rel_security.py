@@ -78,7 +78,9 @@ def test_every_writing_rpc_refuses_7_missing_or_wrong_tokens(secured: Any) -> No
     address, data, _ = secured
     before = folder_state(data)
     writing = [m for s in SERVICES if s.full_name in WRITING_SERVICES for m in s.methods]
-    assert {m.name for m in writing} == {"GetUploadStatus", "Upload", "AddLabels"}
+    assert {m.name for m in writing} == {
+        "GetUploadStatus", "Upload", "OpenBulk", "CommitBulk", "AddLabels"
+    }
     with grpc.insecure_channel(address) as ch:
         for method in writing:
             for md in BAD_TOKENS:
@@ -118,7 +120,8 @@ def test_message_size_limit_is_enforced(secured: Any, tmp_path: Path) -> None:
     robot = tmp_path / "robot"
     robot.mkdir()
     upload = write_project(robot, images=30, width=160, height=120, seed=2)
-    client = HandoffClient(address, token=TOKEN, chunk_size=2 << 20)
+    # over the gRPC data path (its chunks are messages; the bulk port has no message limit)
+    client = HandoffClient(address, token=TOKEN, chunk_size=2 << 20, bulk=False)
     with pytest.raises(HandoffFailed) as failed:
         asyncio.run(client.handoff(upload, max_attempts=2))
     assert failed.value.code in (grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.INTERNAL)
