@@ -31,11 +31,17 @@ class Coded:
         if self.codes.size == 0:
             return self.codes.astype(np.int64), []
         used = np.flatnonzero(np.bincount(self.codes, minlength=n))
-        names_used = np.asarray([self.strings[i] for i in used.tolist()], dtype=object)
-        uniq, inv = np.unique(names_used.astype(str), return_inverse=True)
+        names_used = [self.strings[i] for i in used.tolist()]
+        # Python's sort of str is code-point order, as np.unique's; several times faster
+        # for the ~1e5 instance uuids of a large project (no fixed-width copies)
+        order = sorted(range(len(names_used)), key=names_used.__getitem__)
+        ordered = [names_used[i] for i in order]
+        first = [True, *(a != b for a, b in zip(ordered[1:], ordered[:-1], strict=True))]
+        inv = np.empty(len(order), dtype=np.int64)  # equal strings (a foreign table) merge
+        inv[np.asarray(order, dtype=np.int64)] = np.cumsum(first) - 1
         remap = np.zeros(n, dtype=np.int64)
-        remap[used] = inv.reshape(-1)
-        return remap[self.codes], [str(u) for u in uniq.tolist()]
+        remap[used] = inv
+        return remap[self.codes], [v for v, f in zip(ordered, first, strict=True) if f]
 
 
 def _text(value: object) -> str:

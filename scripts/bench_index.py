@@ -136,6 +136,9 @@ class Brute:
         self.lab_name = ix._lab_name
         self.cat_code = {c: i for i, c in enumerate(ix._cat_names)}
         self.name_code = {c: i for i, c in enumerate(ix._name_names)}
+        # every datum's world extent, made once here (the index makes only those it tests)
+        self.extents = {layout.SUMMARY_KIND_IMAGE: ix.pyramids,
+                        layout.SUMMARY_KIND_POINTCLOUD: ix.boxes}
 
     def rows(self, q: Query) -> np.ndarray:
         ix = self.ix
@@ -159,8 +162,9 @@ class Brute:
         rows = np.flatnonzero(m)
         if q.polygon is not None and rows.size:
             keep = np.zeros(rows.size, dtype=bool)
-            for code, arr, kind in ((layout.SUMMARY_KIND_IMAGE, ix.pyramids, "pyramid"),
-                                    (layout.SUMMARY_KIND_POINTCLOUD, ix.boxes, "box")):
+            for code, kind in ((layout.SUMMARY_KIND_IMAGE, "pyramid"),
+                               (layout.SUMMARY_KIND_POINTCLOUD, "box")):
+                arr = self.extents[code]
                 sel = np.flatnonzero(ix.kind[rows] == code)
                 if sel.size:
                     keep[sel] = geometry.solids_intersect_prism(arr[ix.kidx[rows[sel]]],

@@ -60,18 +60,29 @@ class BoxTree:
     """Boxes ``mins[i]..maxs[i]`` (float64[n, 3], finite) with ids ``ids[i]``."""
 
     def __init__(self, ids: np.ndarray, mins: np.ndarray, maxs: np.ndarray) -> None:
-        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         mins = np.asarray(mins, dtype=np.float64).reshape(-1, 3)
         maxs = np.asarray(maxs, dtype=np.float64).reshape(-1, 3)
+        self._pack(ids, np.concatenate([mins, maxs], axis=1))
+
+    @classmethod
+    def from_boxes(cls, ids: np.ndarray, boxes: np.ndarray) -> BoxTree:
+        """The tree of ``boxes`` (float64[n, 6]: min xyz, max xyz) with ids ``ids``."""
+        self = cls.__new__(cls)
+        self._pack(ids, np.asarray(boxes, dtype=np.float64).reshape(-1, 6))
+        return self
+
+    def _pack(self, ids: np.ndarray, boxes: np.ndarray) -> None:
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         # a NaN bound never passes a closed interval test, so such a box is never found
-        ok = ~(np.isnan(mins).any(axis=1) | np.isnan(maxs).any(axis=1))
-        if not ok.all():
-            ids, mins, maxs = ids[ok], mins[ok], maxs[ok]
+        if np.isnan(boxes).any():
+            ok = ~np.isnan(boxes).any(axis=1)
+            ids, boxes = ids[ok], boxes[ok]
         n = self.n = ids.size
-        order = _str_order(mins, maxs) if n else np.zeros(0, dtype=np.int64)
+        order = _str_order(boxes[:, :3], boxes[:, 3:]) if n else np.zeros(0, dtype=np.int64)
         self.ids = ids[order]
-        self.mins = np.ascontiguousarray(mins[order])
-        self.maxs = np.ascontiguousarray(maxs[order])
+        packed = boxes[order]  # one gather of whole rows
+        self.mins = np.ascontiguousarray(packed[:, :3])
+        self.maxs = np.ascontiguousarray(packed[:, 3:])
         leaf_starts = np.arange(0, n, LEAF)
         if n:
             self.leaf_min = np.minimum.reduceat(self.mins, leaf_starts, axis=0)

@@ -257,6 +257,8 @@ class ProjectIndex:
         self._local_pyr = np.zeros((0, 5, 3))  # the distinct local view pyramids
         self._pyr_id = np.zeros(0, dtype=np.int64)  # image position -> _local_pyr row
         self._bb = np.zeros((0, 6))  # cloud position -> local bounding box
+        self._rot = np.zeros((0, 3, 3))
+        self._rot_pos = np.zeros(0, dtype=np.int64)
         self._pyramids_all: np.ndarray | None = None
         self._boxes_all: np.ndarray | None = None
         self.has_tf = np.zeros(0, dtype=bool)
@@ -334,8 +336,8 @@ class ProjectIndex:
         self._t_sorted = self.stamp[self._t_order]
         self._build_extents(summary, is_img, img_src, pc_src)
         self._build_labels(summary)
-        ext_rows = np.flatnonzero(self.has_extent)
-        self._rt = BoxTree(ext_rows, self.aabb[ext_rows, :3], self.aabb[ext_rows, 3:])
+        # rows without an extent have NaN boxes, which the tree leaves out
+        self._rt = BoxTree.from_boxes(np.arange(self.n), self.aabb)
         self._rt_sensor = None  # built on the first sensor-polygon query (rarely needed)
         return self
 
@@ -406,7 +408,9 @@ class ProjectIndex:
         # --- transform per frame, in chunks small enough that the temporaries are reused
         # memory; only each datum's axis-aligned box and sensor origin are kept
         self.has_tf = np.zeros(n, dtype=bool)
-        self.sensor = np.empty((n, 3))
+        self.sensor = np.empty((n, 3))  # the translation of the datum's tf
+        self._rot = np.empty((n, 3, 3))  # its rotation, at _rot_pos[row]
+        self._rot_pos = np.empty(n, dtype=np.int64)
         self.aabb = np.empty((n, 6))
         usable = np.zeros(n, dtype=bool)  # a local extent exists (intrinsics / bbox)
         usable[is_img] = img_ok[self.kidx[is_img]]
@@ -423,6 +427,9 @@ class ProjectIndex:
                 r, t = np.broadcast_to(r, (m, 3, 3)), np.broadcast_to(t, (m, 3))
                 self.has_tf[rows] = ok
                 self.sensor[rows] = t
+                base = int(bounds[code]) + start  # rotations in this walk's order (no scatter)
+                self._rot[base:base + m] = r
+                self._rot_pos[rows] = np.arange(base, base + m)
                 krow = self.kidx[rows]
                 ri = is_img[rows]
                 good = ok & usable[rows]
@@ -443,27 +450,15 @@ class ProjectIndex:
 
     def _world(self, rows: np.ndarray) -> np.ndarray:
         """World extents of ``rows`` (all images or all clouds, all with an extent): (m, 5, 3)
-        pyramids or (m, 8, 3) box corners, the same values the build's boxes came from."""
+        pyramids or (m, 8, 3) box corners, from the same rotation, translation and local
+        extent (and so the same values) the build's boxes came from."""
         rows = np.asarray(rows, dtype=np.int64)
         img = bool(rows.size) and int(self.kind[rows[0]]) == layout.SUMMARY_KIND_IMAGE
-        out = np.empty((rows.size, 5 if img else 8, 3))
         if rows.size == 0:
-            return out
-        codes = self.frame_code[rows]
-        distinct = np.unique(codes).tolist()
-        for code in distinct:
-            sel = np.flatnonzero(codes == code) if len(distinct) > 1 else np.arange(rows.size)
-            for start in range(0, sel.size, _TF_CHUNK):
-                part = sel[start:start + _TF_CHUNK]
-                sub = rows[part]
-                m = sub.size
-                r, t, _ = self.tf.pose_at(self.frame_names[code], self.stamp[sub])
-                r, t = np.broadcast_to(r, (m, 3, 3)), np.broadcast_to(t, (m, 3))
-                k = self.kidx[sub]
-                local = (self._local_pyr[self._pyr_id[k]] if img
-                         else geometry.boxes_corners(self._bb[k]))
-                out[part] = _apply(r, t, local)
-        return out
+            return np.empty((0, 5 if img else 8, 3))
+        k = self.kidx[rows]
+        local = self._local_pyr[self._pyr_id[k]] if img else geometry.boxes_corners(self._bb[k])
+        return _apply(self._rot[self._rot_pos[rows]], self.sensor[rows], local)
 
     def _all_world(self, code: int) -> np.ndarray:
         """World extents of every datum of one kind by its position ``kidx`` (NaN where
@@ -498,15 +493,19 @@ class ProjectIndex:
         du = np.asarray(labels[layout.COL_DATA_UUID], dtype=layout.UUID_DTYPE)
         dkey = _uuid_key(du) if self._ukey is not None else None
         if self._ukey is not None and dkey is not None:  # integer keys: much faster
-            pos = np.clip(np.searchsorted(self._ukey[0], dkey[0]), 0, self.n - 1)
-            keep = np.flatnonzero((self._ukey[0][pos] == dkey[0])
-                                  & (self._ukey[1][pos] == dkey[1]))
+            # labels in key order (stable: a datum's labels keep their order), so the
+            # search walks the data keys once and the rows come out sorted
+            lord = np.argsort(dkey[0], kind="stable")
+            hs = dkey[0][lord]
+            pos = np.clip(np.searchsorted(self._ukey[0], hs), 0, self.n - 1)
+            hit = np.flatnonzero((self._ukey[0][pos] == hs) & (self._ukey[1][pos] == dkey[1][lord]))
+            rows, keep = pos[hit], lord[hit]  # the data's high words are distinct
         else:
             pos = np.clip(np.searchsorted(self.uuids, du), 0, self.n - 1)
             keep = np.flatnonzero(self.uuids[pos] == du)
-        rows = pos[keep]
-        order = np.argsort(rows, kind="stable")
-        rows, keep = rows[order], keep[order]
+            rows = pos[keep]
+            order = np.argsort(rows, kind="stable")
+            rows, keep = rows[order], keep[order]
         table = layout.SUMMARY_LABELS
         cat_codes, self._cat_names = _column(summary, table, labels, layout.COL_CATEGORY, keep)
         name_codes, self._name_names = _column(summary, table, labels, layout.COL_LABEL, keep)
