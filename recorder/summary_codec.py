@@ -82,26 +82,34 @@ def decode(raw: np.ndarray, strings: list[str], dtype: np.dtype,
 
     ``with_strings=False``: the table keeps the disk dtype (codes in the string columns);
     the returned codes are then the only way to their values (saves building Python string
-    columns when the caller, like the server's index, only needs the codes)."""
+    columns when the caller, like the server's index, only needs the codes); the table
+    returned is then ``raw`` itself when ``raw`` already has the disk dtype."""
     names = raw.dtype.names or ()
     for name in dtype.names or ():
         if name not in names:
             raise ValueError(f"summary table lacks column {name}")
     n = raw.shape[0] if raw.ndim else 0
-    out = np.empty(n, dtype=dtype if with_strings else L.summary_disk_dtype(dtype))
+    out_dtype = dtype if with_strings else L.summary_disk_dtype(dtype)
+    # the disk rows as they are when they already have the wanted layout (no copy)
+    same = raw.ndim == 1 and raw.dtype == out_dtype
+    out = raw if same else np.empty(n, dtype=out_dtype)
     table = np.asarray(strings, dtype=object) if strings else np.zeros(0, dtype=object)
     coded: dict[str, Coded] = {}
     strcols = set(L.summary_string_columns(dtype))
     for name in dtype.names or ():
         col = raw[name]
         if name not in strcols:
-            out[name] = col
+            if not same:
+                out[name] = col
             continue
         if col.dtype.kind not in "ui":
             raise ValueError(f"summary column {name} is not coded")
         codes = col.astype(np.int64)
         if codes.size and (int(codes.min()) < 0 or int(codes.max()) >= len(strings)):
             raise ValueError(f"summary column {name} refers past its {len(strings)} strings")
-        out[name] = table[codes] if with_strings else col
+        if with_strings:
+            out[name] = table[codes]
+        elif not same:
+            out[name] = col
         coded[name] = Coded(codes, strings)
     return out, coded

@@ -57,32 +57,34 @@ def _str_order(mins: np.ndarray, maxs: np.ndarray) -> np.ndarray:
 
 
 class BoxTree:
-    """Boxes ``mins[i]..maxs[i]`` (float64[n, 3], finite) with ids ``ids[i]``."""
+    """Boxes ``mins[i]..maxs[i]`` (float64[n, 3], finite) with ids ``ids[i]``; also
+    :meth:`from_boxes` for one (n, 6) array."""
 
     def __init__(self, ids: np.ndarray, mins: np.ndarray, maxs: np.ndarray) -> None:
         mins = np.asarray(mins, dtype=np.float64).reshape(-1, 3)
         maxs = np.asarray(maxs, dtype=np.float64).reshape(-1, 3)
-        self._pack(ids, np.concatenate([mins, maxs], axis=1))
+        self._pack(np.asarray(ids, dtype=np.int64).reshape(-1),
+                   np.concatenate([mins, maxs], axis=1))
 
     @classmethod
-    def from_boxes(cls, ids: np.ndarray, boxes: np.ndarray) -> BoxTree:
-        """The tree of ``boxes`` (float64[n, 6]: min xyz, max xyz) with ids ``ids``."""
+    def from_boxes(cls, boxes: np.ndarray, ids: np.ndarray | None = None) -> BoxTree:
+        """The tree of ``boxes`` (float64[n, 6]: min xyz, max xyz) with ids ``ids``
+        (default: the row numbers 0..n-1)."""
         self = cls.__new__(cls)
-        self._pack(ids, np.asarray(boxes, dtype=np.float64).reshape(-1, 6))
+        self._pack(None if ids is None else np.asarray(ids, dtype=np.int64).reshape(-1),
+                   np.asarray(boxes, dtype=np.float64).reshape(-1, 6))
         return self
 
-    def _pack(self, ids: np.ndarray, boxes: np.ndarray) -> None:
-        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    def _pack(self, ids: np.ndarray | None, boxes: np.ndarray) -> None:
         # a NaN bound never passes a closed interval test, so such a box is never found
         if np.isnan(boxes).any():
-            ok = ~np.isnan(boxes).any(axis=1)
-            ids, boxes = ids[ok], boxes[ok]
-        n = self.n = ids.size
+            ok = np.flatnonzero(~np.isnan(boxes).any(axis=1))
+            ids, boxes = (ok if ids is None else ids[ok]), boxes[ok]
+        n = self.n = boxes.shape[0]
         order = _str_order(boxes[:, :3], boxes[:, 3:]) if n else np.zeros(0, dtype=np.int64)
-        self.ids = ids[order]
-        packed = boxes[order]  # one gather of whole rows
-        self.mins = np.ascontiguousarray(packed[:, :3])
-        self.maxs = np.ascontiguousarray(packed[:, 3:])
+        self.ids = order if ids is None else ids[order]
+        packed = boxes[order]  # one gather of whole rows; mins and maxs are views of it
+        self.mins, self.maxs = packed[:, :3], packed[:, 3:]
         leaf_starts = np.arange(0, n, LEAF)
         if n:
             self.leaf_min = np.minimum.reduceat(self.mins, leaf_starts, axis=0)

@@ -103,20 +103,31 @@ _HEX = np.full(256, 255, dtype=np.uint8)
 _HEX[np.frombuffer(b"0123456789abcdef", dtype=np.uint8)] = np.arange(16, dtype=np.uint8)
 _DASHES = np.array([8, 13, 18, 23])
 _DIGITS = np.array([i for i in range(36) if i not in (8, 13, 18, 23)])
+_KEY_CHUNK = 32_768
 
 
 def _uuid_key(uuids: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """(high, low) uint64 words of canonical lowercase uuid strings (S36), ordered like the
-    strings; None when any entry is not canonical (then the strings themselves are used)."""
+    strings; None when any entry is not canonical (then the strings themselves are used).
+
+    Works in blocks of rows, so its temporaries are small reused memory rather than fresh
+    pages (first-touching ~100 MB of temporaries per million uuids cost more than the
+    arithmetic)."""
     b = np.ascontiguousarray(uuids, dtype=layout.UUID_DTYPE).view(np.uint8).reshape(-1, 36)
-    if b.shape[0] and not bool(np.all(b[:, _DASHES] == ord("-"))):
-        return None
-    nib = _HEX[b[:, _DIGITS]]
-    if b.shape[0] and int(nib.max()) == 255:
-        return None
-    byte = (nib[:, 0::2] << 4) | nib[:, 1::2]  # (n, 16) big-endian bytes
-    words = np.ascontiguousarray(byte).view(">u8").astype(np.uint64)  # (n, 2)
-    return np.ascontiguousarray(words[:, 0]), np.ascontiguousarray(words[:, 1])
+    n = b.shape[0]
+    hi, lo = np.empty(n, dtype=np.uint64), np.empty(n, dtype=np.uint64)
+    for start in range(0, n, _KEY_CHUNK):
+        blk = b[start:start + _KEY_CHUNK]
+        if not bool(np.all(blk[:, _DASHES] == ord("-"))):
+            return None
+        nib = _HEX[blk[:, _DIGITS]]
+        if int(nib.max()) == 255:
+            return None
+        byte = (nib[:, 0::2] << 4) | nib[:, 1::2]  # (rows, 16) big-endian bytes
+        words = np.ascontiguousarray(byte).view(">u8")  # (rows, 2)
+        hi[start:start + blk.shape[0]] = words[:, 0]
+        lo[start:start + blk.shape[0]] = words[:, 1]
+    return hi, lo
 
 
 def _first_sorted(
@@ -337,7 +348,7 @@ class ProjectIndex:
         self._build_extents(summary, is_img, img_src, pc_src)
         self._build_labels(summary)
         # rows without an extent have NaN boxes, which the tree leaves out
-        self._rt = BoxTree.from_boxes(np.arange(self.n), self.aabb)
+        self._rt = BoxTree.from_boxes(self.aabb)
         self._rt_sensor = None  # built on the first sensor-polygon query (rarely needed)
         return self
 

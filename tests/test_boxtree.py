@@ -26,6 +26,9 @@ def test_search_equals_a_full_scan(n: int) -> None:
         mins[5, 2] = np.nan
     ids = rng.permutation(10 * n + 1)[:n].astype(np.int64)
     tree = BoxTree(ids, mins, maxs)
+    boxes = np.concatenate([mins, maxs], axis=1)
+    packed = BoxTree.from_boxes(boxes, ids)  # one (n, 6) array
+    by_row = BoxTree.from_boxes(boxes)  # ids default to the row numbers
     for _ in range(60):
         q = rng.uniform(-600, 600, 3)
         r = rng.uniform(0, 120, 3)
@@ -33,6 +36,8 @@ def test_search_equals_a_full_scan(n: int) -> None:
         got = tree.search(lo, hi)
         assert got.dtype == np.int64
         assert np.array_equal(got, scan(ids, mins, maxs, lo, hi))
+        assert np.array_equal(packed.search(lo, hi), got)
+        assert np.array_equal(by_row.search(lo, hi), scan(np.arange(n), mins, maxs, lo, hi))
     everything = tree.search(np.full(3, -np.inf), np.full(3, np.inf))
     assert np.array_equal(everything, scan(ids, mins, maxs, np.full(3, -np.inf),
                                            np.full(3, np.inf)))

@@ -8,6 +8,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from recorder import layout as L
 from recorder.h5reader import ProjectReader
@@ -59,6 +61,30 @@ def test_factorized_merges_duplicate_strings() -> None:
     c = Coded(np.array([2, 0, 1, 2]), ["b", "a", "b"])
     codes, names = c.factorized()
     assert names == ["a", "b"] and codes.tolist() == [1, 1, 0, 1]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.text(max_size=6), min_size=1, max_size=30), st.data())
+def test_factorized_equals_a_sorted_unique_of_the_values(strings: list[str],
+                                                         data: st.DataObject) -> None:
+    codes = np.asarray(data.draw(st.lists(st.integers(0, len(strings) - 1), max_size=40)),
+                       dtype=np.int64)
+    got_codes, names = Coded(codes, strings).factorized()
+    values = [strings[c] for c in codes.tolist()]
+    assert names == sorted(set(values))  # code-point order, duplicates merged
+    assert [names[c] for c in got_codes.tolist()] == values
+
+
+def test_decode_without_strings_keeps_the_disk_rows() -> None:
+    u = [str(uuid.UUID(int=i)).encode() for i in range(2)]
+    table = labels_table([(u[0], 0, "det", "car", "", 0.5), (u[1], 1, "seg", "car", "i", 1.0)])
+    index: dict[str, int] = {}
+    disk = encode(table, index)
+    rows, coded = decode(disk, list(index), L.SUMMARY_LABEL_DTYPE, with_strings=False)
+    assert rows is disk  # no copy of a table already in the disk layout
+    assert [list(index)[c] for c in coded[L.COL_CATEGORY].codes.tolist()] == ["det", "seg"]
+    full, _ = decode(disk, list(index), L.SUMMARY_LABEL_DTYPE)
+    assert full["label"].tolist() == ["car", "car"] and full is not disk
 
 
 def _downgrade_to_format_1(path: Path) -> None:
