@@ -43,28 +43,38 @@ def pwrite_all(fd: int, parts: Sequence[bytes | np.ndarray], offset: int) -> Non
     MiB at 2.51 GiB/s (2.08-2.68); on tmpfs 2.07 vs 2.06 GiB/s. A ``pwritev`` of 100 KiB
     buffers had been slower still (~90 MiB/s), hence the ``pwrite`` per large part."""
     global _staging
-    views = [v for v in (view(p) for p in parts) if v.nbytes]
-    i = 0
-    while i < len(views):
-        v = views[i]
-        if v.nbytes >= _PWRITE_ALONE:
-            _pwrite_full(fd, v, offset)
-            offset += v.nbytes
-            i += 1
+    stage = _staging
+    pos = 0  # bytes staged, to be written at offset
+    for part in parts:
+        data: bytes | memoryview
+        if isinstance(part, bytes):
+            data, n = part, len(part)
+        else:
+            data = view(part)
+            n = data.nbytes
+        if n >= _PWRITE_ALONE or pos + n > _STAGING_BYTES:
+            if pos:
+                _pwrite_staged(fd, pos, offset)
+                offset += pos
+                pos = 0
+            if n >= _PWRITE_ALONE:
+                _pwrite_full(fd, memoryview(data), offset)
+                offset += n
+                continue
+        if not n:
             continue
-        if _staging is None:
-            _staging = bytearray(_STAGING_BYTES)
-        stage = memoryview(_staging)
-        pos = 0
-        while i < len(views) and views[i].nbytes < _PWRITE_ALONE:
-            n = views[i].nbytes
-            if pos + n > _STAGING_BYTES:
-                break
-            stage[pos : pos + n] = views[i]
-            pos += n
-            i += 1
-        _pwrite_full(fd, stage[:pos], offset)
-        offset += pos
+        if stage is None:
+            stage = _staging = bytearray(_STAGING_BYTES)
+        stage[pos : pos + n] = data
+        pos += n
+    if pos:
+        _pwrite_staged(fd, pos, offset)
+
+
+def _pwrite_staged(fd: int, nbytes: int, offset: int) -> None:
+    assert _staging is not None
+    with memoryview(_staging) as staged:
+        _pwrite_full(fd, staged[:nbytes], offset)
 
 
 def _pwrite_full(fd: int, data: memoryview, offset: int) -> None:

@@ -884,22 +884,25 @@ class ProjectWriter:
             (img.header.frame_id, img.encoding, img.compressed_format,
              img.camera_intrinsics_uuid, *(_label_texts(img.labels) if img.labels else ())),
         )  # fmt: skip
-        data = _as_u8(img.data)
-        packed = should_pack(int(data.size), self._pack_below, bool(img.labels))
+        raw = img.data
+        nbytes = len(raw) if type(raw) is bytes else int(_as_u8(raw).size)
+        packed = should_pack(nbytes, self._pack_below, bool(img.labels))
         with H5_LOCK:
             self._ensure_open()
-            self._check_space(data.size)
-            if packed:
-                self._guard("image", lambda: self._pack_image(img, data))
+            self._check_space(nbytes)
+            if packed:  # bytes are kept by reference (no array view needed)
+                self._guard("image", lambda: self._pack_image(
+                    img, raw if type(raw) is bytes else _as_u8(raw)))
             else:
+                data = _as_u8(raw)
                 self._guard("image", lambda: self._write_image(img, data))
                 if self._journal is not None:
-                    self._jpending.append(image_record(img, self._raw_at, int(data.size)))
+                    self._jpending.append(image_record(img, self._raw_at, nbytes))
             self._messages += 1
             self._since_flush += 1
-            self._bytes += int(data.size)
+            self._bytes += nbytes
 
-    def _pack_image(self, img: Image, data: np.ndarray) -> None:
+    def _pack_image(self, img: Image, data: bytes | np.ndarray) -> None:
         """Buffer a small image for the packed store; a full block is written at once."""
         uid = L.canonical_uuid(img.uuid)
         if uid in self._kinds:
@@ -908,7 +911,7 @@ class ProjectWriter:
         sec, nsec = L.ns_to_stamp(h.stamp_ns)
         self._pack.add(
             uid.encode(),
-            img.data if type(img.data) is bytes else data,  # bytes: kept by reference
+            data,  # bytes or an array view: kept by reference when immutable
             sec,
             nsec,
             int(h.seq),
