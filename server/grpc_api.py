@@ -417,17 +417,31 @@ def project_to_wire(st: ProjectStats) -> meta_pb2.ProjectSummary:
 
 
 # ------------------------------------------------------------------ servicers
+# Metadata results are ~0.5 KB and encoded at ~7 us each: a first batch of 256 leaves within
+# ~2 ms of the select and holds a typical capped query whole (one message, one thread hop).
+METADATA_BATCHES = BatchLimits(first_count=256, max_count=2048, max_bytes=4 << 20, growth=4)
+# Payload results are read from disk one by one: a small first batch, bounded by bytes.
+PAYLOAD_BATCHES = BatchLimits(first_count=8, max_count=256, max_bytes=4 << 20, growth=4)
+
+
 class QueryServicer(query_pb2_grpc.QueryServiceServicer):
     """Query rpcs. The blocking work of a query (select, payload loads, encoding into result
     batches) runs in worker threads, one ``asyncio.to_thread`` hop per batch, so the event
     loop only ships finished messages (and stays free for health checks and other calls)."""
 
-    def __init__(self, vault: Vault, limits: BatchLimits | None = None) -> None:
+    def __init__(
+        self,
+        vault: Vault,
+        limits: BatchLimits = METADATA_BATCHES,
+        data_limits: BatchLimits = PAYLOAD_BATCHES,
+    ) -> None:
+        """``limits``: batches of metadata-only queries; ``data_limits``: of ``with_data``
+        ones (each result is loaded from its file, so the first batch is small)."""
         self._vault = vault
         # A batch must fit a message beside the slack the vault leaves for one result.
-        self._limits = (limits or BatchLimits()).within(
-            vault.max_message_bytes - MESSAGE_OVERHEAD_BYTES
-        )
+        room = vault.max_message_bytes - MESSAGE_OVERHEAD_BYTES
+        self._limits = limits.within(room)
+        self._data_limits = data_limits.within(room)
 
     def _batches(self, query: Query) -> Iterator[tuple[query_pb2.ResultBatch, bool]]:
         """(batch, last) pairs of ``query``'s results; blocking, run it in a worker thread."""
@@ -437,7 +451,8 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
             if query.with_data
             else [QueryResult(rec) for rec in records]
         )
-        for run, last in batched(results, wire_size, self._limits):
+        limits = self._data_limits if query.with_data else self._limits
+        for run, last in batched(results, wire_size, limits):
             batch = query_pb2.ResultBatch()
             add = batch.results.add
             for res, extent in zip(run, extent_fields(r.record for r in run), strict=True):

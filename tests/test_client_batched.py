@@ -44,7 +44,8 @@ class Recorder(grpc.aio.ServerInterceptor):  # type: ignore[misc]
 def serving(folder: Path, *, old: bool) -> Iterator[tuple[str, Recorder]]:
     """A QueryService over ``folder``; ``old``: one that has only the rpc ``Query``."""
     vault, _ = Vault.open(folder)
-    servicer = grpc_api.QueryServicer(vault, BatchLimits(first_count=2, max_count=3))
+    small = BatchLimits(first_count=2, max_count=3)
+    servicer = grpc_api.QueryServicer(vault, small, small)
     recorder = Recorder()
     loop = asyncio.new_event_loop()
     ready = threading.Event()

@@ -46,7 +46,10 @@ def with_query_server(folder: Path, body: Body, limits: BatchLimits | None = Non
         vault, _ = Vault.open(folder, **vault_kw)
         server = grpc.aio.server(options=app.channel_options(vault.max_message_bytes))
         query_pb2_grpc.add_QueryServiceServicer_to_server(
-            grpc_api.QueryServicer(vault, limits), server
+            grpc_api.QueryServicer(vault, limits, limits)
+            if limits is not None
+            else grpc_api.QueryServicer(vault),
+            server,
         )
         port = server.add_insecure_port("127.0.0.1:0")
         await server.start()
@@ -114,6 +117,26 @@ def test_batch_sizes_follow_the_count_limits(scenes: tuple[Path, Scene, Scene]) 
 
     batches = with_query_server(folder, body, SMALL)
     assert [len(b.results) for b in batches] == [2, 4, 5, 5, 2]  # first 2, x2, at most 5
+
+
+def test_default_limits_differ_for_metadata_and_payload_queries(
+    scenes: tuple[Path, Scene, Scene],
+) -> None:
+    folder, a, b = scenes
+    n = len(a.all_data) + len(b.all_data)
+
+    async def body(stub: query_pb2_grpc.QueryServiceStub) -> tuple[Any, Any]:
+        meta = await collect(stub.QueryBatched(query_pb2.Query()))
+        data = await collect(stub.QueryBatched(query_pb2.Query(with_data=True)))
+        return meta, data
+
+    meta, data = with_query_server(folder, body)
+    meta_first = grpc_api.METADATA_BATCHES.first_count
+    data_first = grpc_api.PAYLOAD_BATCHES.first_count
+    assert data_first < n <= meta_first  # this scene: one metadata batch, several payload ones
+    assert [len(m.results) for m in meta] == [n]
+    assert len(data[0].results) == data_first
+    assert sum(len(m.results) for m in data) == n
 
 
 def test_payload_batches_respect_the_byte_bound(tmp_path: Path) -> None:
