@@ -3,6 +3,12 @@
 Wire <-> domain only. Errors map to status codes through the one table in
 ``server.grpc_api`` (``UploadCorrupted`` is a ``LoadFailed`` -> DATA_LOSS). File work runs in
 worker threads, so the event loop keeps serving queries during an upload.
+
+With a :class:`server.bulk_listener.BulkListener` (``handoff_services(bulk=...)``, what
+``serve`` does unless ``--no-bulk``) the servicer also answers OpenBulk (the header and offset
+checked by ``HandoffService.begin`` exactly as for the first UploadChunk, then a one-time
+ticket for the listener's port) and CommitBulk (``session.commit`` once the listener received
+every byte); without one those two are UNIMPLEMENTED and clients stream UploadChunks.
 """
 
 from __future__ import annotations
