@@ -19,8 +19,10 @@ again):
   gRPC path, as clients before BLAKE3); the digest is computed while sending and sent last;
   the server hashes, fsyncs, verifies the project, places it and indexes it;
 * socket copy: a separate receiver process writes what arrives on a loopback TCP socket to a
-  file in a temp folder, fsyncs and acknowledges with one byte; the sender uses
-  ``socket.sendfile``;
+  file in a temp folder (``recv_into`` a 1 MiB buffer, ``write``), fsyncs and acknowledges
+  with one byte; the sender uses ``socket.sendfile``. (1 MiB, as the bulk listener: with 4 MiB
+  writes this VM's ext4 spent 1-3 s of system CPU per 200 MiB under writeback, which made
+  the durable baseline slower than the handoff);
 * gRPC floor: the same bytes client-streamed in the same chunks to a grpc.aio servicer (a
   separate process) that only counts them -- what Python gRPC itself costs; both processes
   with the allocator settings the handoff uses (:mod:`server.malloc_tuning`), and once more
@@ -76,7 +78,7 @@ srv = socket.create_server(("127.0.0.1", 0))
 print(srv.getsockname()[1], flush=True)
 conn, _ = srv.accept()
 size = int.from_bytes(conn.recv(8, socket.MSG_WAITALL), "big")
-buf = bytearray(4 << 20)
+buf = bytearray(1 << 20)
 view = memoryview(buf)
 got = 0
 with open(out, "wb") as f:
