@@ -22,7 +22,7 @@ from recorder import layout as L
 class Coded:
     """One string column as codes: ``strings[codes[i]]`` is row i's value."""
 
-    codes: np.ndarray  # int64[N]
+    codes: np.ndarray  # int[N] (the disk's uint32 codes as they are, or int64)
     strings: list[str]
 
     def factorized(self) -> tuple[np.ndarray, list[str]]:
@@ -104,7 +104,7 @@ def decode(raw: np.ndarray, strings: list[str], dtype: np.dtype,
             continue
         if col.dtype.kind not in "ui":
             raise ValueError(f"summary column {name} is not coded")
-        codes = col.astype(np.int64)
+        codes = col if col.dtype.kind == "u" else col.astype(np.int64)  # no copy of uint32
         if codes.size and (int(codes.min()) < 0 or int(codes.max()) >= len(strings)):
             raise ValueError(f"summary column {name} refers past its {len(strings)} strings")
         if with_strings:

@@ -42,7 +42,7 @@ from server import geometry
 from server.boxtree import BoxTree
 from server.errors import NotFound
 from server.query import DataKind, LabelFilter, Query
-from server.tf import TfTree
+from server.tf import TfTree, quat_to_matrix
 
 KIND_CODE = {DataKind.IMAGE: layout.SUMMARY_KIND_IMAGE,
              DataKind.POINTCLOUD: layout.SUMMARY_KIND_POINTCLOUD}
@@ -268,8 +268,8 @@ class ProjectIndex:
         self._local_pyr = np.zeros((0, 5, 3))  # the distinct local view pyramids
         self._pyr_id = np.zeros(0, dtype=np.int64)  # image position -> _local_pyr row
         self._bb = np.zeros((0, 6))  # cloud position -> local bounding box
-        self._rot = np.zeros((0, 3, 3))
-        self._rot_pos = np.zeros(0, dtype=np.int64)
+        self._quat = np.zeros((0, 4))
+        self._quat_pos = np.zeros(0, dtype=np.int64)
         self._pyramids_all: np.ndarray | None = None
         self._boxes_all: np.ndarray | None = None
         self.has_tf = np.zeros(0, dtype=bool)
@@ -371,7 +371,8 @@ class ProjectIndex:
         self.intr_code = np.full(n, -1, dtype=np.int64)
         self.intr_names = []
         if ni:
-            iu = np.asarray(img[layout.COL_INTRINSICS_UUID], dtype=layout.UUID_DTYPE)[img_src]
+            iu = np.asarray(np.asarray(img[layout.COL_INTRINSICS_UUID])[img_src],
+                            dtype=layout.UUID_DTYPE)  # gather first: one copy
             if len(intr):
                 tu = np.asarray(intr[layout.COL_UUID], dtype=layout.UUID_DTYPE)
                 self.intr_names = [u.decode() for u in tu.tolist()]
@@ -410,8 +411,8 @@ class ProjectIndex:
                     pyr_id[sel] = inv.reshape(-1)
                     img_ok[sel] = np.all(np.isfinite(local_pyr), axis=(1, 2))[pyr_id[sel]]
         npc = pc_src.size
-        bb = (np.asarray(pc[layout.COL_BOUNDINGBOX], dtype=np.float64).reshape(-1, 6)[pc_src]
-              if npc else np.zeros((0, 6)))
+        bb = (np.asarray(np.asarray(pc[layout.COL_BOUNDINGBOX]).reshape(-1, 6)[pc_src],
+                         dtype=np.float64) if npc else np.zeros((0, 6)))
         pc_ok = np.all(np.isfinite(bb), axis=1) & np.all(bb[:, :3] <= bb[:, 3:], axis=1)
         # the local extents stay; world extents are made from them on demand (_world)
         self._local_pyr, self._pyr_id, self._bb = local_pyr, pyr_id, bb
@@ -420,8 +421,8 @@ class ProjectIndex:
         # memory; only each datum's axis-aligned box and sensor origin are kept
         self.has_tf = np.zeros(n, dtype=bool)
         self.sensor = np.empty((n, 3))  # the translation of the datum's tf
-        self._rot = np.empty((n, 3, 3))  # its rotation, at _rot_pos[row]
-        self._rot_pos = np.empty(n, dtype=np.int64)
+        self._quat = np.empty((n, 4))  # its rotation, at _quat_pos[row]
+        self._quat_pos = np.empty(n, dtype=np.int64)
         self.aabb = np.empty((n, 6))
         usable = np.zeros(n, dtype=bool)  # a local extent exists (intrinsics / bbox)
         usable[is_img] = img_ok[self.kidx[is_img]]
@@ -433,14 +434,15 @@ class ProjectIndex:
             rows_f = by_frame[bounds[code]:bounds[code + 1]]
             for start in range(0, rows_f.size, _TF_CHUNK):
                 rows = rows_f[start:start + _TF_CHUNK]
-                r, t, ok = self.tf.pose_at(frame, self.stamp[rows])
+                q, t, ok = self.tf.quat_at(frame, self.stamp[rows])
                 m = rows.size
-                r, t = np.broadcast_to(r, (m, 3, 3)), np.broadcast_to(t, (m, 3))
+                r = np.broadcast_to(quat_to_matrix(q), (m, 3, 3))
+                t = np.broadcast_to(t, (m, 3))
                 self.has_tf[rows] = ok
                 self.sensor[rows] = t
                 base = int(bounds[code]) + start  # rotations in this walk's order (no scatter)
-                self._rot[base:base + m] = r
-                self._rot_pos[rows] = np.arange(base, base + m)
+                self._quat[base:base + m] = q
+                self._quat_pos[rows] = np.arange(base, base + m)
                 krow = self.kidx[rows]
                 ri = is_img[rows]
                 good = ok & usable[rows]
@@ -469,7 +471,8 @@ class ProjectIndex:
             return np.empty((0, 5 if img else 8, 3))
         k = self.kidx[rows]
         local = self._local_pyr[self._pyr_id[k]] if img else geometry.boxes_corners(self._bb[k])
-        return _apply(self._rot[self._rot_pos[rows]], self.sensor[rows], local)
+        r = quat_to_matrix(self._quat[self._quat_pos[rows]])
+        return _apply(r, self.sensor[rows], local)
 
     def _all_world(self, code: int) -> np.ndarray:
         """World extents of every datum of one kind by its position ``kidx`` (NaN where

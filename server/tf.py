@@ -95,11 +95,18 @@ def to_matrix(r: np.ndarray, t: np.ndarray) -> np.ndarray:
     return out
 
 
-def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a @ b`` for (3,3) or (N,3,3) operands, written out element-wise (no BLAS: for
-    stacks of 3x3 matrices much faster, and a row's result does not depend on the others)."""
-    return (a[..., :, 0, None] * b[..., None, 0, :] + a[..., :, 1, None] * b[..., None, 1, :]
-            + a[..., :, 2, None] * b[..., None, 2, :])
+_CONJ = np.array([-1.0, -1.0, -1.0, 1.0])
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products ``a * b`` of quaternions (x, y, z, w), (4,) or (N,4) each: the
+    rotation of the product is ``R(a) @ R(b)``."""
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
 
 
 def _matvec(a: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -148,7 +155,7 @@ class TfTree:
         for lst in self._adj.values():
             lst.sort()
         self._paths: dict[tuple[str, str], list[tuple[int, bool]] | None] = {}
-        self._const: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # edge -> R, t
+        self._const: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # R, t, q
         self._identity: set[int] = set()  # static edges whose R, t are exactly I, 0
 
     # ------------------------------------------------------------ graph
@@ -223,18 +230,19 @@ class TfTree:
 
     # ------------------------------------------------------------ evaluation
     @staticmethod
-    def _edge_at(edge: _Edge, stamps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _edge_at(edge: _Edge, stamps: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """R (N,3,3), t (N,3), the quaternion (N,4) and ok (N,) of an edge at ``stamps``."""
         n = stamps.shape[0]
-        if edge.static:
-            r = np.broadcast_to(quat_to_matrix(edge.rotations[-1]), (n, 3, 3))
-            t = np.broadcast_to(edge.translations[-1], (n, 3))
-            return r, t, np.ones(n, dtype=bool)
+        if edge.static or edge.stamps.shape[0] == 1:
+            k = -1 if edge.static else 0
+            r = np.broadcast_to(quat_to_matrix(edge.rotations[k]), (n, 3, 3))
+            t = np.broadcast_to(edge.translations[k], (n, 3))
+            q = np.broadcast_to(edge.rotations[k], (n, 4))
+            ok = np.ones(n, dtype=bool) if edge.static else stamps == edge.stamps[0]
+            return r, t, q, ok
         st = edge.stamps
         ok = (stamps >= st[0]) & (stamps <= st[-1])
-        if st.shape[0] == 1:
-            r = np.broadcast_to(quat_to_matrix(edge.rotations[0]), (n, 3, 3))
-            t = np.broadcast_to(edge.translations[0], (n, 3))
-            return r, t, ok
         j = np.clip(np.searchsorted(st, stamps, side="right") - 1, 0, st.shape[0] - 2)
         s0, s1 = st[j], st[j + 1]
         den = (s1 - s0).astype(np.float64)
@@ -245,34 +253,36 @@ class TfTree:
         t0, t1 = edge.translations[j], edge.translations[j + 1]
         t = t0 + frac[:, None] * (t1 - t0)
         q = slerp(edge.rotations[j], edge.rotations[j + 1], frac)
-        return quat_to_matrix(q), t, ok
+        return quat_to_matrix(q), t, q, ok
 
     def _edge_pose(self, ei: int, stamps: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """An edge's R, t at ``stamps`` and the validity mask: R (3,3), t (3,) when the
-        same at every stamp (a static edge, a one-sample dynamic one), else (N,3,3), (N,3);
-        ok None means valid everywhere. Constant matrices are computed once per edge."""
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """An edge's R, t, quaternion at ``stamps`` and the validity mask: R (3,3), t (3,),
+        q (4,) when the same at every stamp (a static edge, a one-sample dynamic one), else
+        (N,3,3), (N,3), (N,4); ok None means valid everywhere. Constant matrices are
+        computed once per edge."""
         edge = self._edges[ei]
         if edge.static or edge.stamps.shape[0] == 1:
             const = self._const.get(ei)
             if const is None:
                 k = -1 if edge.static else 0
                 const = self._const[ei] = (quat_to_matrix(edge.rotations[k]),
-                                           edge.translations[k].copy())
+                                           edge.translations[k].copy(),
+                                           edge.rotations[k].copy())
                 if edge.static and np.array_equal(const[0], np.eye(3)) \
                         and not np.any(const[1]):
                     self._identity.add(ei)
             if edge.static:
-                return const[0], const[1], None
-            return const[0], const[1], stamps == edge.stamps[0]
-        r, t, ok = self._edge_at(edge, stamps)
-        return r, t, ok
+                return const[0], const[1], const[2], None
+            return const[0], const[1], const[2], stamps == edge.stamps[0]
+        return self._edge_at(edge, stamps)
 
-    def pose_at(self, source: str, stamps_ns: np.ndarray, target: str | None = None
+    def quat_at(self, source: str, stamps_ns: np.ndarray, target: str | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Batched ``target <- source`` transforms: R, t and ok (N,) bool, where R is (3,3)
-        and t (3,) when the pose is the same at every stamp (a static chain), else (N,3,3)
-        and (N,3) (broadcast those with ``np.broadcast_to`` for a per-row view).
+        """Batched ``target <- source`` transforms as unit quaternions (x, y, z, w) and
+        translations: q, t and ok (N,) bool, where q is (4,) and t (3,) when the pose is the
+        same at every stamp (a static chain), else (N,4) and (N,3). The rotation is
+        ``quat_to_matrix(q)`` (what :meth:`pose_at` returns).
 
         Rows where ``ok`` is False hold garbage and must not be used. Each row's value
         depends on its own stamp only (element-wise arithmetic, no BLAS and no reductions
@@ -281,33 +291,44 @@ class TfTree:
         stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
         n = stamps.shape[0]
         p = self.path(self.project_frame if target is None else target, source)
-        r: np.ndarray = np.eye(3)
+        q: np.ndarray = np.array([0.0, 0.0, 0.0, 1.0])
         t: np.ndarray = np.zeros(3)
         if p is None:
-            return r, t, np.zeros(n, dtype=bool)
+            return q, t, np.zeros(n, dtype=bool)
         ok = np.ones(n, dtype=bool)
         first = True
         for ei, up in p:  # from the source towards the target
-            re, te, oke = self._edge_pose(ei, stamps)
+            re, te, qe, oke = self._edge_pose(ei, stamps)
             if oke is not None:
                 ok &= oke
             elif ei in self._identity:
-                continue  # R = I, t = 0 (a static map -> odom, say): the product is r, t
+                continue  # R = I, t = 0 (a static map -> odom, say): the product is q, t
             if up:  # child -> parent: p_parent = Re p + te
                 if first:
-                    r, t = re, te
+                    q, t = qe, te
                 else:
-                    r, t = _matmul(re, r), _matvec(re, t) + te
+                    q, t = _qmul(qe, q), _matvec(re, t) + te
             else:  # parent -> child: p_child = Re^T (p - te)
                 ret = np.swapaxes(re, -1, -2)
+                qc = qe * _CONJ
                 if first:
-                    r, t = ret, _matvec(ret, -te)
+                    q, t = qc, _matvec(ret, -te)
                 else:
-                    r, t = _matmul(ret, r), _matvec(ret, t - te)
+                    q, t = _qmul(qc, q), _matvec(ret, t - te)
             first = False
-        if r.ndim == 2:  # the cached matrices of an edge are not handed out
-            r, t = r.copy(), t.copy()
-        return r, t, ok
+        if q.ndim == 1:  # the cached arrays of an edge are not handed out
+            q, t = q.copy(), t.copy()
+        return q, t, ok
+
+    def pose_at(self, source: str, stamps_ns: np.ndarray, target: str | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Batched ``target <- source`` transforms: R, t and ok (N,) bool, where R is (3,3)
+        and t (3,) when the pose is the same at every stamp (a static chain), else (N,3,3)
+        and (N,3) (broadcast those with ``np.broadcast_to`` for a per-row view); R is
+        ``quat_to_matrix`` of :meth:`quat_at`'s quaternion. Rows where ``ok`` is False hold
+        garbage; any subset of stamps gives bit-identical rows."""
+        q, t, ok = self.quat_at(source, stamps_ns, target)
+        return quat_to_matrix(q), t, ok
 
     def rt_at(self, source: str, stamps_ns: np.ndarray,
               target: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
