@@ -550,6 +550,10 @@ class HandoffClient:
                 self._bulk_retry_at = time.monotonic() + BULK_RETRY_SECONDS
             return None
         path, size = outcome.path, outcome.size
+        if offset == 0:
+            # one thread: the hashing runs beside the send, off its critical path, and the
+            # server's threads need the other core (BLAKE3's AUTO threads only compete there)
+            hasher = new_hasher(outcome.digest_algorithm)
         stop = threading.Event()
         hashing = asyncio.ensure_future(
             asyncio.to_thread(_hash_range, path, offset, size, hasher, stop)
