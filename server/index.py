@@ -536,11 +536,13 @@ class ProjectIndex:
         ks = key[korder]
         starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
         ends = np.r_[starts[1:], ks.size]
+        rs = rows[korder]  # ascending within each key: both sorts are stable
+        first = np.ones(rs.size, dtype=bool)  # a datum labelled twice alike counts once
+        first[1:] = (rs[1:] != rs[:-1]) | (ks[1:] != ks[:-1])
         for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
             kv = int(ks[s])
             cat, name = self._cat_names[kv // nn], self._name_names[kv % nn]
-            grp = rows[korder[s:e]]  # ascending: both sorts are stable
-            self._label_rows[(cat, name)] = grp[np.r_[True, grp[1:] != grp[:-1]]]
+            self._label_rows[(cat, name)] = rs[s:e][first[s:e]]
             self._name_cats.setdefault(name, set()).add(cat)
             self._cat_labels.setdefault(cat, set()).add(name)
         has = inst_codes >= 0

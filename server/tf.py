@@ -136,13 +136,16 @@ class TfTree:
                 [np.asarray(g.rotations, dtype=np.float64).reshape(-1, 4) for g in group]
             )
             norms = np.linalg.norm(rots, axis=1)
-            good = np.isfinite(norms) & (norms > 0) & np.all(np.isfinite(trans), axis=1)
-            stamps, trans, rots = stamps[good], trans[good], rots[good] / norms[good, None]
+            good = np.isfinite(norms) & (norms > 0) & np.isfinite(trans).all(axis=1)
+            if not good.all():
+                stamps, trans, rots, norms = stamps[good], trans[good], rots[good], norms[good]
+            rots = rots / norms[:, None]
             if stamps.size == 0:
                 continue
-            order = np.argsort(stamps, kind="stable")
-            self._edges.append(_Edge(parent, child, static, stamps[order], trans[order],
-                                     rots[order]))
+            if stamps.size > 1 and not bool(np.all(stamps[1:] >= stamps[:-1])):
+                order = np.argsort(stamps, kind="stable")  # recorded tf is mostly in order
+                stamps, trans, rots = stamps[order], trans[order], rots[order]
+            self._edges.append(_Edge(parent, child, static, stamps, trans, rots))
         # A dynamic edge shadows a static one for the same pair (it carries more information).
         dynamic_pairs = {(e.parent, e.child) for e in self._edges if not e.static}
         self._edges = [
