@@ -42,17 +42,20 @@ def _str_order(mins: np.ndarray, maxs: np.ndarray) -> np.ndarray:
     """Sort-Tile-Recursive order: slabs by centre x (quantiles of a sample), y within each
     slab; one argsort of a composite key. Only the search speed depends on it."""
     n = mins.shape[0]
-    with np.errstate(all="ignore"):
-        cx = mins[:, 0] + maxs[:, 0]
-        cy = mins[:, 1] + maxs[:, 1]
+    with np.errstate(all="ignore"):  # in place where possible: fewer fresh temporaries
+        cx = np.add(mins[:, 0], maxs[:, 0])
         slabs = max(1, math.ceil(math.sqrt(math.ceil(n / LEAF))))
         sample = np.sort(cx[:: max(1, n // 16384)])
         edges = sample[(np.arange(1, slabs) * sample.size) // slabs]
-        slab = np.searchsorted(edges, cx).astype(np.float64)
+        key = np.searchsorted(edges, cx).astype(np.float64)
+        cy = np.add(mins[:, 1], maxs[:, 1], out=cx)  # cx is no longer needed
         finite = np.isfinite(cy)
         y0 = float(cy[finite].min()) if finite.any() else 0.0
         span = (float(cy[finite].max()) - y0 if finite.any() else 0.0) * 1.0000001 + 1.0
-        key = slab * span + np.where(finite, cy - y0, 0.0)
+        cy -= y0
+        cy[~finite] = 0.0
+        key *= span
+        key += cy
     return np.argsort(key)
 
 
