@@ -78,25 +78,31 @@ def handoff(mib: int, repeats: int, workdir: Path | None, log: Callable[[str], N
             base = Path(tempfile.mkdtemp(prefix="bench_handoff_", dir=where))
             sock: list[float] = []
             hand: list[dict[str, float]] = []
+            over_grpc: list[dict[str, float]] = []
+            order = ("socket", "bulk", "grpc")
             try:
-                for i in range(repeats):
-                    if i % 2 == 0:
-                        sock.append(socket_copy(path, base))
-                        hand.append(handoff_once(path, base, CHUNK_SIZE))
-                    else:
-                        hand.append(handoff_once(path, base, CHUNK_SIZE))
-                        sock.append(socket_copy(path, base))
+                for i in range(repeats):  # A B C, then C B A
+                    for kind in order if i % 2 == 0 else order[::-1]:
+                        if kind == "socket":
+                            sock.append(socket_copy(path, base))
+                        else:
+                            hand_kind = hand if kind == "bulk" else over_grpc
+                            hand_kind.append(
+                                handoff_once(path, base, CHUNK_SIZE, bulk=kind == "bulk"))
             finally:
                 shutil.rmtree(base, ignore_errors=True)
             s = Spread.of([size / x for x in sock])
             h = Spread.of([size / x["total"] for x in hand])
             st = Spread.of([size / x["stream"] for x in hand])
+            g = Spread.of([size / x["total"] for x in over_grpc])
             table.add(what, "plain socket copy (sendfile -> write + fsync)", s.median, s.lo,
                       s.hi, 1.0)
-            table.add(what, "sensorvault handoff end to end (stream + sha256, verify, place, "
-                      "index)", h.median, h.lo, h.hi, h.median / s.median)
-            table.add(what, "handoff, streaming part only", st.median, st.lo, st.hi,
+            table.add(what, "sensorvault handoff end to end (bulk side channel + BLAKE3, "
+                      "verify, place, index)", h.median, h.lo, h.hi, h.median / s.median)
+            table.add(what, "handoff, bulk streaming part only", st.median, st.lo, st.hi,
                       st.median / s.median)
+            table.add(what, "handoff end to end, data over gRPC (--no-bulk)", g.median, g.lo,
+                      g.hi, g.median / s.median)
             parts = {k: Spread.of([x[k] for x in hand]).median
                      for k in ("stream", "finish", "client_cpu", "server_cpu")}
             ratio = h.median / s.median

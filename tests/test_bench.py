@@ -94,7 +94,7 @@ def test_quick_run_writes_every_table(tmp_path: Path) -> None:
     queries = _rows(out / "server_queries.csv")
     assert [r["query"] for r in queries] == ["spatial", "temporal", "semantic", "combined"]
     handoff = _rows(out / "handoff.csv")
-    assert len(handoff) == 6 and len({r["receiver"] for r in handoff}) == 2
+    assert len(handoff) == 8 and len({r["receiver"] for r in handoff}) == 2
     live = _rows(out / "live_recording.csv")
     assert {r["sink"] for r in live} == {"ours", "mcap sink"}
     summary = (out / "SUMMARY.md").read_text()
