@@ -20,9 +20,11 @@ journal (``recorder.journal``, ``<file>.journal``): after each flush's fsync it 
 metadata and raw-data offsets of what that flush made durable; ``sensorvault recover``
 rebuilds the file from it when the repair in place misses a journaled message.
 
-Per-message groups, datasets and attributes go through h5py's low-level API
-(``h5g``/``h5d``/``h5a``), about twice as fast as the high-level one
-(``scripts/bench_writer.py``).
+Per-message groups, datasets and attributes go straight to libhdf5 (``recorder.h5capi``,
+ctypes; h5py's low-level API when that library is not found), and the raw bytes of large
+immutable payloads are written behind (``recorder.writebehind``, see :func:`_raw_dataset`):
+the same file, with the pixels of message N going out while the metadata of message N+1 is
+made. Every flush and close first waits for them.
 
 Disk full: before each payload write the writer checks the free space and the process file
 size limit against the payload plus a reserve for the metadata and summary tables. When it

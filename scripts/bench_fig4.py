@@ -289,13 +289,17 @@ def _tables(
         "staging buffer written with one pwrite per MiB; ~10 us of Python per image), 256 KiB "
         "and up get "
         "SEEREP's group per message; ours SEEREP only = `--pack-below 0`, a group at every size",
-        "a SEEREP group (group + 10 attributes + `rawdata` dataset) costs ~150 us of libhdf5 per "
-        "message even with direct libhdf5 calls (recorder/h5capi.py; profiled: group ~15 us, "
-        "attribute ~10 us (~19 us through h5py), dataset create + H5Dwrite ~40 us); write() of "
-        "600 KiB into the page cache takes ~170 us, of 1 MiB ~280 us, so 0.9 x write() is out "
-        "of reach below ~6 MiB in SEEREP's layout; allocating the raw data at dataset creation "
-        "and writing it with pwrite saves ~30 us more per message but puts the group's "
-        "symbol-table node behind the raw bytes",
+        "a SEEREP group (group + 10 attributes + `rawdata` dataset) costs ~130 us of libhdf5 "
+        "and Python per message with direct libhdf5 calls (recorder/h5capi.py: group and "
+        "attributes in one call without ctypes argument conversion); write() of 600 KiB into "
+        "the page cache takes ~200 us. The pixels of payloads >= 64 KiB are written behind "
+        "(recorder/writebehind.py): H5Dwrite of the first byte allocates the space exactly "
+        "where a full write would (so the layout and h5dump -p -H are unchanged, and the "
+        "group's symbol-table node stays before the pixels), pwrite on a background thread "
+        "writes them while the next message's metadata is made (two pending at most; flush "
+        "and close wait for them). On 2 vCPUs the overlap gains ~1.3x, not 2x: the two "
+        "threads hand the GIL back and forth and the copy into the page cache slows down "
+        "beside the metadata work, so 0.9 x write() at 600 KiB-1 MiB stays out of reach",
         "write() here is one syscall copying into the page cache (~1.5-3.5 GiB/s, noisy on a "
         "shared machine); all ratios are of medians of the same interleaved run",
     ]

@@ -19,10 +19,11 @@ import numpy as np
 import pytest
 
 from recorder import h5writer as W
+from recorder import layout as L
 from recorder import writebehind
 from recorder.errors import DiskFullError, LayoutError, WriterError
 from recorder.h5reader import ProjectReader
-from recorder.model import Header, Image
+from recorder.model import Header, Image, PointCloud, PointField
 from recorder.recover import recover
 from recorder.superblock import read_superblock
 from tests.test_recover import WRITER, h5tools_ok, message_count
@@ -71,7 +72,8 @@ def test_raw_bytes_end_the_file_and_truncation_into_them_sets_the_message_aside(
     sb = read_superblock(path)
     assert sb is not None
     with h5py.File(path, "r") as f:
-        ends = {n: f["images"][n]["rawdata"].id.get_offset() + SIZE for n in f["images"]}
+        ends = {n: f[L.GROUP_IMAGES][n][L.DATASET_RAWDATA].id.get_offset() + SIZE
+                for n in f[L.GROUP_IMAGES]}
     last = max(ends, key=lambda n: ends[n])
     # the metadata (group, symbol-table node, dataset header) was allocated before the
     # pixels, as a full H5Dwrite allocates them: the last flushed image's pixels end the file
@@ -80,7 +82,7 @@ def test_raw_bytes_end_the_file_and_truncation_into_them_sets_the_message_aside(
     with pytest.raises(LayoutError, match="truncated"):
         ProjectReader(path)
     result = recover(path)
-    assert result.quarantined == [f"/images/{last}"]
+    assert result.quarantined == [f"/{L.GROUP_IMAGES}/{last}"]
     assert result.images == 9
     want = np.random.default_rng(1).integers(0, 256, SIZE, dtype=np.uint8).tobytes()
     with ProjectReader(path) as r:
@@ -152,8 +154,8 @@ def test_a_mutable_payload_is_written_before_write_image_returns(tmp_path: Path)
     w.write_image(second)
     w.close()
     with h5py.File(w.path, "r") as f:
-        assert set(f["images"][first.uuid]["rawdata"][()].tolist()) == {7}
-        assert set(f["images"][second.uuid]["rawdata"][()].tolist()) == {9}
+        assert set(f[L.GROUP_IMAGES][first.uuid][L.DATASET_RAWDATA][()].tolist()) == {7}
+        assert set(f[L.GROUP_IMAGES][second.uuid][L.DATASET_RAWDATA][()].tolist()) == {9}
 
 
 def test_a_failed_write_behind_is_raised_by_the_next_call_and_the_flush_is_kept(
@@ -194,3 +196,20 @@ def test_a_failed_write_behind_is_raised_by_flush(
     with pytest.raises(WriterError, match="Input/output error"):
         w.flush()
     assert w.closed and _behind_threads() == []
+
+
+def test_a_large_point_cloud_is_written_behind_like_an_image(tmp_path: Path) -> None:
+    w = _new(tmp_path)
+    pts = np.arange(3 * SIZE // 12 * 3, dtype=np.float32)  # 3 floats per point
+    pc = PointCloud(str(uuid.uuid4()), Header(5, "lidar", 1), 1, len(pts) // 3,
+                    [PointField("x", 0, 7, 1), PointField("y", 4, 7, 1),
+                     PointField("z", 8, 7, 1)], False, 12, len(pts) * 4, pts.tobytes(), True,
+                    np.zeros(6, np.float32))  # fmt: skip
+    assert len(pc.data) >= W._BEHIND_MIN
+    img = _image(0, b"i" * SIZE)
+    w.write_pointcloud(pc)
+    w.write_image(img)  # made while the point cloud's bytes are written
+    w.close()
+    with h5py.File(w.path, "r") as f:
+        assert f[L.GROUP_POINTCLOUDS][pc.uuid][L.DATASET_POINTS][()].tobytes() == pc.data
+        assert f[L.GROUP_IMAGES][img.uuid][L.DATASET_RAWDATA][()].tobytes() == img.data
