@@ -113,11 +113,11 @@ def _uuid_key(uuids: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     Works in blocks of rows, so its temporaries are small reused memory rather than fresh
     pages (first-touching ~100 MB of temporaries per million uuids cost more than the
     arithmetic)."""
-    b = np.ascontiguousarray(uuids, dtype=layout.UUID_DTYPE).view(np.uint8).reshape(-1, 36)
-    n = b.shape[0]
+    u = np.asarray(uuids, dtype=layout.UUID_DTYPE).reshape(-1)  # a table's column: a view
+    n = u.shape[0]
     hi, lo = np.empty(n, dtype=np.uint64), np.empty(n, dtype=np.uint64)
     for start in range(0, n, _KEY_CHUNK):
-        blk = b[start:start + _KEY_CHUNK]
+        blk = np.ascontiguousarray(u[start:start + _KEY_CHUNK]).view(np.uint8).reshape(-1, 36)
         if not bool(np.all(blk[:, _DASHES] == ord("-"))):
             return None
         nib = _HEX[blk[:, _DIGITS]]
