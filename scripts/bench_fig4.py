@@ -299,7 +299,8 @@ def _tables(
         "writes them while the next message's metadata is made (two pending at most; flush "
         "and close wait for them). On 2 vCPUs the overlap gains ~1.3x, not 2x: the two "
         "threads hand the GIL back and forth and the copy into the page cache slows down "
-        "beside the metadata work, so 0.9 x write() at 600 KiB-1 MiB stays out of reach",
+        "beside the metadata work, and with the other core busy it gains nothing; measured "
+        "on tmpfs at 600 KiB 0.72-0.83 x write(), at 1 MiB 0.53-0.92, at 4 MiB 0.82-1.0",
         "write() here is one syscall copying into the page cache (~1.5-3.5 GiB/s, noisy on a "
         "shared machine); all ratios are of medians of the same interleaved run",
     ]
