@@ -1,6 +1,7 @@
 """Experiment 4: server load + index rate, and query latency beside brute-force scans.
 
-Load + index (``server.loader.load_directory``, data/s, median of repeats):
+Load + index (``server.loader.load_directory``, data/s, median of repeats; the previous
+repeat's index is released before the next load, as in a server that loads once):
 
 * N = the smallest size: a real project file written with the recorder's ProjectWriter
   (:func:`bench_load.build`: images and clouds with labels, a moving base), loaded with its
@@ -23,6 +24,7 @@ message) side by side in alternating blocks.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import shutil
@@ -90,6 +92,9 @@ def load_rate(folder: Path, repeats: int) -> tuple[Spread, int, str, ProjectInde
     cpu_rates: list[float] = []
     data, used, index = 0, "", None
     for _ in range(repeats):
+        # a server loads into a process that holds no other index: let the last one go
+        index = report = None
+        gc.collect()
         t0, c0 = time.perf_counter(), time.process_time()
         report = load_directory(folder)
         elapsed = time.perf_counter() - t0
@@ -277,9 +282,11 @@ def run(
                 shutil.rmtree(folder)
         assert index is not None and summary is not None
         top = sizes[-1]
-        best = max(r[3] for r in load.rows if r[2] == "yes")
-        load.notes.append(f"target >= 200,000 data/s with summary tables: best {best:,.0f} "
-                          f"({'met' if best >= 200_000 else 'MISSED'})")
+        rates = {r[0]: r[3] for r in load.rows if r[2] == "yes"}
+        load.notes.append(
+            "target >= 200,000 data/s with summary tables: " + ", ".join(
+                f"{n:,} data: {v:,.0f} ({'met' if v >= 200_000 else 'MISSED'})"
+                for n, v in sorted(rates.items())))
         n_split, t_read, t_build = split
         if t_read + t_build > 0:
             share = 100 * t_read / (t_read + t_build)
