@@ -73,8 +73,14 @@ def _live_children(marker: str) -> list[str]:
 def test_demo_runs_every_step_and_writes_the_recorded_pixels(tmp_path: Path) -> None:
     work = tmp_path / "demo"
     env = {k: v for k, v in os.environ.items() if k != "SENSORVAULT_TOKEN"}
+    # the demo's server token starts with "-" here (token_urlsafe draws from A-Z a-z 0-9 - _):
+    # it once reached serve as "--token -..." and argparse took it for an option
+    run_demo = (
+        "import secrets, sys; secrets.token_urlsafe = lambda n=None: '-dash-first-token'; "
+        "from recorder.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
     res = subprocess.run(
-        [sys.executable, "-m", "recorder.cli", "demo", "--workdir", str(work), "--duration", "4"],
+        [sys.executable, "-c", run_demo, "demo", "--workdir", str(work), "--duration", "4"],
         capture_output=True,
         text=True,
         timeout=240,

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from recorder.errors import SensorvaultError, UsageError
+from server.auth import TOKEN_ENV
 from server.handoff import MIB
 
 STEPS = 6
@@ -173,7 +174,7 @@ def _demo(work: Path, duration: float, children: Children) -> None:
     )
     for d in (robot_dir, data_dir, subset_dir, logs):
         d.mkdir(parents=True, exist_ok=True)
-    env = {k: v for k, v in os.environ.items() if k != "SENSORVAULT_TOKEN"}
+    env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
 
     # 1 + 2: simulate and record
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -238,16 +239,15 @@ def _demo(work: Path, duration: float, children: Children) -> None:
 
     # 3: serve
     token = secrets.token_urlsafe(16)
+    # through the environment, not argv: not shown by ps, and a token that starts with "-"
+    # (token_urlsafe's alphabet has it) is not taken for an option
     with open(logs / "serve.log", "w") as srv_log:
         srv = children.start(
             "serve",
-            [
-                "serve", "--data", str(data_dir), "--listen", "127.0.0.1:0", "--json-ready",
-                "--token", token,
-            ],
+            ["serve", "--data", str(data_dir), "--listen", "127.0.0.1:0", "--json-ready"],
             stderr=srv_log,
-            env=env,
-        )  # fmt: skip
+            env={**env, TOKEN_ENV: token},
+        )
         ready = _read_json_line(srv, "serve", logs / "serve.log")
     address = str(ready["address"])
     step(3, f"serve: server ready on {address} over {data_dir} (writing RPCs need a token)")
