@@ -24,6 +24,13 @@ MiB/s is not a pass ("no drops, publisher behind"): the sink was not offered tha
 
 The ladder keeps Lero's 640x480 rgb8 images and adds cameras (see :func:`ladder`).
 
+The sinks alternate which goes first at each rate. This VM (Firecracker, virtio-balloon
+free page reporting) hands guest memory that stayed free for more than a few seconds back
+to the host, and touching it again costs ~8-9 ms per MiB (3 GiB: 24.6 s cold, 0.69 s when
+touched again at once, 28.5 s after 30 s idle; 2026-12-15). A sink writing 119 MiB/s of
+new page cache (3 x Lero) therefore needs about all of that refill rate, unless it reuses
+pages the previous run freed moments ago.
+
 Each ladder runs once per storage: ``disk`` (the benchmark's work folder, the disk a robot
 would record to) and ``tmpfs`` (``/dev/shm``: no disk below, so the software's own limit).
 """
@@ -291,8 +298,11 @@ def run(
         failed: set[str] = set()
         try:
             disk = disk_probe(base)
-            for m in ladder_here:
-                for sink in SINKS:
+            for step, m in enumerate(ladder_here):
+                # alternate which sink goes first: on this VM, memory freed seconds ago is
+                # fast to reuse and memory idle for longer is slow to touch again (see
+                # module docstring), so always going second would favour one sink
+                for sink in SINKS if step % 2 == 0 else SINKS[::-1]:
                     if sink in failed:
                         continue
                     r = run_rate(sink, m, seconds, base)
