@@ -176,6 +176,16 @@ def summary_text(folder: Path, info: dict[str, Any], quick: bool, link_prefix: s
         "benchmark), so absolute figures are noisy; compare rows within one table, which ran "
         "interleaved in the same run.",
         "",
+        "This machine's memory sets a ceiling on anything that writes a lot of new data. It is "
+        "a VM (a Firecracker-style `-fc` kernel with a virtio balloon) that apparently hands "
+        "guest memory that stayed free for more than a few seconds back to its host. Touching "
+        "such memory again costs ~8-9 ms per MiB: filling a 3 GiB array took 24.6 s cold, "
+        "0.69 s when repeated at once, and 28.5 s after 30 s idle (2026-12-15). New "
+        "page-cache pages (cp's output, a recording) come from that memory. So copies and "
+        "recordings of several GiB run at page-cache speed while recently freed memory "
+        "lasts, and at ~110-125 MiB/s once it is used up. This is the likely cause of the "
+        "wide spreads of cp and write() and of the live ladder's 5 x rung.",
+        "",
     ]
     for name, tables, plots in SUMMARY_ORDER:
         present = [t for t in tables if (folder / f"{t}.md").exists()]
