@@ -589,7 +589,8 @@ def test_path_like_names_and_digests_cannot_escape_the_data_folder(
                             handoff_pb2.UploadStatusRequest(sha256=sha, size=5)
                         )
                     assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
-                code, _ = await rejected(srv.address, chunks_of(recording, sha=sha))
+                # refused on the header: its first message alone (see the digest-last test)
+                code, _ = await rejected(srv.address, chunks_of(recording, sha=sha)[:1])
                 assert code == grpc.StatusCode.INVALID_ARGUMENT
             assert await srv.projects() == []
 
@@ -1043,8 +1044,11 @@ def test_digest_sent_last_is_verified_and_keyed_by_name(recording: Path, data: P
                 with pytest.raises(grpc.aio.AioRpcError) as info:  # neither digest nor name
                     await stub.GetUploadStatus(handoff_pb2.UploadStatusRequest(size=size))
                 assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
-            # a digest-last upload of a served project is refused before any byte is written
-            code, _ = await rejected(srv.address, digest_last_chunks(recording))
+            # a digest-last upload of a served project is refused before any byte is written;
+            # only its first message (header + data) is sent: with more to send, a client
+            # still writing into the refused stream may see INTERNAL, and a served project
+            # leaves no rejection record to read the reason from (failed once in CI)
+            code, _ = await rejected(srv.address, digest_last_chunks(recording)[:1])
             assert code == grpc.StatusCode.FAILED_PRECONDITION
             assert [p.name for p in parts(data)] == [sha_part]
 
@@ -1189,7 +1193,7 @@ def test_new_client_against_a_server_that_only_knows_sha256(recording: Path, dat
         async with serving(data, digests=("sha256",)) as srv:
             assert await listed_algorithms(srv.address, recording) == []
             # a BLAKE3 upload is refused by such a server before any byte is kept
-            code, details = await rejected(srv.address, blake3_chunks(recording))
+            code, details = await rejected(srv.address, blake3_chunks(recording)[:1])
             assert code == grpc.StatusCode.INVALID_ARGUMENT and "blake3" in details
             assert parts(data) == []
             # the client sees no BLAKE3 listed: sha256 with crc32 chunks, resumable as ever
