@@ -115,7 +115,11 @@ class BulkListener:
         idle_seconds: float = DEFAULT_IDLE_SECONDS,
         buffer_bytes: int = DEFAULT_BUFFER_BYTES,
         clock: Callable[[], int] = time.monotonic_ns,
+        port: int = 0,
     ) -> None:
+        if not 0 <= port <= 65535:
+            raise UsageError(f"the bulk port must be 0..65535 (0: a free one), got {port}")
+        self._want_port = port
         self._key = secrets.token_bytes(32)
         self._ticket_ns = int(ticket_seconds * 1e9)
         self._idle = idle_seconds
@@ -159,10 +163,13 @@ class BulkListener:
     # ------------------------------------------------------------ lifecycle
 
     async def start(self, host: str) -> None:
-        """Binds ``host`` (the gRPC server's; ``[v6]`` brackets allowed) on a free port."""
+        """Binds ``host`` (the gRPC server's; ``[v6]`` brackets allowed) on the port asked
+        for, or on a free one (port 0)."""
         bind_host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
         try:
-            sock = socket.create_server((bind_host, 0), family=self._family(bind_host))
+            sock = socket.create_server(
+                (bind_host, self._want_port), family=self._family(bind_host)
+            )
         except OSError as err:
             raise UsageError(f"cannot listen for bulk transfers on {host}: {err}") from err
         self._sock = sock

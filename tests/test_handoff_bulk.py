@@ -574,3 +574,43 @@ def test_cli_bulk_by_default_and_no_bulk_switches(tmp_path: Path) -> None:
         with serve_process(folder, *serve_args) as address:
             assert handoff(address, files[i], *client_args) == want
         assert (folder / files[i].name).read_bytes() == files[i].read_bytes()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_serve_bulk_port_is_the_one_asked_for_and_bad_ports_are_refused(tmp_path: Path) -> None:
+    robot = tmp_path / "robot"
+    robot.mkdir()
+    path = write_project(robot)
+    env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
+    port = _free_port()
+    folder = tmp_path / "data"
+    folder.mkdir()
+    with serve_process(folder, "--bulk-port", str(port)) as address:
+        with socket.create_connection(("127.0.0.1", port), timeout=5):
+            pass  # the bulk listener is on the asked port (a connection without a ticket)
+        res = subprocess.run(
+            ["sensorvault", "handoff", str(path), "--server", address, "--json"],
+            capture_output=True, text=True, env=env, timeout=120,
+        )  # fmt: skip
+        assert res.returncode == 0, res.stderr
+        assert json.loads(res.stdout)["handoffs"][0]["transport"] == "bulk"
+    assert (folder / path.name).read_bytes() == path.read_bytes()
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        busy = str(taken.getsockname()[1])
+        for bad, why in (("70000", "0..65535"), ("-1", "0..65535"), (busy, "cannot listen")):
+            res = subprocess.run(
+                ["sensorvault", "serve", "--data", str(folder), "--listen", "127.0.0.1:0",
+                 "--bulk-port", bad],
+                capture_output=True, text=True, env=env, timeout=60,
+            )  # fmt: skip
+            assert res.returncode != 0 and why in res.stderr, (bad, res.stderr)
+            assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert (folder / path.name).read_bytes() == path.read_bytes()  # nothing was changed

@@ -56,6 +56,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="do not offer bulk handoff transfers (a side TCP port on the same host); "
         "clients then stream the file over gRPC",
     )
+    parser.add_argument(
+        "--bulk-port",
+        type=int,
+        default=0,
+        metavar="PORT",
+        help="TCP port of the bulk handoff transfers, on the --listen host (default 0: a free "
+        "port; give one to open it in a firewall)",
+    )
     parser.add_argument("--tls-cert", type=Path, default=None, help="TLS certificate (PEM)")
     parser.add_argument("--tls-key", type=Path, default=None, help="TLS private key (PEM)")
     parser.add_argument(
@@ -113,7 +121,9 @@ def run(args: argparse.Namespace) -> int:
         if not args.no_bulk:
             from server.bulk_listener import BulkListener
 
-            bulk = BulkListener(tls_cert=args.tls_cert, tls_key=args.tls_key)
+            bulk = BulkListener(
+                tls_cert=args.tls_cert, tls_key=args.tls_key, port=args.bulk_port
+            )
             listeners.append(bulk)
         extra.append(handoff_services(int(args.max_upload_gib * (1 << 30)), bulk=bulk))
     interceptors = [TokenInterceptor(token_from(args.token))]
