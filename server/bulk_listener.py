@@ -43,6 +43,7 @@ from server.bulk_protocol import (
     encode_reply,
     make_ticket,
     parse_hello_head,
+    read_exact,
     ticket_id_of,
 )
 from server.errors import FailedPrecondition, ServerError
@@ -79,16 +80,6 @@ class _Entry:
 
 class _Cut(Exception):
     """The client's connection ended before all bytes arrived."""
-
-
-def _recv_exact(conn: socket.socket, n: int) -> bytes:
-    out = bytearray()
-    while len(out) < n:
-        part = conn.recv(n - len(out))
-        if not part:
-            break
-        out += part
-    return bytes(out)
 
 
 def _drain(conn: socket.socket, seconds: float = DRAIN_SECONDS) -> None:
@@ -331,8 +322,8 @@ class BulkListener:
             if self._ssl is not None:
                 conn = self._ssl.wrap_socket(raw, server_side=True)
             try:
-                length = parse_hello_head(_recv_exact(conn, HELLO_HEAD.size))
-                entry = self._claim(_recv_exact(conn, length))
+                length = parse_hello_head(read_exact(conn.recv, HELLO_HEAD.size))
+                entry = self._claim(read_exact(conn.recv, length))
             except (BulkProtocolError, TicketRefused) as err:
                 bad = isinstance(err, BulkProtocolError)
                 code = "INVALID_ARGUMENT" if bad else "PERMISSION_DENIED"

@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 
 MAGIC = b"SVB1"
@@ -141,3 +142,15 @@ def decode_reply(ok: bool, text: bytes) -> Reply:
         return Reply(True, "", decoded)
     code, _, message = decoded.partition("\n")
     return Reply(False, code, message)
+
+
+def read_exact(recv: Callable[[int], bytes], n: int) -> bytes:
+    """Up to ``n`` bytes from ``recv`` (a socket's ``recv``), fewer only when it reports the
+    end of the stream (an empty read): the caller checks the length."""
+    out = bytearray()
+    while len(out) < n:
+        part = recv(n - len(out))
+        if not part:
+            break
+        out += part
+    return bytes(out)

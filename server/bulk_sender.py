@@ -22,6 +22,7 @@ from server.bulk_protocol import (
     decode_reply,
     encode_hello,
     parse_reply_head,
+    read_exact,
 )
 
 CONNECT_TIMEOUT = 5.0
@@ -36,20 +37,10 @@ class BulkRefused(Exception):
         self.reply = reply
 
 
-def _recv_exact(sock: socket.socket, n: int) -> bytes:
-    out = bytearray()
-    while len(out) < n:
-        part = sock.recv(n - len(out))
-        if not part:
-            break
-        out += part
-    return bytes(out)
-
-
 def read_reply(sock: socket.socket) -> Reply:
     """The server's next reply; BulkProtocolError when the connection ends before it."""
-    ok, length = parse_reply_head(_recv_exact(sock, REPLY_HEAD.size))
-    text = _recv_exact(sock, length)
+    ok, length = parse_reply_head(read_exact(sock.recv, REPLY_HEAD.size))
+    text = read_exact(sock.recv, length)
     if len(text) != length:
         raise BulkProtocolError("the bulk connection closed inside the server's reply")
     return decode_reply(ok, text)

@@ -17,7 +17,7 @@ import os
 import signal
 import socket
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -44,6 +44,7 @@ from server.bulk_protocol import (
     make_ticket,
     parse_hello_head,
     parse_reply_head,
+    read_exact,
     ticket_id_of,
 )
 from server.grpc_handoff import handoff_services
@@ -614,3 +615,16 @@ def test_serve_bulk_port_is_the_one_asked_for_and_bad_ports_are_refused(tmp_path
             assert res.returncode != 0 and why in res.stderr, (bad, res.stderr)
             assert len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert (folder / path.name).read_bytes() == path.read_bytes()  # nothing was changed
+
+
+def test_read_exact_joins_short_reads_and_stops_at_the_end_of_the_stream() -> None:
+    def reader(pieces: list[bytes]) -> Callable[[int], bytes]:
+        def recv(n: int) -> bytes:
+            assert n > 0
+            return pieces.pop(0)[:n] if pieces else b""
+
+        return recv
+
+    assert read_exact(reader([b"ab", b"c", b"defg"]), 5) == b"abcde"
+    assert read_exact(reader([b"ab", b""]), 5) == b"ab"  # closed early: the caller sees 2
+    assert read_exact(reader([]), 0) == b""
