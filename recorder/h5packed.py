@@ -8,7 +8,6 @@ and payloads by uuid. Call everything under :data:`recorder.h5lock.H5_LOCK`.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 
 import h5py
@@ -18,6 +17,7 @@ from h5py import h5d, h5p, h5s, h5t
 from recorder import layout as L
 from recorder.errors import LayoutError
 from recorder.packing import PackedBlock, summary_rows, view
+from recorder.writebehind import pwrite_full
 
 # Payload blocks: contiguous, file space allocated when the dataset is created and never
 # filled by libhdf5, so the payloads can be written straight to their place in the file with
@@ -58,7 +58,7 @@ def pwrite_all(fd: int, parts: Sequence[bytes | np.ndarray], offset: int) -> Non
                 offset += pos
                 pos = 0
             if n >= _PWRITE_ALONE:
-                _pwrite_full(fd, memoryview(data), offset)
+                pwrite_full(fd, memoryview(data), offset)
                 offset += n
                 continue
         if not n:
@@ -74,17 +74,7 @@ def pwrite_all(fd: int, parts: Sequence[bytes | np.ndarray], offset: int) -> Non
 def _pwrite_staged(fd: int, nbytes: int, offset: int) -> None:
     assert _staging is not None
     with memoryview(_staging) as staged:
-        _pwrite_full(fd, staged[:nbytes], offset)
-
-
-def _pwrite_full(fd: int, data: memoryview, offset: int) -> None:
-    """pwrite all of ``data`` at ``offset``, resuming short writes."""
-    while data.nbytes:
-        n = os.pwrite(fd, data, offset)
-        if n <= 0:
-            raise OSError(f"pwrite wrote {n} bytes")
-        data = data[n:]
-        offset += n
+        pwrite_full(fd, staged[:nbytes], offset)
 
 
 def _extendible(grp: h5py.Group, name: str, dtype: np.dtype) -> h5py.Dataset:

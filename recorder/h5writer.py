@@ -252,7 +252,8 @@ def _raw_dataset_at(loc: int, name: str, data: np.ndarray, behind: _Behind | Non
 
 
 def _image_attrs(img: Image) -> list[C.Attr]:
-    """An image group's attributes, in the order :func:`_image_body` writes them."""
+    """An image group's attributes, in SEEREP's order (header first); with direct libhdf5
+    calls every image group gets exactly these (:func:`_image_body`, ``group_with_attrs``)."""
     h = img.header
     sec, nsec = L.ns_to_stamp(h.stamp_ns)
     attrs: list[C.Attr] = [
@@ -481,22 +482,14 @@ def _label_texts(labels: Iterable[Label]) -> list[str]:
     return [t for lb in labels for t in (lb.category, lb.name, lb.instance_uuid)]
 
 
-def _image_body(gid: Any, img: Image, data: np.ndarray, behind: _Behind | None = None
-                ) -> int | None:
+def _image_body(gid: Any, img: Image, data: np.ndarray) -> int | None:
     """The attributes and raw dataset of an image group; returns the raw bytes' offset."""
-    h = img.header
-    _header_attrs(gid, h.stamp_ns, h.frame_id, h.seq)
     if _FAST:
-        loc, attr = gid.id, C.scalar_attr
-        attr(loc, _N_HEIGHT, C.U32, int(img.height) & 0xFFFFFFFF)
-        attr(loc, _N_WIDTH, C.U32, int(img.width) & 0xFFFFFFFF)
-        attr(loc, _N_STEP, C.U32, int(img.step) & 0xFFFFFFFF)
-        attr(loc, _N_ENCODING, C.STR, img.encoding.encode())
-        attr(loc, _N_IS_BIGENDIAN, C.BOOL, 1 if img.is_bigendian else 0)
-        attr(loc, _N_INTRINSICS, C.STR, img.camera_intrinsics_uuid.encode())
-        if img.compressed_format:
-            attr(loc, _N_FORMAT, C.STR, img.compressed_format.encode())
+        for name, kind, value in _image_attrs(img):
+            C.scalar_attr(gid.id, name, kind, value)
     else:
+        h = img.header
+        _header_attrs(gid, h.stamp_ns, h.frame_id, h.seq)
         _a_u32(gid, L.ATTR_HEIGHT, img.height)
         _a_u32(gid, L.ATTR_WIDTH, img.width)
         _a_u32(gid, L.ATTR_STEP, img.step)
@@ -505,7 +498,7 @@ def _image_body(gid: Any, img: Image, data: np.ndarray, behind: _Behind | None =
         _a_str(gid, L.ATTR_CAMERA_INTRINSICS_UUID, img.camera_intrinsics_uuid)
         if img.compressed_format:
             _a_str(gid, L.ATTR_FORMAT, img.compressed_format)
-    return _raw_dataset(gid, L.DATASET_RAWDATA, data, behind)
+    return _raw_dataset(gid, L.DATASET_RAWDATA, data)
 
 
 def _packed_as_image(uid: str, row: dict[str, Any], strings: Sequence[str], data: Any) -> Image:
@@ -887,16 +880,17 @@ class ProjectWriter:
              img.camera_intrinsics_uuid, *(_label_texts(img.labels) if img.labels else ())),
         )  # fmt: skip
         raw = img.data
-        nbytes = len(raw) if type(raw) is bytes else int(_as_u8(raw).size)
+        # bytes are kept by reference (no array view needed unless written as a dataset)
+        payload: bytes | np.ndarray = raw if type(raw) is bytes else _as_u8(raw)
+        nbytes = len(payload) if isinstance(payload, bytes) else int(payload.size)
         packed = should_pack(nbytes, self._pack_below, bool(img.labels))
         with H5_LOCK:
             self._ensure_open()
             self._check_space(nbytes)
-            if packed:  # bytes are kept by reference (no array view needed)
-                self._guard("image", lambda: self._pack_image(
-                    img, raw if type(raw) is bytes else _as_u8(raw)))
+            if packed:
+                self._guard("image", lambda: self._pack_image(img, payload))
             else:
-                data = _as_u8(raw)
+                data = _as_u8(payload)
                 self._guard("image", lambda: self._write_image(img, data))
                 if self._journal is not None:
                     self._jpending.append(image_record(img, self._raw_at, nbytes))
@@ -990,7 +984,7 @@ class ProjectWriter:
                 C.close_group(g)
         else:
             gid = self._new_data_group(L.GROUP_IMAGES, uid, KIND_IMAGE)
-            self._raw_at = _image_body(gid, img, data, self._behind)
+            self._raw_at = _image_body(gid, img, data)
         intr = img.camera_intrinsics_uuid
         self._image_rows.append(
             (

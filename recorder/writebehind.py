@@ -45,10 +45,6 @@ class WriteBehind:
         self._error: BaseException | None = None
         self._thread: threading.Thread | None = None
 
-    @property
-    def pending(self) -> int:
-        return self._pending
-
     def submit(self, fd: int, data: Any, offset: int) -> None:
         """Queue ``data`` to be written at ``offset`` (call :meth:`make_room` first)."""
         if self._thread is None:

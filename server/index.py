@@ -6,7 +6,7 @@ row"):
 
 * spatial: every datum's extent in the project frame (an image's view pyramid from K, width,
   height and ``max_viewing_distance``; a cloud's bounding box corners), transformed with the
-  tf at its stamp (batched per frame, :meth:`server.tf.TfTree.rt_at`). A packed R-tree
+  tf at its stamp (batched per frame, :meth:`server.tf.TfTree.quat_at`). A packed R-tree
   (:class:`server.boxtree.BoxTree`, numpy, bulk loaded by sorting) over the extents'
   axis-aligned boxes gives candidates; the exact tests of ``server.geometry`` decide. A
   second tree holds the sensor origins (built on the first sensor-polygon query).

@@ -235,15 +235,8 @@ class TfTree:
     @staticmethod
     def _edge_at(edge: _Edge, stamps: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """R (N,3,3), t (N,3), the quaternion (N,4) and ok (N,) of an edge at ``stamps``."""
-        n = stamps.shape[0]
-        if edge.static or edge.stamps.shape[0] == 1:
-            k = -1 if edge.static else 0
-            r = np.broadcast_to(quat_to_matrix(edge.rotations[k]), (n, 3, 3))
-            t = np.broadcast_to(edge.translations[k], (n, 3))
-            q = np.broadcast_to(edge.rotations[k], (n, 4))
-            ok = np.ones(n, dtype=bool) if edge.static else stamps == edge.stamps[0]
-            return r, t, q, ok
+        """R (N,3,3), t (N,3), the quaternion (N,4) and ok (N,) of a dynamic edge with at
+        least two samples at ``stamps`` (constant edges: :meth:`_edge_pose`)."""
         st = edge.stamps
         ok = (stamps >= st[0]) & (stamps <= st[-1])
         j = np.clip(np.searchsorted(st, stamps, side="right") - 1, 0, st.shape[0] - 2)

@@ -84,7 +84,7 @@ def test_pwrite_all_stages_runs_longer_than_its_buffer_and_resumes_short_writes(
         calls.append(len(data))
         return real(fd, memoryview(data)[:7000], offset)
 
-    monkeypatch.setattr(h5packed.os, "pwrite", short)
+    monkeypatch.setattr(os, "pwrite", short)  # the one os module h5packed writes through
     path = tmp_path / "blob.bin"
     path.write_bytes(b"")
     fd = os.open(path, os.O_RDWR)
