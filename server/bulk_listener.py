@@ -39,6 +39,7 @@ from server.bulk_protocol import (
     Reply,
     TicketBinding,
     TicketRefused,
+    check_mac,
     check_ticket,
     encode_reply,
     make_ticket,
@@ -251,8 +252,8 @@ class BulkListener:
         if entry is None:
             raise FailedPrecondition("unknown bulk ticket (expired, committed or never issued)")
         try:
-            check_ticket(self._key, ticket, entry.binding, entry.binding.expires_ns - 1)
-        except TicketRefused as err:  # the mac only: a commit may come after the expiry
+            check_mac(self._key, ticket, entry.binding)  # a commit may come after the expiry
+        except TicketRefused as err:
             raise FailedPrecondition(str(err)) from None
         if entry.state == "issued":
             raise FailedPrecondition("no bulk connection was made with this ticket")

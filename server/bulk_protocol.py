@@ -83,11 +83,16 @@ def ticket_id_of(ticket: bytes) -> bytes:
     return bytes(ticket[:TICKET_ID_BYTES])
 
 
-def check_ticket(key: bytes, ticket: bytes, binding: TicketBinding, now_ns: int) -> None:
-    """Raises TicketRefused unless ``ticket`` was made for ``binding`` and has not expired."""
+def check_mac(key: bytes, ticket: bytes, binding: TicketBinding) -> None:
+    """Raises TicketRefused unless ``ticket`` was made for ``binding`` (expired or not)."""
     ticket_id = ticket_id_of(ticket)
     if not hmac.compare_digest(bytes(ticket[TICKET_ID_BYTES:]), _mac(key, ticket_id, binding)):
         raise TicketRefused("the bulk ticket does not match its upload")
+
+
+def check_ticket(key: bytes, ticket: bytes, binding: TicketBinding, now_ns: int) -> None:
+    """Raises TicketRefused unless ``ticket`` was made for ``binding`` and has not expired."""
+    check_mac(key, ticket, binding)
     if now_ns >= binding.expires_ns:
         raise TicketRefused("the bulk ticket expired")
 

@@ -422,7 +422,8 @@ class HandoffClient:
                 outcome.hash_seconds += time.perf_counter() - t0
                 if algorithm == BLAKE3 and offset:
                     resume_digest = hasher.hexdigest()
-            outcome.digest_algorithm = algorithm
+                if by_digest:
+                    hasher = None  # the header carries the whole file's digest already
             if progress is not None:
                 progress(offset, size)
             if (
@@ -430,7 +431,7 @@ class HandoffClient:
                 and not self._bulk_unsupported
                 and not by_digest
                 and not status.complete
-                and hasher is not None
+                and hasher is not None  # set when not by_digest (and narrows the type)
             ):
                 header_msg = handoff_pb2.UploadHeader(
                     name=name,
