@@ -113,6 +113,22 @@ def new_hasher(algorithm: str) -> Hasher:
     return hashlib.sha256()
 
 
+def file_sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def file_digest(path: Path, algorithm: str = SHA256) -> str:
+    """The hex digest of the whole file ``path`` in ``algorithm`` (sha256 or blake3)."""
+    if algorithm == SHA256:
+        return file_sha256(path)
+    digest = blake3.blake3(max_threads=blake3.blake3.AUTO)  # one large pass: all cores
+    with open(path, "rb") as f:
+        while block := f.read(_HASH_BLOCK):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 # ---------------------------------------------------------------- pure checks
 
 
@@ -333,21 +349,6 @@ class IncomingStorage:
     def discard(self, key: str, size: int) -> None:
         self.part_path(key, size).unlink(missing_ok=True)
 
-    @staticmethod
-    def file_sha256(path: Path) -> str:
-        with open(path, "rb") as f:
-            return hashlib.file_digest(f, "sha256").hexdigest()
-
-    @staticmethod
-    def file_digest(path: Path, algorithm: str) -> str:
-        if algorithm == SHA256:
-            return IncomingStorage.file_sha256(path)
-        digest = blake3.blake3(max_threads=blake3.blake3.AUTO)  # one large pass: all cores
-        with open(path, "rb") as f:
-            while block := f.read(_HASH_BLOCK):
-                digest.update(block)
-        return digest.hexdigest()
-
     def place(self, key: str, size: int, project_uuid: str) -> bool:
         """Moves the complete partial file to ``DATA/<uuid>.h5`` atomically, never overwriting.
 
@@ -537,7 +538,7 @@ class HandoffService:
         if not final.exists() or self.storage.done_uuid(header.sha256) == project_uuid:
             return
         if final.stat().st_size != header.size or (
-            self.storage.file_digest(final, header.algorithm) != header.sha256
+            file_digest(final, header.algorithm) != header.sha256
         ):
             raise AlreadyExists(
                 f"project {project_uuid} already exists on the server with different content"
@@ -563,7 +564,7 @@ class HandoffService:
             if not placed:
                 same = (
                     self.storage.done_uuid(sha) == project_uuid
-                    or self.storage.file_digest(final, header.algorithm) == sha
+                    or file_digest(final, header.algorithm) == sha
                 )
                 self.storage.discard(key, size)
                 if not same:

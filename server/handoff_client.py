@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hashlib
 import inspect
 import logging
 import mmap
@@ -56,7 +55,15 @@ from server.api.v1 import handoff_pb2, handoff_pb2_grpc, meta_pb2
 from server.auth import bearer_metadata, channel_credentials
 from server.bulk_protocol import BulkProtocolError, Reply
 from server.errors import ServerError
-from server.handoff import BLAKE3, CHUNK_SIZE, MIB, SHA256, Hasher, new_hasher
+from server.handoff import (
+    BLAKE3,
+    CHUNK_SIZE,
+    MIB,
+    SHA256,
+    Hasher,
+    file_digest,
+    new_hasher,
+)
 from server.handoff_wire import OutgoingChunk, encode_chunk
 from server.malloc_tuning import keep_large_buffers
 
@@ -159,18 +166,6 @@ class HandoffOutcome:
 
 Progress = Callable[[int, int], None]  # (bytes the server holds or was sent, file size)
 ChunkHook = Callable[[int, int], Awaitable[None] | None]  # (offset after chunk, chunk index)
-
-
-def file_sha256(path: Path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
-
-
-def file_digest(path: Path, algorithm: str = SHA256) -> str:
-    """The hex digest of ``path`` in ``algorithm`` (sha256 or blake3)."""
-    if algorithm == SHA256:
-        return file_sha256(path)
-    return _hash_prefix(path, path.stat().st_size, algorithm).hexdigest()
 
 
 def project_uuid_of_path(path: Path) -> str:

@@ -66,10 +66,11 @@ from server.handoff import (
     UploadCorrupted,
     UploadHeader,
     check_chunk,
+    file_sha256,
     project_uuid_of_name,
     validate_header,
 )
-from server.handoff_client import Backoff, HandoffClient, HandoffFailed, file_sha256
+from server.handoff_client import Backoff, HandoffClient, HandoffFailed
 from server.query import Query
 from server.vault import Vault
 from server.watch import FileFacts, HandedOff, state_from_json, state_to_json, to_hand_off
