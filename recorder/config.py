@@ -13,6 +13,7 @@ a flag that is given wins over the file. Example::
     flush_interval = 1.0            # seconds between HDF5 flushes
     queue_size = "512M"             # ingest queue bound, bytes
     pack_below = "256KiB"           # images smaller than this go to the packed store; 0 = off
+    direct_io = "auto"              # large payloads with O_DIRECT: auto (not on tmpfs) | on | off
     topics = ["/camera0/image_raw"] # absent or empty: every topic
     default_max_viewing_distance = 10.0
 
@@ -43,6 +44,8 @@ A camera is named by the namespace of its CameraInfo topic (``camera0`` for
 ``layout.DEFAULT_PACK_BELOW`` (256 KiB): images without labels strictly smaller than it are
 stored in the packed small-image store (fast, read by sensorvault's server and reader, not by
 SEEREP); larger ones get SEEREP's group per message; ``0`` gives every image its SEEREP group.
+``direct_io`` (``auto``, ``on``, ``off``; see ``recorder.directio``) writes the pixels of large
+payloads past the page cache; ``auto`` does where the file system is not memory (tmpfs).
 Unknown keys, wrong types and negative values
 raise :class:`~recorder.errors.ConfigError` naming the key.
 """
@@ -99,6 +102,18 @@ def parse_pack_below(value: str | int) -> int:
     return parse_size(value, allow_zero=True)
 
 
+DIRECT_IO_CHOICES = {"auto": None, "on": True, "off": False}
+
+
+def parse_direct_io(value: str) -> bool | None:
+    """``auto`` / ``on`` / ``off`` -> None / True / False; ValueError otherwise."""
+    try:
+        return DIRECT_IO_CHOICES[value]
+    except (KeyError, TypeError):
+        raise ValueError(f"must be one of {', '.join(DIRECT_IO_CHOICES)}, got {value!r}"
+                         ) from None
+
+
 def parse_viewing_distance(value: str) -> tuple[str, float]:
     """``CAM=M`` -> (camera, metres); ValueError when malformed or not positive."""
     name, sep, metres = value.partition("=")
@@ -146,6 +161,7 @@ class RecordConfig:
     queue_size: int = DEFAULT_QUEUE_BYTES
     # images without labels strictly smaller than this go to the packed store; 0 = off
     pack_below: int = layout.DEFAULT_PACK_BELOW
+    direct_io: bool | None = None  # None = auto (recorder.directio.wanted)
     topics: list[str] = field(default_factory=list)  # empty: every topic
     default_max_viewing_distance: float = layout.DEFAULT_MAX_VIEWING_DISTANCE
     cameras: dict[str, float] = field(default_factory=dict)  # camera -> max viewing distance
@@ -268,6 +284,7 @@ _TOP_KEYS = {
     "flush_interval",
     "queue_size",
     "pack_below",
+    "direct_io",
     "topics",
     "default_max_viewing_distance",
     "cameras",
@@ -320,6 +337,11 @@ def config_from_mapping(
             cfg.queue_size = _size(v, key, origin)
         elif key == "pack_below":
             cfg.pack_below = _pack_below(v, key, origin)
+        elif key == "direct_io":
+            try:
+                cfg.direct_io = parse_direct_io(v)
+            except ValueError as err:
+                raise _bad(key, origin, str(err)) from None
         elif key == "topics":
             cfg.topics = [_topic(t, key, origin) for t in _str_list(v, key, origin)]
         elif key == "default_max_viewing_distance":

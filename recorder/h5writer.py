@@ -53,6 +53,7 @@ import h5py
 import numpy as np
 from h5py import h5a, h5d, h5f, h5g, h5p, h5s, h5t
 
+from recorder import directio
 from recorder import h5capi as C
 from recorder import layout as L
 from recorder.errors import DiskFullError, LayoutError, WriterError
@@ -204,6 +205,7 @@ class _Behind:
 
     fd: int
     queue: WriteBehind
+    direct: directio.DirectWriter | None = None  # payloads' aligned middles with O_DIRECT
 
 
 def _raw_dataset(gid: Any, name: str, data: np.ndarray, behind: _Behind | None = None
@@ -549,11 +551,15 @@ class _TfSeries:
     )
 
 
-def _open_crash_safe(path: str, *, create: bool) -> h5py.File:
-    """Open/create ``path`` with the crash-safe settings described in the module docstring."""
+def _open_crash_safe(path: str, *, create: bool, align: bool = False) -> h5py.File:
+    """Open/create ``path`` with the crash-safe settings described in the module docstring;
+    ``align``: raw data of ``directio.ALIGN_MIN`` bytes or more starts on ``directio.ALIGN``
+    boundaries (for direct I/O; file addresses only)."""
     fapl = h5p.create(h5p.FILE_ACCESS)
     fapl.set_libver_bounds(h5f.LIBVER_EARLIEST, h5f.LIBVER_V110)
     fapl.set_sieve_buf_size(_SIEVE_BYTES)
+    if align:
+        fapl.set_alignment(directio.ALIGN_MIN, directio.ALIGN)
     if create:
         fcpl = h5p.create(h5p.FILE_CREATE)
         fcpl.set_file_space_strategy(h5f.FSPACE_STRATEGY_NONE, False, 1)
@@ -595,8 +601,13 @@ class ProjectWriter:
         disk_reserve: int | None = DEFAULT_DISK_RESERVE,
         pack_below: int = L.DEFAULT_PACK_BELOW,
         journal: bool = True,
+        direct_io: bool | None = None,
     ) -> None:
-        """``pack_below``: images without labels whose payload is smaller than this many
+        """``direct_io``: write the aligned middle of payloads written behind with
+        ``O_DIRECT`` (``recorder.directio``): None = when the file system is not memory
+        (tmpfs) and accepts it; True = always (WriterError where it cannot); False = never.
+
+        ``pack_below``: images without labels whose payload is smaller than this many
         bytes go to the packed small-image store (``recorder.layout``); 0 = off.
 
         ``journal``: keep the sidecar journal ``<path>.journal`` (``recorder.journal``) from
@@ -637,9 +648,12 @@ class ProjectWriter:
         self._behind: _Behind | None = None  # raw data written behind (_raw_dataset)
         if self._path.exists():
             raise WriterError(f"{self._path}: file exists; the writer never overwrites a file")
+        # aligned whether or not write-behind runs (h5py-only path), so the file's addresses
+        # depend on the setting and the file system only
+        direct = directio.wanted(self._path) if direct_io is None else direct_io
         with H5_LOCK:
             try:
-                self._f = _open_crash_safe(os.fspath(self._path), create=True)
+                self._f = _open_crash_safe(os.fspath(self._path), create=True, align=direct)
             except (OSError, ValueError) as err:
                 if is_disk_full(err):
                     raise DiskFullError(f"{self._path}: no space to create the file") from err
@@ -647,7 +661,7 @@ class ProjectWriter:
             try:
                 self._fd = int(self._f.id.get_vfd_handle())
                 if _FAST:
-                    self._behind = _Behind(self._fd, WriteBehind(_BEHIND_DEPTH, _BEHIND_PIECE))
+                    self._behind = self._start_behind(direct, strict=bool(direct_io))
                 root = self._f.id
                 _a_str(root, L.ATTR_PROJECT_NAME, name)
                 _a_str(root, L.ATTR_PROJECT_FRAME, L.normalize_frame(frame_id))
@@ -797,10 +811,29 @@ class ProjectWriter:
         with contextlib.suppress(OSError):
             clear_status_flags(self._path)  # the open-for-write mark of our own open
 
+    def _start_behind(self, direct: bool, *, strict: bool) -> _Behind:
+        """The write-behind thread, with direct I/O when ``direct`` and the file system
+        takes it (``strict``: WriterError when it does not)."""
+        writer = None
+        if direct:
+            try:
+                writer = directio.DirectWriter(self._fd, directio.open_direct(self._path))
+            except directio.DirectIOError as err:
+                if strict:
+                    raise WriterError(str(err)) from err
+        return _Behind(self._fd, WriteBehind(_BEHIND_DEPTH, _BEHIND_PIECE, writer), writer)
+
+    @property
+    def direct_io(self) -> bool:
+        """Whether payloads written behind go out with direct I/O."""
+        return self._behind is not None and self._behind.direct is not None
+
     def _stop_behind(self) -> None:
         """Wait for the raw data still being written (errors dropped) and end the thread."""
         if self._behind is not None:
             self._behind.queue.close()
+            if self._behind.direct is not None:
+                self._behind.direct.close()
             self._behind = None
 
     def _abandon(self) -> None:

@@ -333,6 +333,7 @@ class RecordingSession:
             mission=self.mission,
             part=part,
             pack_below=self.config.pack_below,
+            direct_io=self.config.direct_io,
         )
         fp = FilePart(path, project_uuid, part, self.stats.snapshot())
         self.files.append(fp)

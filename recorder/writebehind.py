@@ -36,9 +36,12 @@ def pwrite_full(fd: int, data: Any, offset: int, piece: int = 1 << 62) -> None:
 class WriteBehind:
     """Positional writes done by one daemon thread, in order, ``depth`` at most pending."""
 
-    def __init__(self, depth: int = 1, piece: int = 1 << 62) -> None:
+    def __init__(self, depth: int = 1, piece: int = 1 << 62, direct: Any = None) -> None:
+        """``direct``: a :class:`recorder.directio.DirectWriter` that writes every payload
+        (its ``write(data, offset, piece)``) instead of a plain ``pwrite`` on the job's fd."""
         self._depth = max(1, depth)
         self._piece = piece
+        self._direct = direct
         self._jobs: queue.SimpleQueue[_Job] = queue.SimpleQueue()
         self._done: queue.SimpleQueue[BaseException | None] = queue.SimpleQueue()
         self._pending = 0
@@ -88,13 +91,16 @@ class WriteBehind:
             self._error = err
 
     def _run(self) -> None:
-        jobs, done = self._jobs, self._done
+        jobs, done, direct = self._jobs, self._done, self._direct
         while True:
             job = jobs.get()
             if job is None:
                 return
             try:
-                pwrite_full(*job)
+                if direct is not None:
+                    direct.write(job[1], job[2], job[3])
+                else:
+                    pwrite_full(*job)
             except OSError as err:  # handed to the writer's thread
                 done.put(err)
             except BaseException as err:  # the bytes are not in the file either way

@@ -35,6 +35,7 @@ class FakeWriter:
         mission: str,
         part: int,
         pack_below: int = 0,
+        direct_io: bool | None = None,
         fail_after: int | None = None,
         delay_s: float = 0.0,
         gate: threading.Event | None = None,
@@ -42,6 +43,7 @@ class FakeWriter:
         self.path, self.project_uuid, self.name = path, project_uuid, name
         self.frame_id, self.mission, self.part = frame_id, mission, part
         self.pack_below = pack_below
+        self.direct_io = direct_io
         self.records: list[Any] = []
         self.flushes = 0
         self.flushed_with: dict[str, dict[str, int]] | None = None

@@ -129,6 +129,12 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         f"message; 0 = SEEREP's layout for every image (default {DEFAULT_PACK_BELOW // 1024}KiB)",
     )
     parser.add_argument(
+        "--direct-io",
+        choices=("auto", "on", "off"),
+        help="write the pixels of large payloads with O_DIRECT, past the page cache: auto = "
+        "unless the output is on a memory file system such as tmpfs (default auto)",
+    )
+    parser.add_argument(
         "--max-viewing-distance",
         action="append",
         type=_viewing_distance_arg,
@@ -157,6 +163,7 @@ def common_flags(args: argparse.Namespace) -> dict[str, Any]:
         ("flush_interval", "flush_interval"),
         ("queue_size", "queue_size"),
         ("pack_below", "pack_below"),
+        ("direct_io", "direct_io"),
         ("progress", "progress"),
     ):
         value = getattr(args, attr, None)
