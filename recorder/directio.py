@@ -32,7 +32,8 @@ from recorder import writebehind
 
 ALIGN: Final = 4096  # file offsets, lengths and buffer addresses of direct writes
 ALIGN_MIN: Final = 64 << 10  # raw data from this size on is aligned (when direct I/O is on)
-PIECE: Final = 512 << 10  # bytes per direct write (the copy into the aligned buffer and back)
+PIECE: Final = 4 << 20  # bytes per direct write at most (a 640x480 rgb8 image in one)
+WRITERS: Final = 2  # payloads written at once (each thread copies while the other waits)
 # file systems whose pages are memory: O_DIRECT is accepted there but is the buffered path
 MEMORY_FILESYSTEMS: Final = frozenset({"tmpfs", "ramfs", "devtmpfs", "shm", "hugetlbfs"})
 
@@ -139,7 +140,7 @@ class DirectWriter:
                 view.release()
 
     def close(self) -> None:
-        """Close the direct descriptor (libhdf5 owns the other one) and drop the buffer."""
+        """Close the direct descriptor (the caller owns the other one) and drop the buffer."""
         with contextlib.suppress(OSError):
             os.close(self.direct_fd)
         del self._buf

@@ -201,11 +201,36 @@ _SIEVE_BYTES: Final = 1  # the file's data sieve buffer (see _raw_dataset)
 
 @dataclass(slots=True)
 class _Behind:
-    """Where a writer's raw bytes go when written behind: its file's fd and its thread."""
+    """Where a writer's raw bytes go when written behind: its file's descriptors and the
+    write-behind thread(s)."""
 
-    fd: int
+    fd: int  # libhdf5's descriptor of the file
+    own: int  # a duplicate of it: the write-behind threads write through this one
+    null: int  # /dev/null, write-only (see close_allocated)
     queue: WriteBehind
-    direct: directio.DirectWriter | None = None  # payloads' aligned middles with O_DIRECT
+    direct: list[directio.DirectWriter]  # payloads' aligned middles with O_DIRECT (or none)
+
+    def close_allocated(self, did: int) -> None:
+        """Close a dataset made by ``h5capi.raw_dataset_allocated`` whose payload the
+        write-behind thread writes whole. Closing writes the first byte held in the sieve
+        buffer (one 1-byte pwrite, seen with strace); that write would wait for the file's
+        inode lock while a background write holds it, so libhdf5's descriptor points at
+        /dev/null meanwhile and the byte goes there (the payload's own write carries it)."""
+        os.dup2(self.null, self.fd, inheritable=False)
+        try:
+            C.close_dataset(did)
+        finally:
+            os.dup2(self.own, self.fd, inheritable=False)
+
+    def close(self) -> None:
+        """Wait for the pending writes (errors dropped), end the threads, close the
+        descriptors this made."""
+        self.queue.close()
+        for w in self.direct:
+            w.close()
+        for fd in (self.own, self.null):
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
 
 def _raw_dataset(gid: Any, name: str, data: np.ndarray, behind: _Behind | None = None
@@ -221,11 +246,12 @@ def _raw_dataset(gid: Any, name: str, data: np.ndarray, behind: _Behind | None =
     at the same point), and the whole payload goes out with pwrite on the write-behind
     thread while the caller creates the next message's metadata (libhdf5 through ctypes and
     pwrite both release the GIL). Up to ``_BEHIND_DEPTH`` payloads are pending (the writer
-    waits for the older ones first; every flush waits for all). That first byte is written
-    when the dataset is closed, from the file's 1-byte sieve buffer (``_SIEVE_BYTES``; with
-    libhdf5's default of 64 KiB it would be a 64 KiB write of the byte and zeros); a
-    buffered write waits for the file's inode lock, held by a pwrite in progress, so the
-    background pwrites go out in pieces of ``_BEHIND_PIECE`` bytes. Measured on /dev/shm
+    waits for the older ones first; every flush waits for all). That first byte sits in the
+    file's 1-byte sieve buffer (``_SIEVE_BYTES``; with libhdf5's default of 64 KiB closing
+    would write 64 KiB of the byte and zeros) and is written to /dev/null when the dataset
+    is closed (:meth:`_Behind.close_allocated`: a write to the file would wait for its inode
+    lock held by a background write); the background writes go out in pieces of
+    ``_BEHIND_PIECE`` bytes, or with direct I/O (``recorder.directio``). Measured on /dev/shm
     (60 MiB runs, 8 interleaved, median GiB/s at 600 KiB / 1 MiB / 4 MiB; write() 2.93 /
     2.65 / 2.85): depth 1 with the 64 KiB sieve 1.97 / 1.82 / 2.38, depth 2 with a 1-byte
     sieve and 256 KiB pieces 2.44 / 2.38 / 2.86."""
@@ -246,9 +272,9 @@ def _raw_dataset_at(loc: int, name: str, data: np.ndarray, behind: _Behind | Non
         did, offset = C.raw_dataset_allocated(loc, name.encode(), n, _DCPL.id, int(data[0]))
         try:  # older payloads were written while the metadata above was made
             behind.queue.make_room()
-        finally:  # writes the first byte held in the sieve buffer (waits for the inode
-            C.close_dataset(did)  # lock while a piece of an older payload is written)
-        behind.queue.submit(behind.fd, data, offset)
+        finally:
+            behind.close_allocated(did)
+        behind.queue.submit(behind.own, data, offset)
         return offset
     return C.raw_dataset(loc, name.encode(), n, _DCPL.id, data.ctypes.data if n else 0)
 
@@ -814,26 +840,37 @@ class ProjectWriter:
     def _start_behind(self, direct: bool, *, strict: bool) -> _Behind:
         """The write-behind thread, with direct I/O when ``direct`` and the file system
         takes it (``strict``: WriterError when it does not)."""
-        writer = None
-        if direct:
-            try:
-                writer = directio.DirectWriter(self._fd, directio.open_direct(self._path))
-            except directio.DirectIOError as err:
-                if strict:
-                    raise WriterError(str(err)) from err
-        return _Behind(self._fd, WriteBehind(_BEHIND_DEPTH, _BEHIND_PIECE, writer), writer)
+        own = os.dup(self._fd)
+        try:
+            null = os.open(os.devnull, os.O_WRONLY | os.O_CLOEXEC)
+        except OSError:
+            os.close(own)
+            raise
+        writers: list[directio.DirectWriter] = []
+        try:
+            if direct:
+                for _ in range(directio.WRITERS):
+                    writers.append(directio.DirectWriter(own, directio.open_direct(self._path)))
+        except directio.DirectIOError as err:
+            for w in writers:
+                w.close()
+            writers = []
+            if strict:
+                os.close(own)
+                os.close(null)
+                raise WriterError(str(err)) from err
+        return _Behind(self._fd, own, null, WriteBehind(_BEHIND_DEPTH, _BEHIND_PIECE, writers),
+                       writers)  # fmt: skip
 
     @property
     def direct_io(self) -> bool:
         """Whether payloads written behind go out with direct I/O."""
-        return self._behind is not None and self._behind.direct is not None
+        return self._behind is not None and bool(self._behind.direct)
 
     def _stop_behind(self) -> None:
         """Wait for the raw data still being written (errors dropped) and end the thread."""
         if self._behind is not None:
-            self._behind.queue.close()
-            if self._behind.direct is not None:
-                self._behind.direct.close()
+            self._behind.close()
             self._behind = None
 
     def _abandon(self) -> None:

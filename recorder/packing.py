@@ -10,6 +10,7 @@ table rows. See ``recorder.layout`` (packed small images).
 
 from __future__ import annotations
 
+import mmap
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -41,9 +42,18 @@ def view(part: bytes | np.ndarray) -> memoryview:
 
 
 def immutable(data: bytes | np.ndarray) -> bool:
-    """Whether ``data`` cannot change under us: bytes, or read-only views of bytes."""
+    """Whether ``data`` cannot change under us: bytes, or read-only views of bytes or of a
+    read-only ``mmap`` (a bag mapped by ``recorder.rosbag1_raw``: the writer does not change
+    its input files)."""
     obj: object = data
-    while isinstance(obj, np.ndarray):
+    while isinstance(obj, np.ndarray | memoryview):
+        if isinstance(obj, memoryview):
+            if not obj.readonly:
+                return False
+            obj = obj.obj
+            if isinstance(obj, mmap.mmap):
+                return memoryview(obj).readonly  # mapped with ACCESS_READ
+            continue
         if obj.flags.writeable:
             return False
         obj = obj.base

@@ -16,6 +16,7 @@ import errno
 import os
 import queue
 import threading
+from collections.abc import Sequence
 from typing import Any
 
 _Job = tuple[int, Any, int, int] | None  # (fd, buffer, offset, piece); None ends the thread
@@ -34,26 +35,32 @@ def pwrite_full(fd: int, data: Any, offset: int, piece: int = 1 << 62) -> None:
 
 
 class WriteBehind:
-    """Positional writes done by one daemon thread, in order, ``depth`` at most pending."""
+    """Positional writes done by daemon threads (one, in order, unless several direct
+    writers are given), ``depth`` at most pending."""
 
-    def __init__(self, depth: int = 1, piece: int = 1 << 62, direct: Any = None) -> None:
-        """``direct``: a :class:`recorder.directio.DirectWriter` that writes every payload
-        (its ``write(data, offset, piece)``) instead of a plain ``pwrite`` on the job's fd."""
-        self._depth = max(1, depth)
+    def __init__(self, depth: int = 1, piece: int = 1 << 62, direct: Sequence[Any] = ()
+                 ) -> None:
+        """``direct``: :class:`recorder.directio.DirectWriter` s, one per thread, that write
+        the payloads (their ``write(data, offset, piece)``) instead of a plain ``pwrite`` on
+        the job's fd; with more than one, that many payloads are written at once (a direct
+        write waits for the device, so one thread alone leaves it idle while it copies)."""
+        self._depth = max(1, depth, len(direct))
         self._piece = piece
-        self._direct = direct
+        self._direct = list(direct) or [None]
         self._jobs: queue.SimpleQueue[_Job] = queue.SimpleQueue()
         self._done: queue.SimpleQueue[BaseException | None] = queue.SimpleQueue()
         self._pending = 0
         self._error: BaseException | None = None
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
 
     def submit(self, fd: int, data: Any, offset: int) -> None:
         """Queue ``data`` to be written at ``offset`` (call :meth:`make_room` first)."""
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="sensorvault-rawdata",
-                                            daemon=True)
-            self._thread.start()
+        if not self._threads:
+            self._threads = [threading.Thread(target=self._run, args=(d,), daemon=True,
+                                              name="sensorvault-rawdata")
+                             for d in self._direct]  # fmt: skip
+            for t in self._threads:
+                t.start()
         self._pending += 1
         self._jobs.put((fd, data, offset, self._piece))
 
@@ -79,10 +86,11 @@ class WriteBehind:
         while self._pending:
             self._collect()
         self._error = None
-        if self._thread is not None:
+        for _ in self._threads:
             self._jobs.put(None)
-            self._thread.join()
-            self._thread = None
+        for t in self._threads:
+            t.join()
+        self._threads = []
 
     def _collect(self) -> None:
         err = self._done.get()
@@ -90,8 +98,8 @@ class WriteBehind:
         if err is not None and self._error is None:
             self._error = err
 
-    def _run(self) -> None:
-        jobs, done, direct = self._jobs, self._done, self._direct
+    def _run(self, direct: Any) -> None:
+        jobs, done = self._jobs, self._done
         while True:
             job = jobs.get()
             if job is None:

@@ -44,6 +44,28 @@ def test_mutable_payloads_are_copied_immutable_ones_referenced() -> None:
     assert block.payload == bytes([2, 3, 4, 5, 0, 1, 2, 3, 4])
 
 
+def test_read_only_views_of_bytes_or_a_read_only_mmap_are_immutable(tmp_path: Path) -> None:
+    import mmap
+
+    from recorder.packing import immutable
+
+    path = tmp_path / "bag.bin"
+    path.write_bytes(bytes(range(256)) * 64)
+    with open(path, "rb") as f:
+        ro = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)  # as rosbag1_raw maps a bag
+    rw = mmap.mmap(-1, 4096)
+    arr = bytearray(100)
+    assert immutable(b"abc")
+    assert immutable(np.frombuffer(memoryview(b"abcdef")[1:4], np.uint8))
+    assert immutable(np.frombuffer(memoryview(ro)[100:2000], np.uint8).reshape(-1)[5:])
+    assert not immutable(np.frombuffer(memoryview(rw)[:100], np.uint8))
+    assert not immutable(np.frombuffer(memoryview(arr).toreadonly(), np.uint8))  # a bytearray
+    assert not immutable(np.zeros(10, np.uint8))
+    ro_view = np.zeros(10, np.uint8)
+    ro_view.flags.writeable = False  # read-only, but its owner can still change it
+    assert not immutable(ro_view)
+
+
 def test_pwrite_all_writes_mixed_part_sizes_back_to_back(tmp_path: Path) -> None:
     # small parts go out copied into a staging buffer, large ones in a pwrite each: the bytes
     # must land back to back at the offset either way, with empty parts skipped
