@@ -385,8 +385,11 @@ class IncomingStorage:
         return sorted(removed)
 
     def mark_done(self, sha256: str, project_uuid: str) -> None:
+        """Record (atomically) which project the upload of ``sha256`` became. Safe to call
+        from several threads at once (a status check and a commit): each writes its own
+        temporary file."""
         path = self.done_path(sha256)
-        tmp = path.with_name(path.name + ".tmp")
+        tmp = path.with_name(f"{path.name}.{os.getpid()}-{threading.get_ident()}.tmp")
         tmp.write_text(json.dumps({"project_uuid": project_uuid}))
         os.replace(tmp, path)
 

@@ -764,6 +764,35 @@ def test_concurrent_handoffs_of_one_file_make_one_project(recording: Path, data:
     run(main)
 
 
+def test_done_records_written_from_several_threads_at_once(data: Path) -> None:
+    # a status check (no lock) and a commit may record the same digest at the same moment;
+    # a shared temporary name made one of them fail (os.replace: FileNotFoundError)
+    import threading
+
+    storage = IncomingStorage(data)
+    storage.incoming.mkdir(parents=True, exist_ok=True)
+    sha, project = "ab" * 32, str(uuid_mod.uuid4())
+    errors: list[BaseException] = []
+    start = threading.Barrier(6)
+
+    def mark() -> None:
+        start.wait()
+        try:
+            for _ in range(200):
+                storage.mark_done(sha, project)
+        except BaseException as err:  # reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=mark) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert json.loads(storage.done_path(sha).read_text()) == {"project_uuid": project}
+    assert [p.name for p in storage.incoming.iterdir()] == [storage.done_path(sha).name]
+
+
 def test_cli_upload_limit_is_one_error_line(recording: Path, data: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
     cmd = ["sensorvault", "serve", "--data", str(data), "--listen", "127.0.0.1:0", "--json-ready"]
