@@ -151,7 +151,7 @@ def experiments(quick: bool, workdir: Path | None) -> dict[str, Callable[[Callab
         out["handoff"] = lambda log: handoff(300, 3, workdir, log)
         out["live"] = lambda log: bench_live.run(multiples=(1, 2, 3, 5, 8, 10, 12),
                                                  seconds=30, workdir=workdir, log=log,
-                                                 disk_multiples=(1, 2, 3, 5))
+                                                 disk_multiples=(1, 2, 3, 5, 8, 10))
     return out
 
 
@@ -184,7 +184,11 @@ def summary_text(folder: Path, info: dict[str, Any], quick: bool, link_prefix: s
         "page-cache pages (cp's output, a recording) come from that memory. So copies and "
         "recordings of several GiB run at page-cache speed while recently freed memory "
         "lasts, and at ~110-125 MiB/s once it is used up. This is the likely cause of the "
-        "wide spreads of cp and write() and of the live ladder's 5 x rung.",
+        "wide spreads of cp and write(). Since 2026-12-15 the recorder writes the pixels of "
+        "large payloads with direct I/O on a disk (recorder/directio.py; dd here: "
+        "oflag=direct 1.1-1.2 GB/s beside conv=fsync 0.09-0.5 GB/s for 2 GiB), so on the disk "
+        "its import and live rows are not bound by this; cp, rosbags-convert and the MCAP "
+        "sink still write through the page cache, and on tmpfs the recorder does too.",
         "",
     ]
     for name, tables, plots in SUMMARY_ORDER:

@@ -331,8 +331,10 @@ def run(
     table.notes.extend(summary)
     table.notes.append(
         "both sinks fsync every second (ours: its flush interval, the crash-safety promise; the "
-        "sink: the same policy, --fsync-interval 1), so on the disk both are bounded by the "
-        "disk's sustained write rate; tmpfs has no disk below and shows the software's limit")
+        "sink: the same policy, --fsync-interval 1). On the disk ours writes the pixels with "
+        "direct I/O (record's default --direct-io auto, recorder/directio.py), the sink through "
+        "the page cache; on tmpfs both write into memory pages (direct I/O is off there), so "
+        "tmpfs shows the software with this VM's page refill (see the Benchmarks section)")
     return [table], []
 
 
