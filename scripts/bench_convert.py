@@ -48,15 +48,16 @@ T0 = 1_700_000_000 * NS
 MIB = 1 << 20
 CAMERAS, RATE, WIDTH, HEIGHT, TF_RATE = 3, 15.0, 640, 480, 50.0
 NO_FSYNC = "sensorvault import, os.fsync stubbed"
+DD_DIRECT = "dd oflag=direct of the bag"  # the disk's own rate, past the page cache
 PROFILE_NOTE = (
-    "where import time goes (py-spy --idle, this bag, fsync stubbed, 2026-12-14 on a loaded "
-    "2-core box): ~0.8 s start-up (interpreter 0.2, numpy/h5py 0.2, rosbags + the ROS 1 "
-    "typestore 0.2, the bag index 0.15); then the writer thread is the critical path: ~45 % "
-    "the kernel copying pixels into the page cache (H5Dwrite), ~25 % libhdf5 groups / "
-    "attributes / close (recorder.h5writer), ~20 % router + conversion + session loop; the "
-    "reading thread (mmap slices, Images parsed by hand, the rest decoded) is busy ~0.3 s "
-    "and otherwise waits for room in the queue. cp copies in the kernel without creating "
-    "2,700 HDF5 groups with 10 attributes each, which is what the import still pays for"
+    "where import time goes (py-spy --idle, a 20 s Lero bag on the disk, 2026-12-15, load "
+    "average ~3): ~0.8-1 s start-up (interpreter, numpy/h5py, rosbags and the ROS 1 "
+    "typestore, the bag index); then the pixels: two write-behind threads copy each image "
+    "from the bag's mmap into an aligned buffer and write it with O_DIRECT (busy ~40 % and "
+    "~25 %), and the writer thread waits for them ~26 % of its time (the disk is the bound), "
+    "makes groups and attributes ~30 % and routes and converts the rest. Before direct I/O "
+    "(2026-12-14) ~45 % of the writer thread was the kernel copying pixels into the page "
+    "cache, at this VM's page refill rate. On tmpfs direct I/O is off (auto)"
 )
 
 
@@ -176,6 +177,7 @@ def run(
         importer = [sys.executable, "-m", "recorder.cli", "import", str(bag), "--json", "--out"]
         tools: dict[str, list[str] | None] = {
             "cp of the bag": ["cp", str(bag)],
+            DD_DIRECT: ["dd", f"if={bag}", "bs=4M", "oflag=direct", "status=none"],
             "rosbags iterate": None,
             "rosbags-convert to MCAP": [_exe("rosbags-convert"), "--src", str(bag),
                                         "--dst-storage", "mcap", "--dst"],
@@ -193,7 +195,7 @@ def run(
                     iterate(bag)
                     stdout = ""
                 else:
-                    stdout = _run([*tool, str(out)])
+                    stdout = _run([*tool, f"of={out}" if name == DD_DIRECT else str(out)])
                 t1 = time.perf_counter()
                 if tool is not None and name != NO_FSYNC:  # (stubbed: deleted unsynced)
                     _fsync_tree(out)
@@ -244,6 +246,11 @@ def run(
             f"import's own start (interpreter, imports, bag index) {med(start):.2f} s of its "
             f"{imp:.2f} s; 'no fsync s' of the import = the same import with os.fsync stubbed "
             f"out (a measurement, not a mode)")
+        table.notes.append(
+            f"{DD_DIRECT} (4 MiB blocks): the copy without the page cache, as the import writes "
+            f"its pixels on a disk: {med(secs[DD_DIRECT]):.2f} s; cp through the page cache "
+            "runs at this VM's page refill rate unless memory was freed just before (see the "
+            "Benchmarks section)")
         table.notes.append("paper: 26.43 s for a 4 min mission (+11 %), C++ on 8 cores")
         table.notes.append(PROFILE_NOTE)
         return [table], []

@@ -88,7 +88,8 @@ def test_quick_run_writes_every_table(tmp_path: Path) -> None:
     assert all(float(r["write GiB/s"]) > 0 and float(r["run s"]) >= float(r["write s"])
                for r in fig4)
     assert {r["tool"] for r in _rows(out / "conversion.csv")} == {
-        "cp of the bag", "rosbags iterate", "rosbags-convert to MCAP", "sensorvault import"}
+        "cp of the bag", "dd oflag=direct of the bag", "rosbags iterate", "rosbags-convert to MCAP",
+        "sensorvault import"}
     load = _rows(out / "server_load.csv")
     assert {r["summary tables"] for r in load} == {"yes", "no (group scan)"}
     queries = _rows(out / "server_queries.csv")
