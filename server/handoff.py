@@ -58,7 +58,7 @@ from typing import BinaryIO, Protocol
 import blake3
 
 from recorder import layout
-from recorder.fsync import fsync_path
+from recorder.fsync import fsync_path, start_writeback
 from server.errors import (
     AlreadyExists,
     FailedPrecondition,
@@ -91,6 +91,7 @@ DIGEST_ALGORITHMS = (SHA256, BLAKE3)
 # the file write (hashlib and zlib release the GIL on large buffers); at most this many
 # chunks' sha256 updates may be pending while the next chunks are checked and written.
 HASH_BACKLOG = 4
+WRITEBACK_BYTES = 8 * MIB  # received bytes between two starts of their writeback (write)
 _HASH_BLOCK = 8 * MIB
 _DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
@@ -624,6 +625,7 @@ class UploadSession:
         self._check_crc = header.algorithm == SHA256  # blake3 chunks carry no crc32
         self._hash_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sv-digest")
         self._hashing: deque[Future[None]] = deque()  # in order: one thread
+        self._written_back = offset  # writeback started up to here (see write)
 
     @property
     def received_bytes(self) -> int:
@@ -657,6 +659,12 @@ class UploadSession:
                     check_crc(offset, data, crc32)
                 f.write(data)
                 f.flush()
+                if end - self._written_back >= WRITEBACK_BYTES:
+                    # the disk writes while the next chunks arrive: the fsync before the
+                    # file is placed then has little left (durable handoff 0.30 -> ~0.2 s
+                    # finish for 300 MiB, scripts/bench.py handoff)
+                    start_writeback(f.fileno(), self._written_back, end - self._written_back)
+                    self._written_back = end
             except UploadCorrupted:
                 self._reject()
                 raise

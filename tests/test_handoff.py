@@ -793,6 +793,22 @@ def test_done_records_written_from_several_threads_at_once(data: Path) -> None:
     assert [p.name for p in storage.incoming.iterdir()] == [storage.done_path(sha).name]
 
 
+def test_start_writeback_starts_on_a_file_and_refuses_a_bad_descriptor(tmp_path: Path) -> None:
+    from recorder.fsync import start_writeback
+
+    path = tmp_path / "f.bin"
+    data = os.urandom(3 << 20)
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        assert start_writeback(f.fileno(), 0, len(data))  # Linux: sync_file_range exists
+        assert not start_writeback(f.fileno(), 0, 0)
+        fd = os.dup(f.fileno())
+    os.close(fd)
+    assert not start_writeback(fd, 0, len(data))  # EBADF: reported, not raised
+    assert path.read_bytes() == data
+
+
 def test_cli_upload_limit_is_one_error_line(recording: Path, data: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
     cmd = ["sensorvault", "serve", "--data", str(data), "--listen", "127.0.0.1:0", "--json-ready"]
