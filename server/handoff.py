@@ -696,53 +696,27 @@ class UploadSession:
         (required when the header had none, else empty or equal to the header's); ``digest``:
         the one sent with the last chunk of a blake3 upload."""
         algorithm = self.header.algorithm
-        if algorithm != SHA256:
-            return self._commit_other(digest)
+        sent = sha256 if algorithm == SHA256 else digest
         name, size, declared = self.header.name, self.header.size, self.header.sha256
         with self._slot.lock:
             self._own()
-            self.close()  # also waits for the pending sha256 updates
+            self.close()  # also waits for the pending digest updates
             if self.offset != size:
                 raise InvalidArgument(f"upload of {name} ended at byte {self.offset} of {size}")
-            if sha256 and declared and sha256 != declared:
+            if sent and declared and sent != declared:
                 raise InvalidArgument(
-                    f"{name}: the last chunk's sha256 differs from the one in the header"
+                    f"{name}: the last chunk's {algorithm} differs from the one in the header"
                 )
-            digest = declared or sha256
+            digest = declared or sent
             if not digest:
                 raise InvalidArgument(
-                    f"upload of {name} ended without the file's sha256 (in the header or the "
-                    "last chunk)"
-                )
-            validate_digest(digest, size)
-            if self._hasher.hexdigest() != digest:
-                self._service.storage.discard(self.key, size)
-                raise UploadCorrupted(
-                    f"{name}: sha256 of the received bytes differs from the declared "
-                    "digest; upload discarded"
-                )
-            header = UploadHeader(name, digest, size)
-            return self._service._finish(
-                header, self.key, self.project_uuid, self.received_bytes
-            )
-
-    def _commit_other(self, digest: str) -> HandoffResult:
-        name, size, algorithm = self.header.name, self.header.size, self.header.algorithm
-        declared = self.header.sha256
-        if declared and digest and digest != declared:
-            raise InvalidArgument(f"{name}: the last chunk's digest differs from the header's")
-        digest = digest or declared
-        with self._slot.lock:
-            self._own()
-            self.close()
-            if self.offset != size:
-                raise InvalidArgument(f"upload of {name} ended at byte {self.offset} of {size}")
-            if not digest:
-                raise InvalidArgument(
-                    f"upload of {name} ended without the file's {algorithm} (in the last chunk)"
+                    f"upload of {name} ended without the file's {algorithm} (in the header or "
+                    "the last chunk)"
                 )
             if not _SHA256_RE.fullmatch(digest):
-                raise InvalidArgument(f"{algorithm} must be 64 lowercase hex digits")
+                raise InvalidArgument(
+                    f"{algorithm} must be 64 lowercase hex digits, got {digest[:80]!r}"
+                )
             if self._hasher.hexdigest() != digest:
                 self._service.storage.discard(self.key, size)
                 raise UploadCorrupted(
