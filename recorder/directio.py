@@ -130,12 +130,15 @@ class DirectWriter:
             view = memoryview(self._map)[:n]
             try:
                 done = 0
-                while done < n:  # a short direct write stays aligned (whole blocks)
+                while done < n:
                     k = os.pwrite(self.direct_fd, view[done:], offset + start + done)
-                    if k <= 0 or k % ALIGN:
-                        raise OSError(f"direct pwrite wrote {k} bytes")
                     done += k
-                self.direct_bytes += n
+                    if k == 0 or k % ALIGN:  # a short write off a block boundary (a file
+                        # size limit, say): the rest buffered, which raises its error
+                        writebehind.pwrite_full(self.fd, src[start + done : stop],
+                                                offset + start + done, buffered_piece)
+                        break
+                self.direct_bytes += done
             finally:
                 view.release()
 

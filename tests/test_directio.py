@@ -137,6 +137,33 @@ def test_direct_writer_writes_every_byte_where_asked(tmp_path: Path) -> None:
     assert data[3 * A + len(payload) :] == unaligned.tobytes()
 
 
+def test_a_short_direct_write_off_a_block_is_finished_buffered(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = _disk_dir(tmp_path) / "f.bin"
+    path.write_bytes(b"")
+    fd = os.open(path, os.O_RDWR)
+    w = directio.DirectWriter(fd, directio.open_direct(path))
+    real = os.pwrite
+
+    def short(f: int, data: object, offset: int) -> int:
+        if f != w.direct_fd:
+            return real(f, data, offset)  # type: ignore[arg-type]
+        # as at a file size limit that is not on a block boundary: fewer bytes than asked
+        return real(fd, memoryview(data)[:5000], offset)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(directio.os, "pwrite", short)
+    payload = os.urandom(300_000)
+    try:
+        w.write(payload, 0)
+    finally:
+        monkeypatch.undo()
+        w.close()
+        os.close(fd)
+    assert w.direct_bytes == 5000
+    assert path.read_bytes() == payload
+
+
 def test_a_failed_direct_write_raises_oserror(tmp_path: Path) -> None:
     path = _disk_dir(tmp_path) / "f.bin"
     path.write_bytes(b"")

@@ -437,13 +437,17 @@ FULL_WRITER = textwrap.dedent(
     from recorder.errors import DiskFullError
     from recorder.h5writer import ProjectWriter
     from recorder.model import Header, Image
-    path, reserve = sys.argv[1], sys.argv[2]
+    path, reserve, payload = sys.argv[1], sys.argv[2], sys.argv[3]
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     resource.setrlimit(resource.RLIMIT_FSIZE, (3 << 20, 3 << 20))
     w = ProjectWriter(path, project_uuid=str(uuid.uuid4()), name="full", frame_id="map",
-                      disk_reserve=None if reserve == "none" else 1 << 20)
+                      disk_reserve=None if reserve == "none" else 1 << 20,
+                      pack_below=0 if payload == "direct" else 256 << 10,
+                      direct_io=True if payload == "direct" else None)
     data = np.ones(100 * 1024, np.uint8)
-    flushed, error = 0, ""
+    if payload == "direct":  # immutable and in groups: written behind with O_DIRECT
+        data = np.frombuffer(bytes(range(256)) * 400 + b"xyz", np.uint8)
+    flushed, error, direct = 0, "", w.direct_io
     try:
         for i in range(1000):
             w.write_image(Image(str(uuid.uuid4()), Header(i, "cam"), 1, data.size, "mono8",
@@ -455,18 +459,20 @@ FULL_WRITER = textwrap.dedent(
         error = str(err)
     accepted = w.messages_written
     w.close({"/cam": {"written": accepted}})
-    print(json.dumps({"flushed": flushed, "accepted": accepted, "error": error}))
+    print(json.dumps({"flushed": flushed, "accepted": accepted, "error": error,
+                      "direct": direct}))
     """
 )
 
 
+@pytest.mark.parametrize("payload", ["mutable", "direct"])
 @pytest.mark.parametrize("reserve", ["default", "none"])
-def test_disk_full_keeps_what_was_flushed(tmp_path: Path, reserve: str) -> None:
+def test_disk_full_keeps_what_was_flushed(tmp_path: Path, reserve: str, payload: str) -> None:
     path = new_file(tmp_path)
     script = tmp_path / "full_writer.py"
     script.write_text(FULL_WRITER)
     done = subprocess.run(
-        [sys.executable, str(script), str(path), reserve],
+        [sys.executable, str(script), str(path), reserve, payload],
         capture_output=True,
         text=True,
         timeout=120,
@@ -474,6 +480,7 @@ def test_disk_full_keeps_what_was_flushed(tmp_path: Path, reserve: str) -> None:
     )
     out = json.loads(done.stdout)
     assert "disk full" in out["error"]
+    assert out["direct"] or payload != "direct"  # the writer's direct I/O was on
     assert out["flushed"] >= 5
     with ProjectReader(path) as r:
         kept = len(r.image_uuids()) + len(r.packed_image_uuids())
