@@ -150,27 +150,21 @@ def create_group(loc: int, name: bytes, gcpl: int) -> int:
 
 
 def close_group(gid: int) -> None:
-    LIB.H5Gclose(gid)
+    _gclose(_Id(gid))
 
 
 def raw_dataset(loc: int, name: bytes, nbytes: int, dcpl: int, data: int = 0) -> int | None:
     """A 1-D uint8 dataset of ``nbytes`` under ``loc``, created with ``dcpl`` (contiguous);
-    with ``data`` (the address of ``nbytes`` bytes) they are written with H5Dwrite. Returns
-    the file offset of the raw bytes (None when the dataset has no file space)."""
-    dims = ctypes.c_uint64(nbytes)
-    space = int(LIB.H5Screate_simple(1, ctypes.byref(dims), None))
-    if space < 0:
-        raise H5CallError(f"cannot create a dataspace of {nbytes} bytes")
+    with ``data`` (the address of ``nbytes`` bytes) they are written with H5Dwrite (the GIL
+    released: that is a system call). Returns the file offset of the raw bytes (None when
+    the dataset has no file space)."""
+    did = _create_u8(loc, name, nbytes, dcpl)
+    cdid = _Id(did)
     try:
-        did = int(LIB.H5Dcreate2(loc, name, U8, space, _P_DEFAULT, dcpl, _P_DEFAULT))
-    finally:
-        LIB.H5Sclose(space)
-    if did < 0:
-        raise H5CallError(f"cannot create dataset {name.decode(errors='replace')!r}")
-    try:
-        if data and nbytes and LIB.H5Dwrite(did, U8, 0, 0, _P_DEFAULT, data) < 0:  # H5S_ALL
+        if data and nbytes and _dwrite_io(cdid, _C_U8, _C_ALL, _C_ALL, _C_DEFAULT,
+                                          _C_PTR(data)) < 0:
             raise H5CallError(f"cannot write dataset {name.decode(errors='replace')!r}")
-        offset = int(LIB.H5Dget_offset(did))
+        offset = int(_dget_offset(cdid))
     finally:
         LIB.H5Dclose(did)
     return None if offset == _HADDR_UNDEF or nbytes == 0 else offset
@@ -182,59 +176,87 @@ def raw_dataset_allocated(loc: int, name: bytes, nbytes: int, dcpl: int, first: 
     (value ``first``): that allocates the whole contiguous storage exactly where a full write
     would (after the group's and the dataset's metadata); the caller writes all ``nbytes``
     at the returned file offset itself (pwrite). Returns (dataset handle, offset): the byte
-    waits in the dataset's sieve buffer (no system call) until :func:`close_dataset`, which
-    must come before the caller's own write of the range."""
-    dflt = _C_DEFAULT
-    _DIMS.value = nbytes
-    space = int(_RAW["H5Screate_simple"](_C_ONE_RANK, _DIMS_REF, None))
-    if space < 0:
-        raise H5CallError(f"cannot create a dataspace of {nbytes} bytes")
-    cspace = _HID(space)
+    waits in the dataset's sieve buffer (no system call) until :func:`close_dataset`."""
+    did = _create_u8(loc, name, nbytes, dcpl)
+    cdid = _Id(did)
     try:
-        did = int(_RAW["H5Dcreate2"](_HID(loc), name, _C_U8, cspace, dflt, _HID(dcpl), dflt))
-        if did < 0:
-            raise H5CallError(f"cannot create dataset {name.decode(errors='replace')!r}")
-        cdid = _HID(did)
-        try:
-            _FIRST.value = first
-            if (_RAW["H5Sselect_hyperslab"](cspace, _C_SELECT_SET, _ZERO_REF, None, _ONE_REF,
-                                            None) < 0
-                    or _RAW["H5Dwrite"](cdid, _C_U8, _C_ONE_SPACE, cspace, dflt, _FIRST_REF) < 0):
-                raise H5CallError(f"cannot write dataset {name.decode(errors='replace')!r}")
-            offset = int(_RAW["H5Dget_offset"](cdid))
-            if offset == _HADDR_UNDEF:
-                raise H5CallError(f"dataset {name.decode(errors='replace')!r} has no space")
-        except BaseException:
-            LIB.H5Dclose(did)
-            raise
-    finally:
-        LIB.H5Sclose(space)
+        _FIRST.value = first
+        if (_select_hyperslab(_C_SPACE, _C_SELECT_SET, _ZERO_REF, None, _ONE_REF, None) < 0
+                or _dwrite(cdid, _C_U8, _C_ONE_SPACE, _C_SPACE, _C_DEFAULT, _FIRST_REF) < 0):
+            raise H5CallError(f"cannot write dataset {name.decode(errors='replace')!r}")
+        offset = int(_dget_offset(cdid))
+        if offset == _HADDR_UNDEF:
+            raise H5CallError(f"dataset {name.decode(errors='replace')!r} has no space")
+    except BaseException:
+        LIB.H5Dclose(did)
+        raise
     return did, offset
 
 
 def close_dataset(did: int) -> None:
-    """Close a dataset handle (writing what its sieve buffer holds)."""
+    """Close a dataset handle (writing what its sieve buffer holds: the GIL is released)."""
     if LIB.H5Dclose(did) < 0:
         raise H5CallError("cannot close a dataset")
 
 
-# The per-message path below passes ctypes instances to function pointers declared without
-# argtypes (ctypes then converts nothing: ~40% less time per call than ints through argtypes);
-# every argument is a c_int64 / c_void_p instance or bytes (char*), so no int is ever
-# narrowed to a C int.
+def _create_u8(loc: int, name: bytes, nbytes: int, dcpl: int) -> int:
+    """H5Dcreate2 of a 1-D uint8 dataset of ``nbytes`` (the reusable dataspace ``_SPACE``
+    set to that extent, all selected); returns the dataset handle."""
+    _DIMS.value = nbytes
+    if _set_extent_simple(_C_SPACE, _C_ONE_RANK, _DIMS_REF, None) < 0:
+        raise H5CallError(f"cannot make a dataspace of {nbytes} bytes")
+    did = _dcreate(_Id(loc), name, _C_U8, _C_SPACE, _C_DEFAULT, _Id(dcpl), _C_DEFAULT).value
+    if did < 0:
+        raise H5CallError(f"cannot create dataset {name.decode(errors='replace')!r}")
+    return did
+
+
+# The per-message path calls function pointers declared without argtypes with ctypes
+# instances (ctypes then converts nothing: ~40% less time per call than ints through
+# argtypes; every argument is a c_int64 / c_void_p instance or bytes (char*), so no int is
+# ever narrowed to a C int). Handles come back as _Id instances (a c_int64 subclass is not
+# converted to int) and are passed on as they are. The calls that never make a system call
+# (the metadata goes to the cache and reaches the file at a flush; the 1-byte H5Dwrite of
+# raw_dataset_allocated lands in the dataset's sieve buffer) come from a PyDLL handle of
+# the same library, which keeps the GIL: a CDLL call releases and retakes it, and with the
+# write-behind thread waiting for it each of the ~35 calls of a message became a futex
+# wake-up and often a hand-over of the GIL back and forth. H5Dwrite of whole payloads and
+# H5Dclose (which writes the sieve buffer and may wait for the file's inode lock while the
+# write-behind thread writes) go through the CDLL handle and release it.
+class _Id(ctypes.c_int64):
+    """A libhdf5 handle (hid_t) as a function result: kept as a ctypes instance."""
+
+
 if LIB is not None:
-    _RAW = {}
-    for _name, _res in (("H5Gcreate2", _HID), ("H5Acreate2", _HID), ("H5Awrite", _HERR),
-                        ("H5Aclose", _HERR), ("H5Screate_simple", _HID), ("H5Dcreate2", _HID),
-                        ("H5Sselect_hyperslab", _HERR), ("H5Dwrite", _HERR),
-                        ("H5Dget_offset", ctypes.c_uint64)):
-        _RAW[_name] = LIB[_name]
-        _RAW[_name].restype = _res
+    _PY = ctypes.PyDLL(LIB._name)
+
+    def _fn(dll: Any, name: str, res: Any) -> Any:
+        fn = dll[name]
+        fn.restype = res
+        return fn
+
+    _gcreate = _fn(_PY, "H5Gcreate2", _Id)
+    _gclose = _fn(_PY, "H5Gclose", _HERR)
+    _acreate = _fn(_PY, "H5Acreate2", _Id)
+    _awrite = _fn(_PY, "H5Awrite", _HERR)
+    _aclose = _fn(_PY, "H5Aclose", _HERR)
+    _set_extent_simple = _fn(_PY, "H5Sset_extent_simple", _HERR)
+    _select_hyperslab = _fn(_PY, "H5Sselect_hyperslab", _HERR)
+    _dcreate = _fn(_PY, "H5Dcreate2", _Id)
+    _dwrite = _fn(_PY, "H5Dwrite", _HERR)  # of the first byte only (sieve buffer)
+    _dwrite_io = _fn(LIB, "H5Dwrite", _HERR)  # of whole payloads (a system call)
+    _dget_offset = _fn(_PY, "H5Dget_offset", ctypes.c_uint64)
     _C_DEFAULT = _HID(_P_DEFAULT)
+    _C_ALL = _HID(0)  # H5S_ALL
+    _C_PTR = ctypes.c_void_p
     _C_ONE_RANK = ctypes.c_int(1)
     _C_SELECT_SET = ctypes.c_int(0)  # H5S_SELECT_SET
     _C_U8 = _HID(U8)
     _C_ONE_SPACE = _HID(_ONE_SPACE)
+    _SPACE_ID: int = int(LIB.H5Screate_simple(1, ctypes.byref(_ONE), None))  # reused
+    if _SPACE_ID < 0:
+        LIB = None
+    _C_SPACE = _HID(_SPACE_ID)
     _DIMS = ctypes.c_uint64()
     _DIMS_REF = ctypes.byref(_DIMS)
     _ZERO_REF = ctypes.byref(_ZERO)
@@ -254,27 +276,23 @@ def group_with_attrs(loc: int, name: bytes, gcpl: int, attrs: Sequence[Attr]) ->
     """A new group ``name`` under ``loc`` with scalar attributes ``attrs`` (as
     :func:`scalar_attr` writes them, in order); returns its handle (close with
     :func:`close_group`)."""
-    gcreate, acreate, awrite, aclose = (
-        _RAW["H5Gcreate2"], _RAW["H5Acreate2"], _RAW["H5Awrite"], _RAW["H5Aclose"]
-    )
-    dflt = _C_DEFAULT
-    gid = int(gcreate(_HID(loc), name, dflt, _HID(gcpl), dflt))
-    if gid < 0:
+    acreate, awrite, aclose, dflt = _acreate, _awrite, _aclose, _C_DEFAULT
+    g = _gcreate(_Id(loc), name, dflt, _Id(gcpl), dflt)
+    if g.value < 0:
         raise H5CallError(f"cannot create group {name.decode(errors='replace')!r}")
-    g, space, arg = _HID(gid), _C_SCALAR, _ARG
+    space, arg = _C_SCALAR, _ARG
     try:
         for aname, tid, value in attrs:
             ctid, buf, ref = arg[tid]
             buf.value = value
             aid = acreate(g, aname, ctid, space, dflt, dflt)
-            if aid < 0:
+            if aid.value < 0:
                 raise H5CallError(f"cannot create attribute {aname.decode(errors='replace')!r}")
-            caid = _HID(aid)
-            ok = awrite(caid, ctid, ref) >= 0
-            aclose(caid)
+            ok = awrite(aid, ctid, ref) >= 0
+            aclose(aid)
             if not ok:
                 raise H5CallError(f"cannot write attribute {aname.decode(errors='replace')!r}")
     except BaseException:
-        LIB.H5Gclose(gid)
+        _gclose(g)
         raise
-    return gid
+    return g.value
