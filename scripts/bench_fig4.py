@@ -229,6 +229,14 @@ def run(
                    for n in chosen}
             log(f"  fig4 {size_label(size):>7}: " + "  ".join(
                 f"{n} {v:.2f}" for n, v in med.items()) + " GiB/s")
+            for name in (n for n in OURS if n in chosen and "write()" in chosen):
+                # per interleaved run: the same run's write() beside it (less drift than
+                # the ratio of the medians on a machine whose load changes)
+                per_run = Spread.of([w / o for o, w in zip(write_s[(size, name)],
+                                                           write_s[(size, "write()")],
+                                                           strict=True)])
+                log(f"  fig4 {size_label(size):>7}: {name} / write() per run: median "
+                    f"{per_run.median:.2f} (p25-p75 {per_run.p25:.2f}-{per_run.p75:.2f})")
             del msgs, images
     finally:
         shutil.rmtree(base, ignore_errors=True)
