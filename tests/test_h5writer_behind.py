@@ -128,7 +128,7 @@ def test_kill9_while_writing_behind_keeps_every_flushed_message(
 def test_payloads_written_behind_are_in_the_file_after_flush(tmp_path: Path) -> None:
     w = _new(tmp_path)
     rng = np.random.default_rng(3)
-    sizes = [SIZE + 1, 3 * SIZE + 7, W._BEHIND_PIECE, 2 * W._BEHIND_PIECE + 3, SIZE]  # pieces
+    sizes = [SIZE + 1, 3 * SIZE + 7, 256 << 10, (4 << 20) + 3, SIZE]
     datas = [rng.integers(0, 256, n, dtype=np.uint8).tobytes() for n in sizes]
     imgs = [_image(i, d) for i, d in enumerate(datas)]
     for img in imgs:
