@@ -108,3 +108,53 @@ def test_a_failing_libhdf5_call_raises_and_the_writer_reports_it(tmp_path: Path)
         with pytest.raises(h5capi.H5CallError, match="'a'"):
             h5capi.scalar_attr(gid.id, b"a", h5capi.I64, 6)  # exists already
         assert int(f["g"].attrs["a"]) == 5
+
+
+def _open_ids(f: h5py.File) -> int:
+    return int(h5py.h5f.get_obj_count(f.id, h5py.h5f.OBJ_ALL))
+
+
+def test_a_failing_attribute_closes_the_new_group_and_raises(tmp_path: Path) -> None:
+    with h5py.File(tmp_path / "x.h5", "w") as f:
+        before = _open_ids(f)
+        attrs = [(b"a", h5capi.I64, 1), (b"s", h5capi.STR, "é".encode()), (b"a", h5capi.I64, 2)]
+        with pytest.raises(h5capi.H5CallError, match="'a'"):  # the second "a" exists
+            h5capi.group_with_attrs(f.id.id, b"g", W._GCPL.id, attrs)
+        assert _open_ids(f) == before  # the group's handle was closed
+        assert int(f["g"].attrs["a"]) == 1 and f["g"].attrs["s"] == "é"
+        gid = h5capi.group_with_attrs(f.id.id, b"h", W._GCPL.id, attrs[:2])
+        assert _open_ids(f) == before + 1
+        h5capi.close_group(gid)
+        assert _open_ids(f) == before
+        assert dict(f["h"].attrs) == {"a": 1, "s": "é"}
+
+
+def test_datasets_made_one_after_another_get_their_own_extent(tmp_path: Path) -> None:
+    """The writer reuses one dataspace for every raw dataset (set to each one's size)."""
+    rng = np.random.default_rng(5)
+    sizes = [5, 0, 100_000, 1, 70_000]
+    datas = [rng.integers(0, 256, n, dtype=np.uint8) for n in sizes]
+    with h5py.File(tmp_path / "x.h5", "w") as f:
+        group = f.create_group("g")  # kept: its handle is the location
+        loc = group.id.id
+        before = _open_ids(f)
+        for i, d in enumerate(datas):
+            name = f"d{i}".encode()
+            if i == 4:  # the write-behind allocation: first byte only, the rest is ours
+                did, offset = h5capi.raw_dataset_allocated(loc, name, d.size, W._DCPL.id,
+                                                           int(d[0]))  # fmt: skip
+                h5capi.close_dataset(did)
+                f.flush()
+                with open(f.filename, "r+b") as fh:
+                    fh.seek(offset)
+                    fh.write(d.tobytes())
+            else:
+                offset = h5capi.raw_dataset(loc, name, d.size, W._DCPL.id,
+                                            d.ctypes.data if d.size else 0)  # fmt: skip
+                assert (offset is None) == (d.size == 0)
+        assert _open_ids(f) == before
+    with h5py.File(tmp_path / "x.h5", "r") as f:
+        for i, d in enumerate(datas):
+            ds = f["g"][f"d{i}"]
+            assert ds.shape == (d.size,) and ds.maxshape == (d.size,)
+            assert ds[()].tobytes() == d.tobytes()
