@@ -7,17 +7,24 @@ centres, each slab by y, and cut into leaves of :data:`LEAF` consecutive boxes; 
 the upper-level boxes, then the leaves under the hits, then the boxes of the hit leaves, all
 vectorised. Intervals are closed: a box touching the search box is found (as ``rtree``).
 
+Optionally every box carries an int64 stamp: the boxes are then first cut into groups of
+about :data:`GROUP` consecutive stamps (quantiles of a sample) and packed within each group,
+every node keeps the range of its stamps, and a search may pass stamp intervals, which prune
+whole nodes (a robot's data near one place at one time share a node).
+
 Pure: numpy only.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
 LEAF = 32
 FAN = 32
+GROUP = 16 * LEAF * FAN  # boxes per stamp group (when the boxes carry stamps)
 
 
 def _ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
@@ -38,9 +45,39 @@ def _hits(mins: np.ndarray, maxs: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
     )
 
 
-def _str_order(mins: np.ndarray, maxs: np.ndarray) -> np.ndarray:
+def _in_spans(stamps: np.ndarray, spans: np.ndarray) -> np.ndarray:
+    """Mask of ``stamps`` inside at least one closed span (rows of int64 (k, 2))."""
+    m = (stamps >= spans[0, 0]) & (stamps <= spans[0, 1])
+    for a, b in spans[1:].tolist():
+        m |= (stamps >= a) & (stamps <= b)
+    return np.asarray(m)
+
+
+def _overlap_spans(tmin: np.ndarray, tmax: np.ndarray, spans: np.ndarray) -> np.ndarray:
+    """Mask of stamp ranges ``tmin..tmax`` meeting at least one closed span."""
+    m = (tmin <= spans[0, 1]) & (tmax >= spans[0, 0])
+    for a, b in spans[1:].tolist():
+        m |= (tmin <= b) & (tmax >= a)
+    return np.asarray(m)
+
+
+def _groups(stamps: np.ndarray) -> np.ndarray:
+    """Group number (0..) of each stamp: about :data:`GROUP` consecutive stamps per group,
+    cut at quantiles of a sample (no full sort)."""
+    n = stamps.size
+    count = max(1, math.ceil(n / GROUP))
+    if count == 1:
+        return np.zeros(n, dtype=np.int64)
+    sample = np.sort(stamps[:: max(1, n // 16384)])
+    edges = sample[(np.arange(1, count) * sample.size) // count]
+    return np.searchsorted(edges, stamps, side="right").astype(np.int64)
+
+
+def _str_order(mins: np.ndarray, maxs: np.ndarray,
+               groups: np.ndarray | None = None) -> np.ndarray:
     """Sort-Tile-Recursive order: slabs by centre x (quantiles of a sample), y within each
-    slab; one argsort of a composite key. Only the search speed depends on it."""
+    slab; one argsort of a composite key. With ``groups``, (group, slab, y) order. Only the
+    search speed depends on it."""
     n = mins.shape[0]
     with np.errstate(all="ignore"):  # in place where possible: fewer fresh temporaries
         cx = np.add(mins[:, 0], maxs[:, 0])
@@ -48,6 +85,8 @@ def _str_order(mins: np.ndarray, maxs: np.ndarray) -> np.ndarray:
         sample = np.sort(cx[:: max(1, n // 16384)])
         edges = sample[(np.arange(1, slabs) * sample.size) // slabs]
         key = np.searchsorted(edges, cx).astype(np.float64)
+        if groups is not None:
+            key += groups * float(slabs)
         cy = np.add(mins[:, 1], maxs[:, 1], out=cx)  # cx is no longer needed
         finite = np.isfinite(cy)
         y0 = float(cy[finite].min()) if finite.any() else 0.0
@@ -70,21 +109,28 @@ class BoxTree:
                    np.concatenate([mins, maxs], axis=1))
 
     @classmethod
-    def from_boxes(cls, boxes: np.ndarray, ids: np.ndarray | None = None) -> BoxTree:
+    def from_boxes(cls, boxes: np.ndarray, ids: np.ndarray | None = None,
+                   stamps: np.ndarray | None = None) -> BoxTree:
         """The tree of ``boxes`` (float64[n, 6]: min xyz, max xyz) with ids ``ids``
-        (default: the row numbers 0..n-1)."""
+        (default: the row numbers 0..n-1) and optionally int64 ``stamps`` (one per box),
+        which :meth:`search` can then restrict to intervals."""
         self = cls.__new__(cls)
         self._pack(None if ids is None else np.asarray(ids, dtype=np.int64).reshape(-1),
-                   np.asarray(boxes, dtype=np.float64).reshape(-1, 6))
+                   np.asarray(boxes, dtype=np.float64).reshape(-1, 6),
+                   None if stamps is None else np.asarray(stamps, dtype=np.int64).reshape(-1))
         return self
 
-    def _pack(self, ids: np.ndarray | None, boxes: np.ndarray) -> None:
+    def _pack(self, ids: np.ndarray | None, boxes: np.ndarray,
+              stamps: np.ndarray | None = None) -> None:
         # a NaN bound never passes a closed interval test, so such a box is never found
         if np.isnan(boxes).any():
             ok = np.flatnonzero(~np.isnan(boxes).any(axis=1))
             ids, boxes = (ok if ids is None else ids[ok]), boxes[ok]
+            stamps = None if stamps is None else stamps[ok]
         n = self.n = boxes.shape[0]
-        order = _str_order(boxes[:, :3], boxes[:, 3:]) if n else np.zeros(0, dtype=np.int64)
+        groups = None if stamps is None else _groups(stamps)
+        order = (_str_order(boxes[:, :3], boxes[:, 3:], groups) if n
+                 else np.zeros(0, dtype=np.int64))
         self.ids = order if ids is None else ids[order]
         packed = boxes[order]  # one gather of whole rows; mins and maxs are views of it
         self.mins, self.maxs = packed[:, :3], packed[:, 3:]
@@ -102,23 +148,54 @@ class BoxTree:
         else:
             self.top_min = self.top_max = np.zeros((0, 3))
         self.nleaf = nleaf
+        self.stamps: np.ndarray | None = None  # packed order, with node ranges below
+        if stamps is not None and n:
+            st = self.stamps = stamps[order]
+            self.leaf_tmin = np.minimum.reduceat(st, leaf_starts)
+            self.leaf_tmax = np.maximum.reduceat(st, leaf_starts)
+            self.top_tmin = np.minimum.reduceat(self.leaf_tmin, top_starts)
+            self.top_tmax = np.maximum.reduceat(self.leaf_tmax, top_starts)
+
+    @property
+    def has_stamps(self) -> bool:
+        return self.stamps is not None
 
     def __len__(self) -> int:
         return self.n
 
-    def search(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """Sorted ids of the boxes intersecting the closed box ``lo..hi`` (float[3] each)."""
+    def search(self, lo: np.ndarray, hi: np.ndarray,
+               spans: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
+        """Sorted ids of the boxes intersecting the closed box ``lo..hi`` (float[3] each)
+        and, when ``spans`` is given (closed (start, end) stamp intervals; the tree must
+        have stamps), whose stamp lies in at least one of them."""
         lo = np.asarray(lo, dtype=np.float64).reshape(3)
         hi = np.asarray(hi, dtype=np.float64).reshape(3)
+        sp: np.ndarray | None = None
+        if spans is not None:
+            if self.n and self.stamps is None:
+                raise ValueError("this tree holds no stamps to search spans of")
+            sp = np.asarray(spans, dtype=np.int64).reshape(-1, 2)
+            if sp.shape[0] == 0:
+                return np.zeros(0, dtype=np.int64)
         if self.n == 0:
             return np.zeros(0, dtype=np.int64)
-        tops = np.flatnonzero(_hits(self.top_min, self.top_max, lo, hi))
+        top = _hits(self.top_min, self.top_max, lo, hi)
+        if sp is not None:
+            top &= _overlap_spans(self.top_tmin, self.top_tmax, sp)
+        tops = np.flatnonzero(top)
         if tops.size == 0:
             return np.zeros(0, dtype=np.int64)
         leaves = _ranges(tops * FAN, np.minimum((tops + 1) * FAN, self.nleaf))
-        leaves = leaves[_hits(self.leaf_min[leaves], self.leaf_max[leaves], lo, hi)]
+        hit = _hits(self.leaf_min[leaves], self.leaf_max[leaves], lo, hi)
+        if sp is not None:
+            hit &= _overlap_spans(self.leaf_tmin[leaves], self.leaf_tmax[leaves], sp)
+        leaves = leaves[hit]
         if leaves.size == 0:
             return np.zeros(0, dtype=np.int64)
         rows = _ranges(leaves * LEAF, np.minimum((leaves + 1) * LEAF, self.n))
-        rows = rows[_hits(self.mins[rows], self.maxs[rows], lo, hi)]
+        hit = _hits(self.mins[rows], self.maxs[rows], lo, hi)
+        if sp is not None:
+            assert self.stamps is not None
+            hit &= _in_spans(self.stamps[rows], sp)
+        rows = rows[hit]
         return np.sort(self.ids[rows])

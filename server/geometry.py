@@ -225,8 +225,12 @@ def _pip(p: np.ndarray, a: np.ndarray) -> np.ndarray:
         xint = ax + (py - ay) * (bx - ax) / (by - ay)
     crosses = cond & (px < xint)
     inside = (np.count_nonzero(crosses, axis=1) % 2) == 1
-    on = (_orient(ax, ay, bx, by, px, py) == 0) & _on_segment(ax, ay, bx, by, px, py)
-    return np.asarray(inside | np.any(on, axis=1))
+    col = _orient(ax, ay, bx, by, px, py) == 0  # (N, n); rarely any True
+    rows, edges = np.nonzero(col)
+    if rows.size:  # on the boundary: collinear with an edge and within it
+        on = _on_segment(ax[edges], ay[edges], bx[edges], by[edges], px[rows, 0], py[rows, 0])
+        inside[rows[on]] = True
+    return np.asarray(inside)
 
 
 @functools.lru_cache(maxsize=256)
@@ -282,6 +286,8 @@ def triangulate(vertices: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- prisms
+_ZHAT = np.array([0.0, 0.0, 1.0])
+
 class PolygonLike(Protocol):
     @property
     def vertices(self) -> tuple[tuple[float, float], ...]: ...
@@ -301,6 +307,16 @@ class Prism:
     triangles: np.ndarray  # (T, 3, 2)
     xy_min: np.ndarray  # (2,)
     xy_max: np.ndarray  # (2,)
+    # per triangle prism (triangle x [z0, z1]), for the separating-axis stage of
+    # solids_intersect_prism: xy bounds, own face normals / edges / vertices, and the
+    # vertices' extent along those normals
+    tri_lo: np.ndarray  # (T, 2)
+    tri_hi: np.ndarray  # (T, 2)
+    tri_normals: np.ndarray  # (T, 4, 3): z, then the three side normals
+    tri_edges: np.ndarray  # (T, 4, 3): the three xy edges, then z
+    tri_verts: np.ndarray  # (T, 6, 3)
+    tri_pb_min: np.ndarray  # (T, 4)
+    tri_pb_max: np.ndarray  # (T, 4)
 
     @property
     def bounds(self) -> tuple[float, float, float, float, float, float]:
@@ -314,7 +330,28 @@ def _prism_cached(vertices: tuple[tuple[float, float], ...], z: float, height: f
     v = np.asarray(vertices, dtype=np.float64)
     if signed_area(v) < 0:
         v = v[::-1].copy()
-    return Prism(v, z, z + height, triangulate(vertices), v.min(axis=0), v.max(axis=0))
+    z1 = z + height
+    tris = triangulate(vertices)
+    t = tris.shape[0]
+    lo, hi = np.empty((t, 2)), np.empty((t, 2))
+    normals, edges = np.empty((t, 4, 3)), np.empty((t, 4, 3))
+    verts, pb_min, pb_max = np.empty((t, 6, 3)), np.empty((t, 4)), np.empty((t, 4))
+    for k, tri in enumerate(tris):
+        lo[k], hi[k] = tri.min(axis=0), tri.max(axis=0)
+        te = np.zeros((3, 3))
+        te[:, :2] = np.roll(tri, -1, axis=0) - tri
+        side = np.zeros((3, 3))
+        side[:, 0], side[:, 1] = te[:, 1], -te[:, 0]
+        edges[k] = np.vstack([te, _ZHAT])
+        normals[k] = np.vstack([_ZHAT, side])
+        bverts = np.zeros((6, 3))
+        bverts[:3, :2], bverts[3:, :2] = tri, tri
+        bverts[:3, 2], bverts[3:, 2] = z, z1
+        verts[k] = bverts
+        pb = bverts @ normals[k].T  # (6, 4)
+        pb_min[k], pb_max[k] = pb.min(axis=0), pb.max(axis=0)
+    return Prism(v, z, z1, tris, v.min(axis=0), v.max(axis=0), lo, hi, normals, edges,
+                 verts, pb_min, pb_max)
 
 
 def prism_of(polygon: PolygonLike | Prism) -> Prism:
@@ -326,6 +363,18 @@ def prism_of(polygon: PolygonLike | Prism) -> Prism:
 
 
 # ---------------------------------------------------------------- solids: axes
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of 3-vectors along the last axis (broadcasting), with the same products
+    and differences, without its axis shuffling (which costs more for small arrays)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2])
+    return out
+
+
 def _solid_features(points: np.ndarray, kind: str | None) -> tuple[np.ndarray, np.ndarray]:
     """Edge directions (M, Ea, 3) and face normals (M, Fa, 3) of the solids' hulls.
 
@@ -335,15 +384,15 @@ def _solid_features(points: np.ndarray, kind: str | None) -> tuple[np.ndarray, n
     p = points
     if kind == "box":
         e = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 4] - p[:, 0]], axis=1)
-        f = np.cross(e[:, [1, 2, 0]], e[:, [2, 0, 1]])
+        f = _cross3(e[:, [1, 2, 0]], e[:, [2, 0, 1]])
         return e, f
     if kind == "pyramid":
         ii = np.array([a for a, _ in PYRAMID_EDGES])
         jj = np.array([b for _, b in PYRAMID_EDGES])
         e = p[:, jj] - p[:, ii]
         apex_edges = p[:, 1:5] - p[:, 0:1]
-        sides = np.cross(apex_edges, np.roll(apex_edges, -1, axis=1))
-        base = np.cross(p[:, 2] - p[:, 1], p[:, 4] - p[:, 1])[:, None]
+        sides = _cross3(apex_edges, apex_edges[:, [1, 2, 3, 0]])
+        base = _cross3(p[:, 2] - p[:, 1], p[:, 4] - p[:, 1])[:, None]
         return e, np.concatenate([sides, base], axis=1)
     n = p.shape[1]
     ii, jj = np.triu_indices(n, k=1)
@@ -354,9 +403,6 @@ def _solid_features(points: np.ndarray, kind: str | None) -> tuple[np.ndarray, n
         return e, np.zeros((p.shape[0], 0, 3))
     f = np.cross(p[:, trip[:, 1]] - p[:, trip[:, 0]], p[:, trip[:, 2]] - p[:, trip[:, 0]])
     return e, f
-
-
-_ZHAT = np.array([0.0, 0.0, 1.0])
 
 
 def _prism_samples_inside(p: np.ndarray, normals: np.ndarray, pr: Prism) -> np.ndarray:
@@ -400,61 +446,70 @@ def solids_intersect_prism(points: np.ndarray, prism: PolygonLike | Prism,
     return _chunked(_intersect, points, prism, kind)
 
 
+def _solid_bounds(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3) minimum and maximum of the points (M, P, 3) of each solid (element-wise over
+    the few points: a reduction along the short axis is several times slower)."""
+    lo = hi = p[:, 0]
+    for k in range(1, p.shape[1]):
+        lo, hi = np.minimum(lo, p[:, k]), np.maximum(hi, p[:, k])
+    return lo, hi
+
+
 def _intersect(p: np.ndarray, pr: Prism, kind: str | None) -> np.ndarray:
     m = p.shape[0]
     result = np.zeros(m, dtype=bool)
     if m == 0:
         return result
-    lo, hi = p.min(axis=1), p.max(axis=1)
+    lo, hi = _solid_bounds(p)
     zok = (lo[:, 2] <= pr.z1) & (hi[:, 2] >= pr.z0)
-    zok &= np.all(lo[:, :2] <= pr.xy_max, axis=1) & np.all(hi[:, :2] >= pr.xy_min, axis=1)
+    zok &= (lo[:, 0] <= pr.xy_max[0]) & (lo[:, 1] <= pr.xy_max[1])
+    zok &= (hi[:, 0] >= pr.xy_min[0]) & (hi[:, 1] >= pr.xy_min[1])
     # quick accept: a vertex of the solid inside the prism
     cand = np.flatnonzero(zok)
-    if cand.size:
-        result[cand] = np.any(points_in_prism(p[cand].reshape(-1, 3), pr).reshape(
-            cand.size, -1), axis=1)
-    if np.all(result | ~zok):
+    if cand.size == 0:
         return result
-    edges, normals = _solid_features(p, kind)
+    result[cand] = np.any(points_in_prism(p[cand].reshape(-1, 3), pr).reshape(
+        cand.size, -1), axis=1)
+    rest = np.flatnonzero(zok & ~result)  # the undecided solids; features of those only
+    if rest.size == 0:
+        return result
+    pr_ = p[rest]
+    edges, normals = _solid_features(pr_, kind)
     # quick accept: a sample point of the prism inside a (full-dimensional) solid
-    cand = np.flatnonzero(zok & ~result)
-    if cand.size:
-        result[cand] = _prism_samples_inside(p[cand], normals[cand], pr)
-    if np.all(result | ~zok):
+    inside = _prism_samples_inside(pr_, normals, pr)
+    result[rest[inside]] = True
+    keep = np.flatnonzero(~inside)
+    if keep.size == 0:
         return result
-    for tri in pr.triangles:
-        tlo, thi = tri.min(axis=0), tri.max(axis=0)
-        pending = (~result & zok & np.all(lo[:, :2] <= thi, axis=1)
-                   & np.all(hi[:, :2] >= tlo, axis=1))
-        idx = np.flatnonzero(pending)
-        if idx.size == 0:
-            continue
-        te = np.zeros((3, 3))
-        te[:, :2] = np.roll(tri, -1, axis=0) - tri
-        side = np.zeros((3, 3))
-        side[:, 0], side[:, 1] = te[:, 1], -te[:, 0]
-        b_edges = np.vstack([te, _ZHAT])
-        b_normals = np.vstack([_ZHAT, side])
-        bverts = np.zeros((6, 3))
-        bverts[:3, :2], bverts[3:, :2] = tri, tri
-        bverts[:3, 2], bverts[3:, 2] = pr.z0, pr.z1
-        # stage 1: the prism's own face normals (shared by all solids, cheapest)
-        pa = p[idx] @ b_normals.T  # (m, P, 4)
-        pb = bverts @ b_normals.T  # (6, 4)
-        sep = (pa.max(axis=1) < pb.min(axis=0)) | (pb.max(axis=0) < pa.min(axis=1))
-        idx = idx[~np.any(sep, axis=1)]
-        if idx.size == 0:
-            continue
-        # stage 2: the solid's face normals and the edge cross products
-        for chunk in np.array_split(idx, max(1, idx.size // 4096)):
-            e = edges[chunk]
-            cross = np.cross(e[:, :, None, :], b_edges[None, None, :, :]).reshape(
-                chunk.size, -1, 3)
-            axes = np.concatenate([normals[chunk], cross], axis=1)
-            pa = np.matmul(p[chunk], axes.transpose(0, 2, 1))  # (m, P, K)
-            pb = np.matmul(bverts, axes.transpose(0, 2, 1))  # (m, 6, K)
-            sep = (pa.max(axis=1) < pb.min(axis=1)) | (pb.max(axis=1) < pa.min(axis=1))
-            result[chunk[~np.any(sep, axis=1)]] = True
+    rest, pr_, edges, normals = rest[keep], pr_[keep], edges[keep], normals[keep]
+    # separating axes against each triangle's prism, all (solid, triangle) pairs whose xy
+    # boxes overlap at once; a solid meets the prism when it meets one triangle's prism
+    rlo, rhi = lo[rest, :2], hi[rest, :2]
+    near = (np.all(rlo[:, None, :] <= pr.tri_hi[None], axis=2)
+            & np.all(rhi[:, None, :] >= pr.tri_lo[None], axis=2))  # (r, T)
+    si, ti = np.nonzero(near)
+    if si.size == 0:
+        return result
+    # stage 1: the triangle prism's own face normals (cheapest)
+    pa = np.matmul(pr_[si], pr.tri_normals[ti].transpose(0, 2, 1))  # (k, P, 4)
+    sep = (pa.max(axis=1) < pr.tri_pb_min[ti]) | (pr.tri_pb_max[ti] < pa.min(axis=1))
+    ok = ~np.any(sep, axis=1)
+    si, ti = si[ok], ti[ok]
+    # stage 2: the solid's face normals and the edge cross products
+    for start in range(0, si.size, 4096):
+        s, t = si[start:start + 4096], ti[start:start + 4096]
+        if start:  # solids met by an earlier chunk's pair need no more tests
+            s_ok = ~result[rest[s]]
+            s, t = s[s_ok], t[s_ok]
+            if s.size == 0:
+                continue
+        cross = _cross3(edges[s][:, :, None, :], pr.tri_edges[t][:, None, :, :]).reshape(
+            s.size, -1, 3)
+        axes = np.concatenate([normals[s], cross], axis=1).transpose(0, 2, 1)
+        pa = np.matmul(pr_[s], axes)  # (k, P, K)
+        pb = np.matmul(pr.tri_verts[t], axes)  # (k, 6, K)
+        sep = (pa.max(axis=1) < pb.min(axis=1)) | (pb.max(axis=1) < pa.min(axis=1))
+        result[rest[s[~np.any(sep, axis=1)]]] = True
     return result
 
 
@@ -545,7 +600,8 @@ def points_in_prism(pts: np.ndarray, polygon: PolygonLike | Prism) -> np.ndarray
     pr = prism_of(polygon)
     p = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
     ok = (p[:, 2] >= pr.z0) & (p[:, 2] <= pr.z1)
-    ok &= np.all(p[:, :2] >= pr.xy_min, axis=1) & np.all(p[:, :2] <= pr.xy_max, axis=1)
+    ok &= (p[:, 0] >= pr.xy_min[0]) & (p[:, 0] <= pr.xy_max[0])
+    ok &= (p[:, 1] >= pr.xy_min[1]) & (p[:, 1] <= pr.xy_max[1])
     idx = np.flatnonzero(ok)
     if idx.size:
         ok[idx] = points_in_polygon(p[idx, :2], pr.polygon)

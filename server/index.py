@@ -225,9 +225,10 @@ def _member(cands: np.ndarray, sorted_rows: np.ndarray) -> np.ndarray:
     return np.asarray(sorted_rows[pos] == cands)
 
 
-def _tree_ids(tree: BoxTree, bounds: Sequence[float]) -> np.ndarray:
+def _tree_ids(tree: BoxTree, bounds: Sequence[float],
+              spans: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
     return tree.search(np.asarray(bounds[:3], dtype=np.float64),
-                       np.asarray(bounds[3:], dtype=np.float64))
+                       np.asarray(bounds[3:], dtype=np.float64), spans)
 
 
 @dataclass(slots=True)
@@ -348,7 +349,8 @@ class ProjectIndex:
         self._build_extents(summary, is_img, img_src, pc_src)
         self._build_labels(summary)
         # rows without an extent have NaN boxes, which the tree leaves out
-        self._rt = BoxTree.from_boxes(self.aabb)
+        # with the stamps: a query with intervals searches only the nodes of those times
+        self._rt = BoxTree.from_boxes(self.aabb, stamps=self.stamp)
         self._rt_sensor = None  # built on the first sensor-polygon query (rarely needed)
         return self
 
@@ -752,8 +754,13 @@ class ProjectIndex:
             ir = self._rows_of_instances(q.instance_uuids)
             fl.append(_set_filter(ir))
         if q.polygon is not None:
+            # the stamp intervals prune the tree's nodes too (the time filter is then
+            # also tested on the candidates; that costs little)
+            stamp_spans = ([(iv.start_ns, iv.end_ns) for iv in q.intervals]
+                           if q.intervals and self._rt.has_stamps else None)
             fl.append(self._box_filter(self._rt, geometry.prism_of(q.polygon).bounds,
-                                       self.aabb[:, :3], self.aabb[:, 3:], self.has_extent))
+                                       self.aabb[:, :3], self.aabb[:, 3:], self.has_extent,
+                                       stamp_spans))
         if q.sensor_polygon is not None:
             b = geometry.prism_of(q.sensor_polygon).bounds
             fl.append(self._box_filter(self._sensor_tree(), b, self.sensor, self.sensor,
@@ -762,7 +769,8 @@ class ProjectIndex:
 
     @staticmethod
     def _box_filter(tree: BoxTree, b: tuple[float, ...], mins: np.ndarray,
-                    maxs: np.ndarray, valid: np.ndarray) -> _Filter:
+                    maxs: np.ndarray, valid: np.ndarray,
+                    spans: Sequence[tuple[int, int]] | None = None) -> _Filter:
         lo, hi = np.asarray(b[:3]), np.asarray(b[3:])
 
         def test(c: np.ndarray) -> np.ndarray:
@@ -770,7 +778,7 @@ class ProjectIndex:
                               & np.all(maxs[c] >= lo, axis=1))
 
         # The estimate is unknown (an R-tree count costs about as much as the search).
-        return _Filter(-1, lambda: _tree_ids(tree, b), test, cost=2)
+        return _Filter(-1, lambda: _tree_ids(tree, b, spans), test, cost=2)
 
     def _exact(self, rows: np.ndarray, q: Query) -> np.ndarray:
         """Mask of ``rows`` passing the exact polygon / sensor-polygon tests."""

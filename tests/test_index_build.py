@@ -31,9 +31,10 @@ import pytest
 from recorder import layout
 from recorder.h5reader import ProjectReader
 from recorder.model import ProjectInfo, Summary, TransformSeries
-from server import geometry
+from server import boxtree, geometry
+from server import index as index_mod
 from server.index import ProjectIndex
-from server.query import Polygon, Query
+from server.query import DataKind, LabelFilter, Polygon, Query, TimeInterval
 from server.tf import TfTree
 from tests.testdata import TILT
 
@@ -281,3 +282,83 @@ def test_pose_batches_are_bit_identical_for_any_subset(tilt_summary: Summary) ->
     assert r.shape == (3, 3) and ok.all()  # a static chain: one pose for every stamp
     r[0, 0] = 99.0  # the caller's copy: the tree's cached matrices are untouched
     assert tf.pose_at("tilt_base", stamps[:1])[0][0, 0] != 99.0
+
+
+# ---------------------------------------------------------------- plans vs brute force
+def _brute_rows(ix: ProjectIndex, q: Query) -> np.ndarray:
+    """Every row tested against every filter (no tree, no candidate generation)."""
+    m = np.ones(ix.n, dtype=bool)
+    if q.kind is not None:
+        m &= ix.kind == index_mod.KIND_CODE[q.kind]
+    if q.intervals:
+        t = np.zeros(ix.n, dtype=bool)
+        for iv in q.intervals:
+            t |= (ix.stamp >= iv.start_ns) & (ix.stamp <= iv.end_ns)
+        m &= t
+    if q.labels:
+        lab_row = np.repeat(np.arange(ix.n), np.diff(ix._lab_off))
+        per = []
+        for lf in q.labels:
+            hit = np.zeros(ix.n, dtype=bool)
+            for k, (c, nm) in enumerate(zip(ix._lab_cat.tolist(), ix._lab_name.tolist(),
+                                            strict=True)):
+                if ix._name_names[nm] == lf.name and lf.category in ("", ix._cat_names[c]):
+                    hit[lab_row[k]] = True
+            per.append(hit)
+        m &= np.logical_and.reduce(per) if q.must_have_all_labels else np.logical_or.reduce(per)
+    if q.polygon is not None:
+        m &= ix.has_extent
+        rows = np.flatnonzero(m)
+        keep = np.zeros(rows.size, dtype=bool)
+        for code, kind, arr in ((layout.SUMMARY_KIND_IMAGE, "pyramid", ix.pyramids),
+                                (layout.SUMMARY_KIND_POINTCLOUD, "box", ix.boxes)):
+            sel = np.flatnonzero(ix.kind[rows] == code)
+            if sel.size:
+                keep[sel] = geometry.solids_intersect_prism(arr[ix.kidx[rows[sel]]], q.polygon,
+                                                            kind)
+        m[:] = False
+        m[rows[keep]] = True
+    rows = np.flatnonzero(m)
+    if q.sort_by_time:
+        rows = rows[np.lexsort((rows, ix.stamp[rows]))]
+    return rows[: q.max_results] if q.max_results else rows
+
+
+@pytest.mark.parametrize("spatial_first", [20_000, -1, 10**9])
+def test_combined_queries_equal_brute_force_under_every_plan(spatial_first: int) -> None:
+    """Polygon + intervals (+ labels, kind, limits) over more data than one stamp group of
+    the R-tree, with each plan: the tree with stamp spans generating candidates, or a
+    non-spatial filter generating them and the tree's box test checking them."""
+    summary, duration = synthetic_summary(3 * boxtree.GROUP + 5000, np.random.default_rng(7))
+    ix = ProjectIndex.build(summary, "map")
+    assert ix._rt.has_stamps
+    rng = np.random.default_rng(spatial_first % 1000)
+    base = summary.transforms[1]
+    names = np.asarray(summary.labels["label"], dtype=object)
+    cats = np.asarray(summary.labels["category"], dtype=object)
+    old = index_mod._SPATIAL_FIRST
+    index_mod._SPATIAL_FIRST = spatial_first
+    try:
+        hits = 0
+        for _ in range(25):
+            k = int(rng.integers(0, base.stamps_ns.size))
+            poly = star(rng, float(base.translations[k, 0]), float(base.translations[k, 1]),
+                        float(rng.uniform(10, 80)))
+            ivs = []
+            for _ in range(int(rng.integers(1, 4))):
+                a = int(rng.uniform(-60, duration) * S)
+                ivs.append(TimeInterval(a, a + int(rng.uniform(0, 1200) * S)))
+            labels = tuple(LabelFilter(str(cats[j]) if rng.random() < 0.7 else "",
+                                       str(names[j]))
+                           for j in rng.integers(0, names.size, int(rng.integers(0, 3))))
+            q = Query(polygon=poly, intervals=tuple(ivs), labels=labels,
+                      must_have_all_labels=bool(rng.random() < 0.3),
+                      kind=[None, DataKind.IMAGE, DataKind.POINTCLOUD][int(rng.integers(0, 3))],
+                      max_results=int(rng.choice([0, 0, 5])),
+                      sort_by_time=bool(rng.random() < 0.5)).validate()
+            want = _brute_rows(ix, q)
+            assert np.array_equal(ix.query_rows(q), want), q
+            hits += want.size
+        assert hits > 0  # the queries do find data
+    finally:
+        index_mod._SPATIAL_FIRST = old
