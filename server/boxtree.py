@@ -193,9 +193,8 @@ class BoxTree:
         if leaves.size == 0:
             return np.zeros(0, dtype=np.int64)
         rows = _ranges(leaves * LEAF, np.minimum((leaves + 1) * LEAF, self.n))
-        hit = _hits(self.mins[rows], self.maxs[rows], lo, hi)
-        if sp is not None:
+        if sp is not None:  # the stamps first: one column, and most rows fail it
             assert self.stamps is not None
-            hit &= _in_spans(self.stamps[rows], sp)
-        rows = rows[hit]
+            rows = rows[_in_spans(self.stamps[rows], sp)]
+        rows = rows[_hits(self.mins[rows], self.maxs[rows], lo, hi)]
         return np.sort(self.ids[rows])

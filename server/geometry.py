@@ -317,6 +317,7 @@ class Prism:
     tri_verts: np.ndarray  # (T, 6, 3)
     tri_pb_min: np.ndarray  # (T, 4)
     tri_pb_max: np.ndarray  # (T, 4)
+    samples: np.ndarray  # (Q, 3): vertices and triangle centres at the bottom, middle, top
 
     @property
     def bounds(self) -> tuple[float, float, float, float, float, float]:
@@ -350,8 +351,11 @@ def _prism_cached(vertices: tuple[tuple[float, float], ...], z: float, height: f
         verts[k] = bverts
         pb = bverts @ normals[k].T  # (6, 4)
         pb_min[k], pb_max[k] = pb.min(axis=0), pb.max(axis=0)
+    xy = np.vstack([v, tris.mean(axis=1)])
+    zs = np.array([z, 0.5 * (z + z1), z1])
+    samples = np.column_stack([np.repeat(xy, zs.size, axis=0), np.tile(zs, xy.shape[0])])
     return Prism(v, z, z1, tris, v.min(axis=0), v.max(axis=0), lo, hi, normals, edges,
-                 verts, pb_min, pb_max)
+                 verts, pb_min, pb_max, samples)
 
 
 def prism_of(polygon: PolygonLike | Prism) -> Prism:
@@ -412,16 +416,18 @@ def _prism_samples_inside(p: np.ndarray, normals: np.ndarray, pr: Prism) -> np.n
     its facet normals (both orientations are supporting, so the sign does not matter).
     Solids with a zero normal (flat or degenerate) are never accepted here.
     """
-    xy = np.vstack([pr.polygon, pr.triangles.mean(axis=1)])
-    zs = np.array([pr.z0, 0.5 * (pr.z0 + pr.z1), pr.z1])
-    q = np.column_stack([np.repeat(xy, zs.size, axis=0), np.tile(zs, xy.shape[0])])  # (Q, 3)
+    q = pr.samples  # (Q, 3)
     nn = np.linalg.norm(normals, axis=2)  # (M, F)
     scale = np.max(np.abs(p), axis=(1, 2)) + 1.0
     full = np.all(nn > 1e-9 * scale[:, None] ** 2, axis=1)
-    sup_p = np.matmul(p, normals.transpose(0, 2, 1))  # (M, P, F)
-    hi, lo = sup_p.max(axis=1), sup_p.min(axis=1)  # (M, F)
-    proj = np.matmul(q[None, :, :], normals.transpose(0, 2, 1))  # (M, Q, F)
-    inside = np.all((proj <= hi[:, None, :]) & (proj >= lo[:, None, :]), axis=2)  # (M, Q)
+    nt = normals.transpose(0, 2, 1)
+    lo, hi = _solid_bounds(np.matmul(p, nt))  # (M, F): the solid's extent along each normal
+    proj = np.matmul(q[None, :, :], nt)  # (M, Q, F)
+    # a sample is inside when it lies within the extent along every normal (one normal at
+    # a time: a reduction along the short last axis is slow)
+    inside = (proj[:, :, 0] <= hi[:, None, 0]) & (proj[:, :, 0] >= lo[:, None, 0])
+    for f in range(1, proj.shape[2]):
+        inside &= (proj[:, :, f] <= hi[:, None, f]) & (proj[:, :, f] >= lo[:, None, f])
     return np.asarray(full & np.any(inside, axis=1))
 
 

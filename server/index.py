@@ -225,6 +225,21 @@ def _member(cands: np.ndarray, sorted_rows: np.ndarray) -> np.ndarray:
     return np.asarray(sorted_rows[pos] == cands)
 
 
+def _union(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    """Sorted distinct values of sorted arrays (a stable sort merges their runs: cheaper than
+    ``np.unique``'s hashing and full sort)."""
+    if len(arrays) == 1:
+        return np.asarray(arrays[0], dtype=np.int64)
+    c = np.concatenate(arrays).astype(np.int64, copy=False)
+    if c.size < 2:
+        return c
+    c.sort(kind="stable")
+    keep = np.empty(c.size, dtype=bool)
+    keep[0] = True
+    np.not_equal(c[1:], c[:-1], out=keep[1:])
+    return c[keep]
+
+
 def _tree_ids(tree: BoxTree, bounds: Sequence[float],
               spans: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
     return tree.search(np.asarray(bounds[:3], dtype=np.float64),
@@ -237,6 +252,7 @@ class _Filter:
     produce: Callable[[], np.ndarray]
     test: Callable[[np.ndarray], np.ndarray]
     cost: int = 1  # order of the tests: cheap first
+    narrow: bool = False  # a spatial search that the stamp intervals prune as well
 
 
 def _set_filter(rows: np.ndarray) -> _Filter:
@@ -666,7 +682,7 @@ class ProjectIndex:
         parts = [self._label_rows[(c, lf.name)] for c in sorted(self._name_cats.get(lf.name, ()))]
         if not parts:
             return np.zeros(0, dtype=np.int64)
-        return parts[0] if len(parts) == 1 else np.unique(np.concatenate(parts))
+        return _union(parts)
 
     def _rows_of_instances(self, instances: Sequence[str]) -> np.ndarray:
         parts = []
@@ -741,7 +757,7 @@ class ProjectIndex:
             else:
 
                 def any_produce() -> np.ndarray:
-                    return np.unique(np.concatenate(arrays))
+                    return _union(arrays)
 
                 def any_test(c: np.ndarray) -> np.ndarray:
                     m = np.zeros(c.shape[0], dtype=bool)
@@ -778,7 +794,8 @@ class ProjectIndex:
                               & np.all(maxs[c] >= lo, axis=1))
 
         # The estimate is unknown (an R-tree count costs about as much as the search).
-        return _Filter(-1, lambda: _tree_ids(tree, b, spans), test, cost=2)
+        return _Filter(-1, lambda: _tree_ids(tree, b, spans), test, cost=2,
+                       narrow=spans is not None)
 
     def _exact(self, rows: np.ndarray, q: Query) -> np.ndarray:
         """Mask of ``rows`` passing the exact polygon / sensor-polygon tests."""
@@ -806,7 +823,10 @@ class ProjectIndex:
         if fl:
             plain = [f for f in fl if f.estimate >= 0]
             spatial = [f for f in fl if f.estimate < 0]
-            if plain and (not spatial or min(f.estimate for f in plain) <= _SPATIAL_FIRST):
+            # a tree search pruned by stamp spans yields few candidates: then only a much
+            # smaller non-spatial filter is the cheaper generator
+            first = _SPATIAL_FIRST // 8 if any(f.narrow for f in spatial) else _SPATIAL_FIRST
+            if plain and (not spatial or min(f.estimate for f in plain) <= first):
                 gen = min(plain, key=lambda f: f.estimate)
             else:
                 gen = spatial[0]
