@@ -233,38 +233,49 @@ def _pip(p: np.ndarray, a: np.ndarray) -> np.ndarray:
     return np.asarray(inside)
 
 
+def _turn(ax: float, ay: float, bx: float, by: float, cx: float, cy: float) -> int:
+    """:func:`_orient` of Python floats (the same arithmetic: IEEE doubles, no fused ops)."""
+    d = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+    return (d > 0) - (d < 0)
+
+
 @functools.lru_cache(maxsize=256)
 def _triangulate_cached(vertices: tuple[tuple[float, float], ...]) -> np.ndarray:
+    # plain Python floats: a polygon has few vertices, numpy calls would cost far more
     v = np.asarray(vertices, dtype=np.float64)
     if signed_area(v) < 0:
         v = v[::-1]
-    idx = list(range(len(v)))
+    pts = [(float(x), float(y)) for x, y in v.tolist()]
+    idx = list(range(len(pts)))
     # drop collinear vertices (they split an edge in two; the region is unchanged)
     changed = True
     while changed and len(idx) > 3:
         changed = False
         for k in range(len(idx)):
             i0, i1, i2 = idx[k - 1], idx[k], idx[(k + 1) % len(idx)]
-            if _orient(v[i0, 0], v[i0, 1], v[i1, 0], v[i1, 1], v[i2, 0], v[i2, 1]) == 0:
+            if _turn(*pts[i0], *pts[i1], *pts[i2]) == 0:
                 del idx[k]
                 changed = True
                 break
     tris: list[tuple[int, int, int]] = []
     while len(idx) > 3:
         m = len(idx)
-        ring = np.asarray(idx)
-        pr, nx = np.roll(ring, 1), np.roll(ring, -1)
-        convex = _orient(v[pr, 0], v[pr, 1], v[ring, 0], v[ring, 1], v[nx, 0], v[nx, 1]) > 0
         found = False
-        for k in np.flatnonzero(convex).tolist():
-            i0, i1, i2 = int(pr[k]), int(ring[k]), int(nx[k])
-            others = ring[(ring != i0) & (ring != i1) & (ring != i2)]
-            ox, oy = v[others, 0], v[others, 1]
-            s0 = _orient(v[i0, 0], v[i0, 1], v[i1, 0], v[i1, 1], ox, oy)
-            s1 = _orient(v[i1, 0], v[i1, 1], v[i2, 0], v[i2, 1], ox, oy)
-            s2 = _orient(v[i2, 0], v[i2, 1], v[i0, 0], v[i0, 1], ox, oy)
-            blocked = (s0 >= 0) & (s1 >= 0) & (s2 >= 0)
-            if not np.any(blocked):
+        for k in range(m):
+            i0, i1, i2 = idx[k - 1], idx[k], idx[(k + 1) % m]
+            (x0, y0), (x1, y1), (x2, y2) = pts[i0], pts[i1], pts[i2]
+            if _turn(x0, y0, x1, y1, x2, y2) <= 0:  # not a convex corner
+                continue
+            blocked = False
+            for j in idx:
+                if j in (i0, i1, i2):
+                    continue
+                ox, oy = pts[j]
+                if (_turn(x0, y0, x1, y1, ox, oy) >= 0 and _turn(x1, y1, x2, y2, ox, oy) >= 0
+                        and _turn(x2, y2, x0, y0, ox, oy) >= 0):
+                    blocked = True
+                    break
+            if not blocked:
                 tris.append((i0, i1, i2))
                 del idx[k]
                 found = True
@@ -272,7 +283,7 @@ def _triangulate_cached(vertices: tuple[tuple[float, float], ...]) -> np.ndarray
         if not found:
             raise ValueError(f"polygon could not be triangulated ({m} vertices left)")
     tris.append((idx[0], idx[1], idx[2]))
-    return np.asarray([[v[i] for i in t] for t in tris], dtype=np.float64)  # (T, 3, 2)
+    return np.asarray([[pts[i] for i in t] for t in tris], dtype=np.float64)  # (T, 3, 2)
 
 
 def triangulate(vertices: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
@@ -334,23 +345,19 @@ def _prism_cached(vertices: tuple[tuple[float, float], ...], z: float, height: f
     z1 = z + height
     tris = triangulate(vertices)
     t = tris.shape[0]
-    lo, hi = np.empty((t, 2)), np.empty((t, 2))
-    normals, edges = np.empty((t, 4, 3)), np.empty((t, 4, 3))
-    verts, pb_min, pb_max = np.empty((t, 6, 3)), np.empty((t, 4)), np.empty((t, 4))
-    for k, tri in enumerate(tris):
-        lo[k], hi[k] = tri.min(axis=0), tri.max(axis=0)
-        te = np.zeros((3, 3))
-        te[:, :2] = np.roll(tri, -1, axis=0) - tri
-        side = np.zeros((3, 3))
-        side[:, 0], side[:, 1] = te[:, 1], -te[:, 0]
-        edges[k] = np.vstack([te, _ZHAT])
-        normals[k] = np.vstack([_ZHAT, side])
-        bverts = np.zeros((6, 3))
-        bverts[:3, :2], bverts[3:, :2] = tri, tri
-        bverts[:3, 2], bverts[3:, 2] = z, z1
-        verts[k] = bverts
-        pb = bverts @ normals[k].T  # (6, 4)
-        pb_min[k], pb_max[k] = pb.min(axis=0), pb.max(axis=0)
+    lo, hi = tris.min(axis=1), tris.max(axis=1)
+    te = np.zeros((t, 3, 3))
+    te[:, :, :2] = tris[:, [1, 2, 0]] - tris  # each triangle's edges
+    side = np.zeros((t, 3, 3))
+    side[:, :, 0], side[:, :, 1] = te[:, :, 1], -te[:, :, 0]
+    zhat = np.broadcast_to(_ZHAT, (t, 1, 3))
+    edges = np.concatenate([te, zhat], axis=1)
+    normals = np.concatenate([zhat, side], axis=1)
+    verts = np.zeros((t, 6, 3))
+    verts[:, :3, :2], verts[:, 3:, :2] = tris, tris
+    verts[:, :3, 2], verts[:, 3:, 2] = z, z1
+    pb = np.stack([verts[k] @ normals[k].T for k in range(t)])  # (T, 6, 4)
+    pb_min, pb_max = pb.min(axis=1), pb.max(axis=1)
     xy = np.vstack([v, tris.mean(axis=1)])
     zs = np.array([z, 0.5 * (z + z1), z1])
     samples = np.column_stack([np.repeat(xy, zs.size, axis=0), np.tile(zs, xy.shape[0])])
