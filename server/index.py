@@ -581,6 +581,36 @@ class ProjectIndex:
         out.extend(self._extra_labels.get(row, ()))
         return out
 
+    def _labels_of_rows(self, rows: np.ndarray) -> list[list[Label]]:
+        """``[self._labels_of(r) for r in rows]`` with the label columns gathered once."""
+        starts, ends = self._lab_off[rows], self._lab_off[rows + 1]
+        lens = (ends - starts).tolist()
+        total = int(sum(lens))
+        if total:
+            offs = np.cumsum(ends - starts) - (ends - starts)
+            at = np.repeat(starts - offs, ends - starts) + np.arange(total, dtype=np.int64)
+            cats, names, cat_names, name_names = (self._lab_cat[at].tolist(),
+                                                  self._lab_name[at].tolist(),
+                                                  self._cat_names, self._name_names)
+            insts, confs, inst_names = (self._lab_inst[at].tolist(),
+                                        self._lab_conf[at].astype(np.float64).tolist(),
+                                        self._inst_names)
+            flat = [Label(category=cat_names[c], name=name_names[nm],
+                          instance_uuid=inst_names[i] if i >= 0 else "", confidence=cf)
+                    for c, nm, i, cf in zip(cats, names, insts, confs, strict=True)]
+        else:
+            flat = []
+        out: list[list[Label]] = []
+        pos = 0
+        extra = self._extra_labels
+        for r, ln in zip(rows.tolist(), lens, strict=True):
+            labels = flat[pos:pos + ln]
+            pos += ln
+            if extra:
+                labels.extend(extra.get(r, ()))
+            out.append(labels)
+        return out
+
     def record(self, row: int) -> DatumRecord:
         kind = KIND_OF_CODE[int(self.kind[row])]
         extent: np.ndarray | None = None
@@ -879,6 +909,7 @@ class ProjectIndex:
         pi = bi = 0
         out: list[DatumRecord] = []
         intr_names, frame_names, project = self.intr_names, self.frame_names, self.project
+        labels = self._labels_of_rows(rows)
         for k, (u, kind, st, fc, ic, e, tf) in enumerate(zip(
                 self.uuids[rows].tolist(), kinds.tolist(), self.stamp[rows].tolist(),
                 self.frame_code[rows].tolist(), self.intr_code[rows].tolist(), ext.tolist(),
@@ -889,14 +920,13 @@ class ProjectIndex:
                     extent, pi = pyr[pi], pi + 1
                 else:
                     extent, bi = box[bi], bi + 1
-            row = int(rows[k])
             out.append(DatumRecord(
                 uuid=u.decode(),
                 project=project,
                 kind=KIND_OF_CODE[kind],
                 stamp_ns=st,
                 frame_id=frame_names[fc],
-                labels=self._labels_of(row),
+                labels=labels[k],
                 intrinsics_uuid=intr_names[ic] if ic >= 0 else "",
                 extent=extent,
                 aabb=aabb[k] if e else None,

@@ -362,3 +362,28 @@ def test_combined_queries_equal_brute_force_under_every_plan(spatial_first: int)
         assert hits > 0  # the queries do find data
     finally:
         index_mod._SPATIAL_FIRST = old
+
+
+def test_records_of_many_rows_equal_single_records() -> None:
+    """records() gathers the label columns of all rows at once; each record equals the
+    one record() builds alone, labels added after the build included."""
+    from recorder.model import Label
+
+    ix = ProjectIndex.build(_synthetic(), "map")
+    rng = np.random.default_rng(11)
+    rows = rng.choice(ix.n, 300, replace=False)
+    extra = Label(category="added", name="late", instance_uuid="", confidence=0.5)
+    ix.add_labels(ix.uuids[rows[3]].decode(), [extra])
+    many = ix.records(rows)
+    assert sum(len(r.labels) for r in many) > len(rows)  # rows with several labels
+    assert extra in many[3].labels
+    for rec, row in zip(many, rows.tolist(), strict=True):
+        one = ix.record(row)
+        assert (rec.uuid, rec.kind, rec.stamp_ns, rec.frame_id, rec.labels,
+                rec.intrinsics_uuid, rec.has_tf) == (one.uuid, one.kind, one.stamp_ns,
+                                                     one.frame_id, one.labels,
+                                                     one.intrinsics_uuid, one.has_tf)
+        for a, b in ((rec.extent, one.extent), (rec.aabb, one.aabb),
+                     (rec.sensor_position, one.sensor_position)):
+            assert (a is None) == (b is None) and (a is None or np.array_equal(a, b))
+    assert ix.records(np.zeros(0, dtype=np.int64)) == []
