@@ -118,10 +118,15 @@ def _cross2(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray) -> n
     return ax * by - ay * bx
 
 
+def _next(a: np.ndarray) -> np.ndarray:
+    """``np.roll(a, -1, axis=0)`` (the same array, without roll's general-case overhead)."""
+    return np.concatenate((a[1:], a[:1]))
+
+
 def signed_area(vertices: np.ndarray) -> float:
     v = np.asarray(vertices, dtype=np.float64)
     x, y = v[:, 0], v[:, 1]
-    return float(0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    return float(0.5 * np.sum(x * _next(y) - _next(x) * y))
 
 
 def _orient(ax: Any, ay: Any, bx: Any, by: Any, cx: Any, cy: Any) -> Any:
@@ -175,12 +180,12 @@ def polygon_problem(vertices: Sequence[Sequence[float]] | np.ndarray) -> str | N
     if not np.all(np.isfinite(v)):
         return "polygon coordinates must be finite"
     a = v
-    b = np.roll(v, -1, axis=0)
+    b = _next(v)
     if np.any(np.all(a == b, axis=1)):
         i = int(np.flatnonzero(np.all(a == b, axis=1))[0])
         return f"polygon repeats vertex {i} ({a[i, 0]}, {a[i, 1]})"
     # Adjacent edges a_i->b_i and b_i->b_{i+1}: only the shared vertex may be common.
-    c = np.roll(b, -1, axis=0)
+    c = _next(b)
     col = _orient(a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]) == 0
     back = np.sum((b - a) * (c - b), axis=1) < 0
     if np.any(col & back):
@@ -217,7 +222,7 @@ def points_in_polygon(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
 
 def _pip(p: np.ndarray, a: np.ndarray) -> np.ndarray:
     px, py = p[:, 0:1], p[:, 1:2]
-    b = np.roll(a, -1, axis=0)
+    b = _next(a)
     ax, ay, bx, by = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
     # crossing number (half-open rule on y)
     cond = (ay > py) != (by > py)
@@ -239,7 +244,7 @@ def _turn(ax: float, ay: float, bx: float, by: float, cx: float, cy: float) -> i
     return (d > 0) - (d < 0)
 
 
-@functools.lru_cache(maxsize=256)
+@functools.lru_cache(maxsize=1024)
 def _triangulate_cached(vertices: tuple[tuple[float, float], ...]) -> np.ndarray:
     # plain Python floats: a polygon has few vertices, numpy calls would cost far more
     v = np.asarray(vertices, dtype=np.float64)
@@ -337,7 +342,7 @@ class Prism:
                 float(self.xy_max[0]), float(self.xy_max[1]), self.z1)
 
 
-@functools.lru_cache(maxsize=256)
+@functools.lru_cache(maxsize=1024)
 def _prism_cached(vertices: tuple[tuple[float, float], ...], z: float, height: float) -> Prism:
     v = np.asarray(vertices, dtype=np.float64)
     if signed_area(v) < 0:
@@ -356,11 +361,14 @@ def _prism_cached(vertices: tuple[tuple[float, float], ...], z: float, height: f
     verts = np.zeros((t, 6, 3))
     verts[:, :3, :2], verts[:, 3:, :2] = tris, tris
     verts[:, :3, 2], verts[:, 3:, 2] = z, z1
-    pb = np.stack([verts[k] @ normals[k].T for k in range(t)])  # (T, 6, 4)
+    pb = np.matmul(verts, normals.transpose(0, 2, 1))  # (T, 6, 4)
     pb_min, pb_max = pb.min(axis=1), pb.max(axis=1)
     xy = np.vstack([v, tris.mean(axis=1)])
     zs = np.array([z, 0.5 * (z + z1), z1])
-    samples = np.column_stack([np.repeat(xy, zs.size, axis=0), np.tile(zs, xy.shape[0])])
+    samples = np.empty((xy.shape[0], zs.size, 3))
+    samples[:, :, :2] = xy[:, None, :]
+    samples[:, :, 2] = zs
+    samples = samples.reshape(-1, 3)  # each xy at the three heights, as before
     return Prism(v, z, z1, tris, v.min(axis=0), v.max(axis=0), lo, hi, normals, edges,
                  verts, pb_min, pb_max, samples)
 
@@ -533,7 +541,7 @@ def _segment_inside(s0: np.ndarray, s1: np.ndarray, poly: np.ndarray) -> bool:
     if dd == 0.0:
         return True
     a = poly
-    b = np.roll(poly, -1, axis=0)
+    b = _next(poly)
     ts = [0.0, 1.0]
     for q in (a, b):
         o = _orient(s0[0], s0[1], s1[0], s1[1], q[:, 0], q[:, 1])
@@ -572,7 +580,7 @@ def _inside(p: np.ndarray, pr: Prism, kind: str | None) -> np.ndarray:
     ii = np.array([i for i, _ in pairs])
     jj = np.array([j for _, j in pairs])
     poly = pr.polygon
-    qa, qb = poly, np.roll(poly, -1, axis=0)
+    qa, qb = poly, _next(poly)
     n = poly.shape[0]
     step = max(1, 2_000_000 // (len(pairs) * n))
     for start in range(0, idx.size, step):
