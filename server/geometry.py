@@ -365,10 +365,10 @@ def _prism_cached(vertices: tuple[tuple[float, float], ...], z: float, height: f
     pb_min, pb_max = pb.min(axis=1), pb.max(axis=1)
     xy = np.vstack([v, tris.mean(axis=1)])
     zs = np.array([z, 0.5 * (z + z1), z1])
-    samples = np.empty((xy.shape[0], zs.size, 3))
-    samples[:, :, :2] = xy[:, None, :]
-    samples[:, :, 2] = zs
-    samples = samples.reshape(-1, 3)  # each xy at the three heights, as before
+    grid = np.empty((xy.shape[0], zs.size, 3))
+    grid[:, :, :2] = xy[:, None, :]
+    grid[:, :, 2] = zs
+    samples = grid.reshape(-1, 3)  # each xy at the three heights
     return Prism(v, z, z1, tris, v.min(axis=0), v.max(axis=0), lo, hi, normals, edges,
                  verts, pb_min, pb_max, samples)
 
