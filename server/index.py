@@ -8,15 +8,18 @@ row"):
   height and ``max_viewing_distance``; a cloud's bounding box corners), transformed with the
   tf at its stamp (batched per frame, :meth:`server.tf.TfTree.quat_at`). A packed R-tree
   (:class:`server.boxtree.BoxTree`, numpy, bulk loaded by sorting) over the extents'
-  axis-aligned boxes gives candidates; the exact tests of ``server.geometry`` decide. A
+  axis-aligned boxes gives candidates; the exact tests of ``server.geometry`` decide. The
+  tree's boxes carry their stamps (packed in stamp groups, every node with its stamp range),
+  so a query with a polygon and intervals searches only the nodes of those times. A
   second tree holds the sensor origins (built on the first sensor-polygon query).
 * temporal: the stamps sorted once (numpy); an interval is two binary searches.
 * semantic: (category, label) -> sorted row array; instance uuid -> rows.
 
 A query (semantics in ``server.query``) lets one filter generate candidates (the non-spatial
-filter with the fewest, unless all have more than ``_SPATIAL_FIRST`` and an R-tree search is
-possible) and tests the others on those candidates, vectorized; the exact geometric test
-runs last, in result order and only as far as ``max_results`` needs.
+filter with the fewest, unless all have more than ``_SPATIAL_FIRST`` -- an eighth of it when
+the R-tree search is pruned by intervals too -- and an R-tree search is possible) and tests
+the others on those candidates, vectorized; the exact geometric test runs last, in result
+order and only as far as ``max_results`` needs.
 
 Data whose tf cannot be resolved at its stamp are listed in :attr:`ProjectIndex.missing_tf`;
 images without usable intrinsics and clouds without a finite bounding box are listed in
