@@ -118,10 +118,15 @@ def _cross2(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray) -> n
     return ax * by - ay * bx
 
 
+def _next(a: np.ndarray) -> np.ndarray:
+    """``np.roll(a, -1, axis=0)`` (the same array, without roll's general-case overhead)."""
+    return np.concatenate((a[1:], a[:1]))
+
+
 def signed_area(vertices: np.ndarray) -> float:
     v = np.asarray(vertices, dtype=np.float64)
     x, y = v[:, 0], v[:, 1]
-    return float(0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    return float(0.5 * np.sum(x * _next(y) - _next(x) * y))
 
 
 def _orient(ax: Any, ay: Any, bx: Any, by: Any, cx: Any, cy: Any) -> Any:
@@ -175,12 +180,12 @@ def polygon_problem(vertices: Sequence[Sequence[float]] | np.ndarray) -> str | N
     if not np.all(np.isfinite(v)):
         return "polygon coordinates must be finite"
     a = v
-    b = np.roll(v, -1, axis=0)
+    b = _next(v)
     if np.any(np.all(a == b, axis=1)):
         i = int(np.flatnonzero(np.all(a == b, axis=1))[0])
         return f"polygon repeats vertex {i} ({a[i, 0]}, {a[i, 1]})"
     # Adjacent edges a_i->b_i and b_i->b_{i+1}: only the shared vertex may be common.
-    c = np.roll(b, -1, axis=0)
+    c = _next(b)
     col = _orient(a[:, 0], a[:, 1], b[:, 0], b[:, 1], c[:, 0], c[:, 1]) == 0
     back = np.sum((b - a) * (c - b), axis=1) < 0
     if np.any(col & back):
@@ -217,7 +222,7 @@ def points_in_polygon(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
 
 def _pip(p: np.ndarray, a: np.ndarray) -> np.ndarray:
     px, py = p[:, 0:1], p[:, 1:2]
-    b = np.roll(a, -1, axis=0)
+    b = _next(a)
     ax, ay, bx, by = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
     # crossing number (half-open rule on y)
     cond = (ay > py) != (by > py)
@@ -225,42 +230,57 @@ def _pip(p: np.ndarray, a: np.ndarray) -> np.ndarray:
         xint = ax + (py - ay) * (bx - ax) / (by - ay)
     crosses = cond & (px < xint)
     inside = (np.count_nonzero(crosses, axis=1) % 2) == 1
-    on = (_orient(ax, ay, bx, by, px, py) == 0) & _on_segment(ax, ay, bx, by, px, py)
-    return np.asarray(inside | np.any(on, axis=1))
+    col = _orient(ax, ay, bx, by, px, py) == 0  # (N, n); rarely any True
+    rows, edges = np.nonzero(col)
+    if rows.size:  # on the boundary: collinear with an edge and within it
+        on = _on_segment(ax[edges], ay[edges], bx[edges], by[edges], px[rows, 0], py[rows, 0])
+        inside[rows[on]] = True
+    return np.asarray(inside)
 
 
-@functools.lru_cache(maxsize=256)
+def _turn(ax: float, ay: float, bx: float, by: float, cx: float, cy: float) -> int:
+    """:func:`_orient` of Python floats (the same arithmetic: IEEE doubles, no fused ops)."""
+    d = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+    return (d > 0) - (d < 0)
+
+
+@functools.lru_cache(maxsize=1024)
 def _triangulate_cached(vertices: tuple[tuple[float, float], ...]) -> np.ndarray:
+    # plain Python floats: a polygon has few vertices, numpy calls would cost far more
     v = np.asarray(vertices, dtype=np.float64)
     if signed_area(v) < 0:
         v = v[::-1]
-    idx = list(range(len(v)))
+    pts = [(float(x), float(y)) for x, y in v.tolist()]
+    idx = list(range(len(pts)))
     # drop collinear vertices (they split an edge in two; the region is unchanged)
     changed = True
     while changed and len(idx) > 3:
         changed = False
         for k in range(len(idx)):
             i0, i1, i2 = idx[k - 1], idx[k], idx[(k + 1) % len(idx)]
-            if _orient(v[i0, 0], v[i0, 1], v[i1, 0], v[i1, 1], v[i2, 0], v[i2, 1]) == 0:
+            if _turn(*pts[i0], *pts[i1], *pts[i2]) == 0:
                 del idx[k]
                 changed = True
                 break
     tris: list[tuple[int, int, int]] = []
     while len(idx) > 3:
         m = len(idx)
-        ring = np.asarray(idx)
-        pr, nx = np.roll(ring, 1), np.roll(ring, -1)
-        convex = _orient(v[pr, 0], v[pr, 1], v[ring, 0], v[ring, 1], v[nx, 0], v[nx, 1]) > 0
         found = False
-        for k in np.flatnonzero(convex).tolist():
-            i0, i1, i2 = int(pr[k]), int(ring[k]), int(nx[k])
-            others = ring[(ring != i0) & (ring != i1) & (ring != i2)]
-            ox, oy = v[others, 0], v[others, 1]
-            s0 = _orient(v[i0, 0], v[i0, 1], v[i1, 0], v[i1, 1], ox, oy)
-            s1 = _orient(v[i1, 0], v[i1, 1], v[i2, 0], v[i2, 1], ox, oy)
-            s2 = _orient(v[i2, 0], v[i2, 1], v[i0, 0], v[i0, 1], ox, oy)
-            blocked = (s0 >= 0) & (s1 >= 0) & (s2 >= 0)
-            if not np.any(blocked):
+        for k in range(m):
+            i0, i1, i2 = idx[k - 1], idx[k], idx[(k + 1) % m]
+            (x0, y0), (x1, y1), (x2, y2) = pts[i0], pts[i1], pts[i2]
+            if _turn(x0, y0, x1, y1, x2, y2) <= 0:  # not a convex corner
+                continue
+            blocked = False
+            for j in idx:
+                if j in (i0, i1, i2):
+                    continue
+                ox, oy = pts[j]
+                if (_turn(x0, y0, x1, y1, ox, oy) >= 0 and _turn(x1, y1, x2, y2, ox, oy) >= 0
+                        and _turn(x2, y2, x0, y0, ox, oy) >= 0):
+                    blocked = True
+                    break
+            if not blocked:
                 tris.append((i0, i1, i2))
                 del idx[k]
                 found = True
@@ -268,7 +288,7 @@ def _triangulate_cached(vertices: tuple[tuple[float, float], ...]) -> np.ndarray
         if not found:
             raise ValueError(f"polygon could not be triangulated ({m} vertices left)")
     tris.append((idx[0], idx[1], idx[2]))
-    return np.asarray([[v[i] for i in t] for t in tris], dtype=np.float64)  # (T, 3, 2)
+    return np.asarray([[pts[i] for i in t] for t in tris], dtype=np.float64)  # (T, 3, 2)
 
 
 def triangulate(vertices: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
@@ -282,6 +302,8 @@ def triangulate(vertices: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- prisms
+_ZHAT = np.array([0.0, 0.0, 1.0])
+
 class PolygonLike(Protocol):
     @property
     def vertices(self) -> tuple[tuple[float, float], ...]: ...
@@ -301,6 +323,17 @@ class Prism:
     triangles: np.ndarray  # (T, 3, 2)
     xy_min: np.ndarray  # (2,)
     xy_max: np.ndarray  # (2,)
+    # per triangle prism (triangle x [z0, z1]), for the separating-axis stage of
+    # solids_intersect_prism: xy bounds, own face normals / edges / vertices, and the
+    # vertices' extent along those normals
+    tri_lo: np.ndarray  # (T, 2)
+    tri_hi: np.ndarray  # (T, 2)
+    tri_normals: np.ndarray  # (T, 4, 3): z, then the three side normals
+    tri_edges: np.ndarray  # (T, 4, 3): the three xy edges, then z
+    tri_verts: np.ndarray  # (T, 6, 3)
+    tri_pb_min: np.ndarray  # (T, 4)
+    tri_pb_max: np.ndarray  # (T, 4)
+    samples: np.ndarray  # (Q, 3): vertices and triangle centres at the bottom, middle, top
 
     @property
     def bounds(self) -> tuple[float, float, float, float, float, float]:
@@ -309,12 +342,35 @@ class Prism:
                 float(self.xy_max[0]), float(self.xy_max[1]), self.z1)
 
 
-@functools.lru_cache(maxsize=256)
+@functools.lru_cache(maxsize=1024)
 def _prism_cached(vertices: tuple[tuple[float, float], ...], z: float, height: float) -> Prism:
     v = np.asarray(vertices, dtype=np.float64)
     if signed_area(v) < 0:
         v = v[::-1].copy()
-    return Prism(v, z, z + height, triangulate(vertices), v.min(axis=0), v.max(axis=0))
+    z1 = z + height
+    tris = triangulate(vertices)
+    t = tris.shape[0]
+    lo, hi = tris.min(axis=1), tris.max(axis=1)
+    te = np.zeros((t, 3, 3))
+    te[:, :, :2] = tris[:, [1, 2, 0]] - tris  # each triangle's edges
+    side = np.zeros((t, 3, 3))
+    side[:, :, 0], side[:, :, 1] = te[:, :, 1], -te[:, :, 0]
+    zhat = np.broadcast_to(_ZHAT, (t, 1, 3))
+    edges = np.concatenate([te, zhat], axis=1)
+    normals = np.concatenate([zhat, side], axis=1)
+    verts = np.zeros((t, 6, 3))
+    verts[:, :3, :2], verts[:, 3:, :2] = tris, tris
+    verts[:, :3, 2], verts[:, 3:, 2] = z, z1
+    pb = np.matmul(verts, normals.transpose(0, 2, 1))  # (T, 6, 4)
+    pb_min, pb_max = pb.min(axis=1), pb.max(axis=1)
+    xy = np.vstack([v, tris.mean(axis=1)])
+    zs = np.array([z, 0.5 * (z + z1), z1])
+    grid = np.empty((xy.shape[0], zs.size, 3))
+    grid[:, :, :2] = xy[:, None, :]
+    grid[:, :, 2] = zs
+    samples = grid.reshape(-1, 3)  # each xy at the three heights
+    return Prism(v, z, z1, tris, v.min(axis=0), v.max(axis=0), lo, hi, normals, edges,
+                 verts, pb_min, pb_max, samples)
 
 
 def prism_of(polygon: PolygonLike | Prism) -> Prism:
@@ -326,6 +382,18 @@ def prism_of(polygon: PolygonLike | Prism) -> Prism:
 
 
 # ---------------------------------------------------------------- solids: axes
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of 3-vectors along the last axis (broadcasting), with the same products
+    and differences, without its axis shuffling (which costs more for small arrays)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2])
+    return out
+
+
 def _solid_features(points: np.ndarray, kind: str | None) -> tuple[np.ndarray, np.ndarray]:
     """Edge directions (M, Ea, 3) and face normals (M, Fa, 3) of the solids' hulls.
 
@@ -335,15 +403,15 @@ def _solid_features(points: np.ndarray, kind: str | None) -> tuple[np.ndarray, n
     p = points
     if kind == "box":
         e = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 4] - p[:, 0]], axis=1)
-        f = np.cross(e[:, [1, 2, 0]], e[:, [2, 0, 1]])
+        f = _cross3(e[:, [1, 2, 0]], e[:, [2, 0, 1]])
         return e, f
     if kind == "pyramid":
         ii = np.array([a for a, _ in PYRAMID_EDGES])
         jj = np.array([b for _, b in PYRAMID_EDGES])
         e = p[:, jj] - p[:, ii]
         apex_edges = p[:, 1:5] - p[:, 0:1]
-        sides = np.cross(apex_edges, np.roll(apex_edges, -1, axis=1))
-        base = np.cross(p[:, 2] - p[:, 1], p[:, 4] - p[:, 1])[:, None]
+        sides = _cross3(apex_edges, apex_edges[:, [1, 2, 3, 0]])
+        base = _cross3(p[:, 2] - p[:, 1], p[:, 4] - p[:, 1])[:, None]
         return e, np.concatenate([sides, base], axis=1)
     n = p.shape[1]
     ii, jj = np.triu_indices(n, k=1)
@@ -356,9 +424,6 @@ def _solid_features(points: np.ndarray, kind: str | None) -> tuple[np.ndarray, n
     return e, f
 
 
-_ZHAT = np.array([0.0, 0.0, 1.0])
-
-
 def _prism_samples_inside(p: np.ndarray, normals: np.ndarray, pr: Prism) -> np.ndarray:
     """(M,) bool: some sample point of the prism lies in the solid (a sound quick accept).
 
@@ -366,16 +431,18 @@ def _prism_samples_inside(p: np.ndarray, normals: np.ndarray, pr: Prism) -> np.n
     its facet normals (both orientations are supporting, so the sign does not matter).
     Solids with a zero normal (flat or degenerate) are never accepted here.
     """
-    xy = np.vstack([pr.polygon, pr.triangles.mean(axis=1)])
-    zs = np.array([pr.z0, 0.5 * (pr.z0 + pr.z1), pr.z1])
-    q = np.column_stack([np.repeat(xy, zs.size, axis=0), np.tile(zs, xy.shape[0])])  # (Q, 3)
+    q = pr.samples  # (Q, 3)
     nn = np.linalg.norm(normals, axis=2)  # (M, F)
     scale = np.max(np.abs(p), axis=(1, 2)) + 1.0
     full = np.all(nn > 1e-9 * scale[:, None] ** 2, axis=1)
-    sup_p = np.matmul(p, normals.transpose(0, 2, 1))  # (M, P, F)
-    hi, lo = sup_p.max(axis=1), sup_p.min(axis=1)  # (M, F)
-    proj = np.matmul(q[None, :, :], normals.transpose(0, 2, 1))  # (M, Q, F)
-    inside = np.all((proj <= hi[:, None, :]) & (proj >= lo[:, None, :]), axis=2)  # (M, Q)
+    nt = normals.transpose(0, 2, 1)
+    lo, hi = _solid_bounds(np.matmul(p, nt))  # (M, F): the solid's extent along each normal
+    proj = np.matmul(q[None, :, :], nt)  # (M, Q, F)
+    # a sample is inside when it lies within the extent along every normal (one normal at
+    # a time: a reduction along the short last axis is slow)
+    inside = (proj[:, :, 0] <= hi[:, None, 0]) & (proj[:, :, 0] >= lo[:, None, 0])
+    for f in range(1, proj.shape[2]):
+        inside &= (proj[:, :, f] <= hi[:, None, f]) & (proj[:, :, f] >= lo[:, None, f])
     return np.asarray(full & np.any(inside, axis=1))
 
 
@@ -400,61 +467,70 @@ def solids_intersect_prism(points: np.ndarray, prism: PolygonLike | Prism,
     return _chunked(_intersect, points, prism, kind)
 
 
+def _solid_bounds(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3) minimum and maximum of the points (M, P, 3) of each solid (element-wise over
+    the few points: a reduction along the short axis is several times slower)."""
+    lo = hi = p[:, 0]
+    for k in range(1, p.shape[1]):
+        lo, hi = np.minimum(lo, p[:, k]), np.maximum(hi, p[:, k])
+    return lo, hi
+
+
 def _intersect(p: np.ndarray, pr: Prism, kind: str | None) -> np.ndarray:
     m = p.shape[0]
     result = np.zeros(m, dtype=bool)
     if m == 0:
         return result
-    lo, hi = p.min(axis=1), p.max(axis=1)
+    lo, hi = _solid_bounds(p)
     zok = (lo[:, 2] <= pr.z1) & (hi[:, 2] >= pr.z0)
-    zok &= np.all(lo[:, :2] <= pr.xy_max, axis=1) & np.all(hi[:, :2] >= pr.xy_min, axis=1)
+    zok &= (lo[:, 0] <= pr.xy_max[0]) & (lo[:, 1] <= pr.xy_max[1])
+    zok &= (hi[:, 0] >= pr.xy_min[0]) & (hi[:, 1] >= pr.xy_min[1])
     # quick accept: a vertex of the solid inside the prism
     cand = np.flatnonzero(zok)
-    if cand.size:
-        result[cand] = np.any(points_in_prism(p[cand].reshape(-1, 3), pr).reshape(
-            cand.size, -1), axis=1)
-    if np.all(result | ~zok):
+    if cand.size == 0:
         return result
-    edges, normals = _solid_features(p, kind)
+    result[cand] = np.any(points_in_prism(p[cand].reshape(-1, 3), pr).reshape(
+        cand.size, -1), axis=1)
+    rest = np.flatnonzero(zok & ~result)  # the undecided solids; features of those only
+    if rest.size == 0:
+        return result
+    pr_ = p[rest]
+    edges, normals = _solid_features(pr_, kind)
     # quick accept: a sample point of the prism inside a (full-dimensional) solid
-    cand = np.flatnonzero(zok & ~result)
-    if cand.size:
-        result[cand] = _prism_samples_inside(p[cand], normals[cand], pr)
-    if np.all(result | ~zok):
+    inside = _prism_samples_inside(pr_, normals, pr)
+    result[rest[inside]] = True
+    keep = np.flatnonzero(~inside)
+    if keep.size == 0:
         return result
-    for tri in pr.triangles:
-        tlo, thi = tri.min(axis=0), tri.max(axis=0)
-        pending = (~result & zok & np.all(lo[:, :2] <= thi, axis=1)
-                   & np.all(hi[:, :2] >= tlo, axis=1))
-        idx = np.flatnonzero(pending)
-        if idx.size == 0:
-            continue
-        te = np.zeros((3, 3))
-        te[:, :2] = np.roll(tri, -1, axis=0) - tri
-        side = np.zeros((3, 3))
-        side[:, 0], side[:, 1] = te[:, 1], -te[:, 0]
-        b_edges = np.vstack([te, _ZHAT])
-        b_normals = np.vstack([_ZHAT, side])
-        bverts = np.zeros((6, 3))
-        bverts[:3, :2], bverts[3:, :2] = tri, tri
-        bverts[:3, 2], bverts[3:, 2] = pr.z0, pr.z1
-        # stage 1: the prism's own face normals (shared by all solids, cheapest)
-        pa = p[idx] @ b_normals.T  # (m, P, 4)
-        pb = bverts @ b_normals.T  # (6, 4)
-        sep = (pa.max(axis=1) < pb.min(axis=0)) | (pb.max(axis=0) < pa.min(axis=1))
-        idx = idx[~np.any(sep, axis=1)]
-        if idx.size == 0:
-            continue
-        # stage 2: the solid's face normals and the edge cross products
-        for chunk in np.array_split(idx, max(1, idx.size // 4096)):
-            e = edges[chunk]
-            cross = np.cross(e[:, :, None, :], b_edges[None, None, :, :]).reshape(
-                chunk.size, -1, 3)
-            axes = np.concatenate([normals[chunk], cross], axis=1)
-            pa = np.matmul(p[chunk], axes.transpose(0, 2, 1))  # (m, P, K)
-            pb = np.matmul(bverts, axes.transpose(0, 2, 1))  # (m, 6, K)
-            sep = (pa.max(axis=1) < pb.min(axis=1)) | (pb.max(axis=1) < pa.min(axis=1))
-            result[chunk[~np.any(sep, axis=1)]] = True
+    rest, pr_, edges, normals = rest[keep], pr_[keep], edges[keep], normals[keep]
+    # separating axes against each triangle's prism, all (solid, triangle) pairs whose xy
+    # boxes overlap at once; a solid meets the prism when it meets one triangle's prism
+    rlo, rhi = lo[rest, :2], hi[rest, :2]
+    near = (np.all(rlo[:, None, :] <= pr.tri_hi[None], axis=2)
+            & np.all(rhi[:, None, :] >= pr.tri_lo[None], axis=2))  # (r, T)
+    si, ti = np.nonzero(near)
+    if si.size == 0:
+        return result
+    # stage 1: the triangle prism's own face normals (cheapest)
+    pa = np.matmul(pr_[si], pr.tri_normals[ti].transpose(0, 2, 1))  # (k, P, 4)
+    sep = (pa.max(axis=1) < pr.tri_pb_min[ti]) | (pr.tri_pb_max[ti] < pa.min(axis=1))
+    ok = ~np.any(sep, axis=1)
+    si, ti = si[ok], ti[ok]
+    # stage 2: the solid's face normals and the edge cross products
+    for start in range(0, si.size, 4096):
+        s, t = si[start:start + 4096], ti[start:start + 4096]
+        if start:  # solids met by an earlier chunk's pair need no more tests
+            s_ok = ~result[rest[s]]
+            s, t = s[s_ok], t[s_ok]
+            if s.size == 0:
+                continue
+        cross = _cross3(edges[s][:, :, None, :], pr.tri_edges[t][:, None, :, :]).reshape(
+            s.size, -1, 3)
+        axes = np.concatenate([normals[s], cross], axis=1).transpose(0, 2, 1)
+        pa = np.matmul(pr_[s], axes)  # (k, P, K)
+        pb = np.matmul(pr.tri_verts[t], axes)  # (k, 6, K)
+        sep = (pa.max(axis=1) < pb.min(axis=1)) | (pb.max(axis=1) < pa.min(axis=1))
+        result[rest[s[~np.any(sep, axis=1)]]] = True
     return result
 
 
@@ -465,7 +541,7 @@ def _segment_inside(s0: np.ndarray, s1: np.ndarray, poly: np.ndarray) -> bool:
     if dd == 0.0:
         return True
     a = poly
-    b = np.roll(poly, -1, axis=0)
+    b = _next(poly)
     ts = [0.0, 1.0]
     for q in (a, b):
         o = _orient(s0[0], s0[1], s1[0], s1[1], q[:, 0], q[:, 1])
@@ -504,7 +580,7 @@ def _inside(p: np.ndarray, pr: Prism, kind: str | None) -> np.ndarray:
     ii = np.array([i for i, _ in pairs])
     jj = np.array([j for _, j in pairs])
     poly = pr.polygon
-    qa, qb = poly, np.roll(poly, -1, axis=0)
+    qa, qb = poly, _next(poly)
     n = poly.shape[0]
     step = max(1, 2_000_000 // (len(pairs) * n))
     for start in range(0, idx.size, step):
@@ -545,7 +621,8 @@ def points_in_prism(pts: np.ndarray, polygon: PolygonLike | Prism) -> np.ndarray
     pr = prism_of(polygon)
     p = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
     ok = (p[:, 2] >= pr.z0) & (p[:, 2] <= pr.z1)
-    ok &= np.all(p[:, :2] >= pr.xy_min, axis=1) & np.all(p[:, :2] <= pr.xy_max, axis=1)
+    ok &= (p[:, 0] >= pr.xy_min[0]) & (p[:, 0] <= pr.xy_max[0])
+    ok &= (p[:, 1] >= pr.xy_min[1]) & (p[:, 1] <= pr.xy_max[1])
     idx = np.flatnonzero(ok)
     if idx.size:
         ok[idx] = points_in_polygon(p[idx, :2], pr.polygon)

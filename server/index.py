@@ -8,15 +8,18 @@ row"):
   height and ``max_viewing_distance``; a cloud's bounding box corners), transformed with the
   tf at its stamp (batched per frame, :meth:`server.tf.TfTree.quat_at`). A packed R-tree
   (:class:`server.boxtree.BoxTree`, numpy, bulk loaded by sorting) over the extents'
-  axis-aligned boxes gives candidates; the exact tests of ``server.geometry`` decide. A
+  axis-aligned boxes gives candidates; the exact tests of ``server.geometry`` decide. The
+  tree's boxes carry their stamps (packed in stamp groups, every node with its stamp range),
+  so a query with a polygon and intervals searches only the nodes of those times. A
   second tree holds the sensor origins (built on the first sensor-polygon query).
 * temporal: the stamps sorted once (numpy); an interval is two binary searches.
 * semantic: (category, label) -> sorted row array; instance uuid -> rows.
 
 A query (semantics in ``server.query``) lets one filter generate candidates (the non-spatial
-filter with the fewest, unless all have more than ``_SPATIAL_FIRST`` and an R-tree search is
-possible) and tests the others on those candidates, vectorized; the exact geometric test
-runs last, in result order and only as far as ``max_results`` needs.
+filter with the fewest, unless all have more than ``_SPATIAL_FIRST`` -- an eighth of it when
+the R-tree search is pruned by intervals too -- and an R-tree search is possible) and tests
+the others on those candidates, vectorized; the exact geometric test runs last, in result
+order and only as far as ``max_results`` needs.
 
 Data whose tf cannot be resolved at its stamp are listed in :attr:`ProjectIndex.missing_tf`;
 images without usable intrinsics and clouds without a finite bounding box are listed in
@@ -225,9 +228,25 @@ def _member(cands: np.ndarray, sorted_rows: np.ndarray) -> np.ndarray:
     return np.asarray(sorted_rows[pos] == cands)
 
 
-def _tree_ids(tree: BoxTree, bounds: Sequence[float]) -> np.ndarray:
+def _union(arrays: Sequence[np.ndarray]) -> np.ndarray:
+    """Sorted distinct values of sorted arrays (a stable sort merges their runs: cheaper than
+    ``np.unique``'s hashing and full sort)."""
+    if len(arrays) == 1:
+        return np.asarray(arrays[0], dtype=np.int64)
+    c = np.concatenate(arrays).astype(np.int64, copy=False)
+    if c.size < 2:
+        return c
+    c.sort(kind="stable")
+    keep = np.empty(c.size, dtype=bool)
+    keep[0] = True
+    np.not_equal(c[1:], c[:-1], out=keep[1:])
+    return c[keep]
+
+
+def _tree_ids(tree: BoxTree, bounds: Sequence[float],
+              spans: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
     return tree.search(np.asarray(bounds[:3], dtype=np.float64),
-                       np.asarray(bounds[3:], dtype=np.float64))
+                       np.asarray(bounds[3:], dtype=np.float64), spans)
 
 
 @dataclass(slots=True)
@@ -236,6 +255,7 @@ class _Filter:
     produce: Callable[[], np.ndarray]
     test: Callable[[np.ndarray], np.ndarray]
     cost: int = 1  # order of the tests: cheap first
+    narrow: bool = False  # a spatial search that the stamp intervals prune as well
 
 
 def _set_filter(rows: np.ndarray) -> _Filter:
@@ -348,7 +368,8 @@ class ProjectIndex:
         self._build_extents(summary, is_img, img_src, pc_src)
         self._build_labels(summary)
         # rows without an extent have NaN boxes, which the tree leaves out
-        self._rt = BoxTree.from_boxes(self.aabb)
+        # with the stamps: a query with intervals searches only the nodes of those times
+        self._rt = BoxTree.from_boxes(self.aabb, stamps=self.stamp)
         self._rt_sensor = None  # built on the first sensor-polygon query (rarely needed)
         return self
 
@@ -563,6 +584,36 @@ class ProjectIndex:
         out.extend(self._extra_labels.get(row, ()))
         return out
 
+    def _labels_of_rows(self, rows: np.ndarray) -> list[list[Label]]:
+        """``[self._labels_of(r) for r in rows]`` with the label columns gathered once."""
+        starts, ends = self._lab_off[rows], self._lab_off[rows + 1]
+        lens = (ends - starts).tolist()
+        total = int(sum(lens))
+        if total:
+            offs = np.cumsum(ends - starts) - (ends - starts)
+            at = np.repeat(starts - offs, ends - starts) + np.arange(total, dtype=np.int64)
+            cats, names, cat_names, name_names = (self._lab_cat[at].tolist(),
+                                                  self._lab_name[at].tolist(),
+                                                  self._cat_names, self._name_names)
+            insts, confs, inst_names = (self._lab_inst[at].tolist(),
+                                        self._lab_conf[at].astype(np.float64).tolist(),
+                                        self._inst_names)
+            flat = [Label(category=cat_names[c], name=name_names[nm],
+                          instance_uuid=inst_names[i] if i >= 0 else "", confidence=cf)
+                    for c, nm, i, cf in zip(cats, names, insts, confs, strict=True)]
+        else:
+            flat = []
+        out: list[list[Label]] = []
+        pos = 0
+        extra = self._extra_labels
+        for r, ln in zip(rows.tolist(), lens, strict=True):
+            labels = flat[pos:pos + ln]
+            pos += ln
+            if extra:
+                labels.extend(extra.get(r, ()))
+            out.append(labels)
+        return out
+
     def record(self, row: int) -> DatumRecord:
         kind = KIND_OF_CODE[int(self.kind[row])]
         extent: np.ndarray | None = None
@@ -664,7 +715,7 @@ class ProjectIndex:
         parts = [self._label_rows[(c, lf.name)] for c in sorted(self._name_cats.get(lf.name, ()))]
         if not parts:
             return np.zeros(0, dtype=np.int64)
-        return parts[0] if len(parts) == 1 else np.unique(np.concatenate(parts))
+        return _union(parts)
 
     def _rows_of_instances(self, instances: Sequence[str]) -> np.ndarray:
         parts = []
@@ -739,7 +790,7 @@ class ProjectIndex:
             else:
 
                 def any_produce() -> np.ndarray:
-                    return np.unique(np.concatenate(arrays))
+                    return _union(arrays)
 
                 def any_test(c: np.ndarray) -> np.ndarray:
                     m = np.zeros(c.shape[0], dtype=bool)
@@ -752,8 +803,13 @@ class ProjectIndex:
             ir = self._rows_of_instances(q.instance_uuids)
             fl.append(_set_filter(ir))
         if q.polygon is not None:
+            # the stamp intervals prune the tree's nodes too (the time filter is then
+            # also tested on the candidates; that costs little)
+            stamp_spans = ([(iv.start_ns, iv.end_ns) for iv in q.intervals]
+                           if q.intervals and self._rt.has_stamps else None)
             fl.append(self._box_filter(self._rt, geometry.prism_of(q.polygon).bounds,
-                                       self.aabb[:, :3], self.aabb[:, 3:], self.has_extent))
+                                       self.aabb[:, :3], self.aabb[:, 3:], self.has_extent,
+                                       stamp_spans))
         if q.sensor_polygon is not None:
             b = geometry.prism_of(q.sensor_polygon).bounds
             fl.append(self._box_filter(self._sensor_tree(), b, self.sensor, self.sensor,
@@ -762,7 +818,8 @@ class ProjectIndex:
 
     @staticmethod
     def _box_filter(tree: BoxTree, b: tuple[float, ...], mins: np.ndarray,
-                    maxs: np.ndarray, valid: np.ndarray) -> _Filter:
+                    maxs: np.ndarray, valid: np.ndarray,
+                    spans: Sequence[tuple[int, int]] | None = None) -> _Filter:
         lo, hi = np.asarray(b[:3]), np.asarray(b[3:])
 
         def test(c: np.ndarray) -> np.ndarray:
@@ -770,7 +827,8 @@ class ProjectIndex:
                               & np.all(maxs[c] >= lo, axis=1))
 
         # The estimate is unknown (an R-tree count costs about as much as the search).
-        return _Filter(-1, lambda: _tree_ids(tree, b), test, cost=2)
+        return _Filter(-1, lambda: _tree_ids(tree, b, spans), test, cost=2,
+                       narrow=spans is not None)
 
     def _exact(self, rows: np.ndarray, q: Query) -> np.ndarray:
         """Mask of ``rows`` passing the exact polygon / sensor-polygon tests."""
@@ -798,7 +856,10 @@ class ProjectIndex:
         if fl:
             plain = [f for f in fl if f.estimate >= 0]
             spatial = [f for f in fl if f.estimate < 0]
-            if plain and (not spatial or min(f.estimate for f in plain) <= _SPATIAL_FIRST):
+            # a tree search pruned by stamp spans yields few candidates: then only a much
+            # smaller non-spatial filter is the cheaper generator
+            first = _SPATIAL_FIRST // 8 if any(f.narrow for f in spatial) else _SPATIAL_FIRST
+            if plain and (not spatial or min(f.estimate for f in plain) <= first):
                 gen = min(plain, key=lambda f: f.estimate)
             else:
                 gen = spatial[0]
@@ -851,6 +912,7 @@ class ProjectIndex:
         pi = bi = 0
         out: list[DatumRecord] = []
         intr_names, frame_names, project = self.intr_names, self.frame_names, self.project
+        labels = self._labels_of_rows(rows)
         for k, (u, kind, st, fc, ic, e, tf) in enumerate(zip(
                 self.uuids[rows].tolist(), kinds.tolist(), self.stamp[rows].tolist(),
                 self.frame_code[rows].tolist(), self.intr_code[rows].tolist(), ext.tolist(),
@@ -861,14 +923,13 @@ class ProjectIndex:
                     extent, pi = pyr[pi], pi + 1
                 else:
                     extent, bi = box[bi], bi + 1
-            row = int(rows[k])
             out.append(DatumRecord(
                 uuid=u.decode(),
                 project=project,
                 kind=KIND_OF_CODE[kind],
                 stamp_ns=st,
                 frame_id=frame_names[fc],
-                labels=self._labels_of(row),
+                labels=labels[k],
                 intrinsics_uuid=intr_names[ic] if ic >= 0 else "",
                 extent=extent,
                 aabb=aabb[k] if e else None,
