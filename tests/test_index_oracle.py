@@ -225,10 +225,13 @@ def scenes(draw: st.DrawFn) -> Scene:
         lk.trans = [(x / 10, y / 10, z) for x, y, z in lk.trans]
         lk.static, lk.stamps, lk.trans, lk.rots = True, lk.stamps[:1], lk.trans[:1], lk.rots[:1]
         lks.append(lk)
-    intrinsics = []
+    intrinsics: list[Intr] = []
     for _ in range(draw(st.integers(1, 2))):
         w, h = draw(st.integers(8, 800)), draw(st.integers(8, 600))
-        intrinsics.append(Intr(uuid_of(draw), draw(st.floats(50, 900)),
+        iu = uuid_of(draw)
+        while iu in {i.uuid for i in intrinsics}:  # a file's intrinsics: a group each
+            iu = uuid_of(draw)
+        intrinsics.append(Intr(iu, draw(st.floats(50, 900)),
                                draw(st.floats(50, 900)), w * draw(st.floats(0.2, 0.8)),
                                h * draw(st.floats(0.2, 0.8)), w, h, draw(st.floats(0.5, 9))))
     n = draw(st.integers(1, 14))
