@@ -7,7 +7,6 @@ import os
 import random
 import re
 import shutil
-import subprocess
 import uuid
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from recorder.config import config_from_mapping, parse_direct_io
 from recorder.errors import ConfigError, WriterError
 from recorder.h5reader import ProjectReader
 from recorder.model import Header, Image, PointCloud, PointField
+from tests.test_h5_fastpath import h5dump_text
 from tests.test_recover import h5tools_ok
 
 A = directio.ALIGN
@@ -210,14 +210,8 @@ def _write(path: Path, direct_io: bool | None) -> bool:
 
 
 def _dump_without_offsets(path: Path) -> str:
-    exe = shutil.which("h5dump")
-    assert exe is not None, "h5dump (Debian hdf5-tools) must be installed"
-    out = subprocess.run([exe, "-p", "-H", str(path)], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    text = out.stdout.replace(str(path), "FILE")
-    text = re.sub(r"OFFSET \d+", "OFFSET x", text)
-    return re.sub(r'(ATTRIBUTE "sensorvault_(started|closed)_ns".*?\n\s*\}\n)', "", text,
-                  flags=re.S)  # fmt: skip
+    """test_h5_fastpath's h5dump -p -H text with the raw data offsets blanked."""
+    return re.sub(r"OFFSET \d+", "OFFSET x", h5dump_text(path))
 
 
 def test_direct_io_writes_the_same_file_as_buffered_writes(tmp_path: Path) -> None:

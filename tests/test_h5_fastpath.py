@@ -62,7 +62,7 @@ def _write(path: Path) -> None:
         w.write_pointcloud(pc)
 
 
-def _dump(path: Path) -> str:
+def h5dump_text(path: Path) -> str:
     exe = shutil.which("h5dump")
     assert exe is not None, "h5dump (Debian hdf5-tools) must be installed"
     out = subprocess.run([exe, "-p", "-H", str(path)], capture_output=True, text=True, timeout=60)
@@ -85,7 +85,7 @@ def test_direct_calls_write_what_h5py_writes(
     _write(fast)
     monkeypatch.setattr(W, "_FAST", False)
     _write(slow)
-    assert _dump(fast) == _dump(slow)
+    assert h5dump_text(fast) == h5dump_text(slow)
     images, pc = _messages()
     for path in (fast, slow):
         with h5py.File(path, "r") as f:
