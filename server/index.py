@@ -573,25 +573,16 @@ class ProjectIndex:
             self._inst_rows = rows[has][iord]
 
     # ------------------------------------------------------------ records
-    def _labels_of(self, row: int) -> list[Label]:
-        out = [
-            Label(category=self._cat_names[int(self._lab_cat[i])],
-                  name=self._name_names[int(self._lab_name[i])],
-                  instance_uuid=self._inst_names[c] if (c := int(self._lab_inst[i])) >= 0
-                  else "", confidence=float(self._lab_conf[i]))
-            for i in range(int(self._lab_off[row]), int(self._lab_off[row + 1]))
-        ]
-        out.extend(self._extra_labels.get(row, ()))
-        return out
-
     def _labels_of_rows(self, rows: np.ndarray) -> list[list[Label]]:
-        """``[self._labels_of(r) for r in rows]`` with the label columns gathered once."""
-        starts, ends = self._lab_off[rows], self._lab_off[rows + 1]
-        lens = (ends - starts).tolist()
+        """The labels of each of ``rows`` (summary labels, then those added since), with the
+        label columns gathered once for all of them."""
+        starts = self._lab_off[rows]
+        counts = self._lab_off[rows + 1] - starts
+        lens = counts.tolist()
         total = int(sum(lens))
         if total:
-            offs = np.cumsum(ends - starts) - (ends - starts)
-            at = np.repeat(starts - offs, ends - starts) + np.arange(total, dtype=np.int64)
+            at = np.repeat(starts - (np.cumsum(counts) - counts), counts) + np.arange(
+                total, dtype=np.int64)
             cats, names, cat_names, name_names = (self._lab_cat[at].tolist(),
                                                   self._lab_name[at].tolist(),
                                                   self._cat_names, self._name_names)
@@ -628,7 +619,7 @@ class ProjectIndex:
             kind=kind,
             stamp_ns=int(self.stamp[row]),
             frame_id=self.frame_names[int(self.frame_code[row])],
-            labels=self._labels_of(row),
+            labels=self._labels_of_rows(np.asarray([row]))[0],
             intrinsics_uuid=self.intr_names[ic] if ic >= 0 else "",
             extent=extent,
             aabb=aabb,
