@@ -45,16 +45,9 @@ def _hits(mins: np.ndarray, maxs: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
     )
 
 
-def _in_spans(stamps: np.ndarray, spans: np.ndarray) -> np.ndarray:
-    """Mask of ``stamps`` inside at least one closed span (rows of int64 (k, 2))."""
-    m = (stamps >= spans[0, 0]) & (stamps <= spans[0, 1])
-    for a, b in spans[1:].tolist():
-        m |= (stamps >= a) & (stamps <= b)
-    return np.asarray(m)
-
-
 def _overlap_spans(tmin: np.ndarray, tmax: np.ndarray, spans: np.ndarray) -> np.ndarray:
-    """Mask of stamp ranges ``tmin..tmax`` meeting at least one closed span."""
+    """Mask of stamp ranges ``tmin..tmax`` meeting at least one closed span (rows of int64
+    (k, 2)); a stamp itself is the range ``s..s``."""
     m = (tmin <= spans[0, 1]) & (tmax >= spans[0, 0])
     for a, b in spans[1:].tolist():
         m |= (tmin <= b) & (tmax >= a)
@@ -195,6 +188,7 @@ class BoxTree:
         rows = _ranges(leaves * LEAF, np.minimum((leaves + 1) * LEAF, self.n))
         if sp is not None:  # the stamps first: one column, and most rows fail it
             assert self.stamps is not None
-            rows = rows[_in_spans(self.stamps[rows], sp)]
+            st = self.stamps[rows]
+            rows = rows[_overlap_spans(st, st, sp)]
         rows = rows[_hits(self.mins[rows], self.maxs[rows], lo, hi)]
         return np.sort(self.ids[rows])
