@@ -388,16 +388,12 @@ def test_record_zenoh_from_a_simulated_robot(tmp_path: Path) -> None:
 
 def test_disk_full_stops_with_the_file_closed(tmp_path: Path) -> None:
     """A file size limit (RLIMIT_FSIZE) plays a full disk: one line, exit 1, a clean file."""
-    import resource
+    from tests.reliability.faults import limit_file_size
 
     limit = 3_000_000
-
-    def small_files() -> None:
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-
     out = tmp_path / "out"
     proc = subprocess.run(
-        cli(
+        limit_file_size(limit, cli(
             "record",
             "--source",
             "synthetic",
@@ -413,11 +409,10 @@ def test_disk_full_stops_with_the_file_closed(tmp_path: Path) -> None:
             "--out",
             out,
             "--json",
-        ),
+        )),
         capture_output=True,
         text=True,
         timeout=120,
-        preexec_fn=small_files,
     )
     _bad(proc, "disk full")
     assert proc.returncode == 1

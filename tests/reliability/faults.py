@@ -13,7 +13,6 @@ import json
 import os
 import random
 import re
-import resource
 import shutil
 import signal
 import socket
@@ -179,12 +178,14 @@ def serve(
     *extra: str,
     port: int = 0,
     env: dict[str, str] | None = None,
-    preexec_fn: Callable[[], None] | None = None,
+    file_size_limit: int | None = None,
     timeout: float = 60.0,
 ) -> tuple[Proc, str, dict[str, Any]]:
     """``sensorvault serve`` on 127.0.0.1 (port 0: a free one); (proc, address, ready)."""
     args = cli("serve", "--data", data, "--listen", f"{LOOPBACK}:{port}", "--json-ready", *extra)
-    proc = procs.start(args, env=env or clean_env(), preexec_fn=preexec_fn)
+    if file_size_limit is not None:
+        args = limit_file_size(file_size_limit, args)
+    proc = procs.start(args, env=env or clean_env())
     line = proc.out.wait(lambda s: s.startswith("{"), timeout)
     if line is None:
         procs.stop(proc)
@@ -204,14 +205,20 @@ def wait_port_free(port: int, timeout: float = 10.0) -> None:
                 time.sleep(0.05)
 
 
-def limit_file_size(limit: int) -> Callable[[], None]:
-    """A preexec_fn: RLIMIT_FSIZE = ``limit`` bytes, SIGXFSZ ignored (writes fail EFBIG)."""
+_LIMITED = (
+    "import os, resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+    "n = int(sys.argv[1]); resource.setrlimit(resource.RLIMIT_FSIZE, (n, n)); "
+    "os.execv(sys.argv[2], sys.argv[2:])"
+)
 
-    def apply() -> None:
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
-    return apply
+def limit_file_size(limit: int, args: Sequence[str]) -> list[str]:
+    """``args`` run with RLIMIT_FSIZE = ``limit`` bytes and SIGXFSZ ignored (writes fail
+    EFBIG), set by a fresh interpreter that then execs them. Not a preexec_fn: that runs
+    Python in the forked child of this multi-threaded process (gRPC loaded by other tests),
+    where gRPC's fork handlers restart its poller thread, which aborted the child
+    ('epoll_wait error: Bad file descriptor') when the child closed the inherited fds."""
+    return [sys.executable, "-c", _LIMITED, str(limit), *args]
 
 
 # ---------------------------------------------------------------- files
@@ -688,11 +695,9 @@ def disk_full_recording(work: Path, limit: int = 2_000_000) -> Outcome:
         sim = procs.start(
             cli("simulate", "--listen", endpoint, *SIM_FLAGS, "--duration", "100000")
         )
-        rec = procs.start(
-            cli("record", "--source", "zenoh", "--connect", endpoint, "--all", "--out", out,
-                "--flush-interval", "0.2", "--progress", "--json"),
-            preexec_fn=limit_file_size(limit),
-        )  # fmt: skip
+        rec = procs.start(limit_file_size(limit, cli(
+            "record", "--source", "zenoh", "--connect", endpoint, "--all", "--out", out,
+            "--flush-interval", "0.2", "--progress", "--json")))  # fmt: skip
         try:
             rec.popen.wait(timeout=120)
         except subprocess.TimeoutExpired:
@@ -756,7 +761,7 @@ def disk_full_handoff(work: Path, limit: int = 3_000_000) -> Outcome:
     attempts = 0
     with Procs() as procs:
         # The limit counts per file: two uploads of `big` side by side do not fit in it.
-        proc, address, _ = serve(procs, data, preexec_fn=limit_file_size(big.stat().st_size // 2))
+        proc, address, _ = serve(procs, data, file_size_limit=big.stat().st_size // 2)
         for _ in range(2):
             attempts += 1
             try:
