@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Collection
+from collections.abc import Callable, Collection, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
-from h5py import h5d
+from h5py import h5a, h5d
 
 from recorder import layout as L
 from recorder.errors import LayoutError
@@ -38,6 +39,43 @@ from recorder.model import (
 )
 
 _EMPTY_U8 = np.empty(0, dtype=np.uint8)
+_READ_ERRORS = (OSError, RuntimeError, ValueError, TypeError)
+
+
+@dataclass(frozen=True, slots=True)
+class AttributeRead:
+    """One attribute as :func:`read_attributes` found it: its value as h5py returns it (None
+    when it was not read: ``error`` then says why, or it is larger than the limit) and the
+    bytes its value takes in the file."""
+
+    value: Any
+    storage_size: int
+    error: str = ""
+
+
+Attributes = Mapping[str, AttributeRead]
+# an extra check of one group during ProjectReader.verify: (top, object, its attributes) ->
+# the problem, or None
+Inspect = Callable[[str, h5py.HLObject, Attributes], str | None]
+
+
+def read_attributes(obj: h5py.HLObject, max_bytes: int | None = None) -> dict[str, AttributeRead]:
+    """Every attribute of ``obj``, each read once (call locked); one larger than
+    ``max_bytes`` in the file is not read. Raises when the attribute list does not read."""
+    out: dict[str, AttributeRead] = {}
+    attrs, oid = obj.attrs, obj.id
+    for name in attrs:
+        try:
+            # the size from the object header, without opening the attribute (~3 us here
+            # against ~25 us for an open that also translates its type)
+            size = int(h5a.get_info(oid, name=name.encode()).data_size)
+            if max_bytes is not None and size > max_bytes:
+                out[name] = AttributeRead(None, size)
+            else:
+                out[name] = AttributeRead(attrs[name], size)
+        except _READ_ERRORS as err:
+            out[name] = AttributeRead(None, 0, str(err) or type(err).__name__)
+    return out
 
 
 def _decode(value: object) -> str:
@@ -97,6 +135,8 @@ class ProjectReader:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self._path = Path(path)
+        # during verify: the group being checked and its attributes, read once
+        self._held: tuple[str, str, h5py.HLObject, Attributes] | None = None
         with H5_LOCK:
             self._f = open_h5_readonly(self._path)
             try:
@@ -130,7 +170,20 @@ class ProjectReader:
         self.close()
 
     # ------------------------------------------------------------ attribute helpers
+    def _held_attrs(self, obj: h5py.HLObject) -> Attributes | None:
+        held = self._held
+        return held[3] if held is not None and held[2] is obj else None
+
     def _req(self, obj: h5py.HLObject, name: str) -> Any:
+        held = self._held_attrs(obj)
+        if held is not None:
+            if name not in held:
+                raise LayoutError(f"{self._path}: missing required attribute {name} on {obj.name}")
+            read = held[name]
+            if read.value is None:
+                why = read.error or f"{read.storage_size} bytes, larger than the limit"
+                raise LayoutError(f"{self._path}: unreadable attribute {name} on {obj.name}: {why}")
+            return read.value
         try:
             return obj.attrs[name]
         except KeyError:
@@ -142,8 +195,11 @@ class ProjectReader:
                 f"{self._path}: unreadable attribute {name} on {obj.name}: {err}"
             ) from err
 
-    @staticmethod
-    def _opt(obj: h5py.HLObject, name: str, default: Any) -> Any:
+    def _opt(self, obj: h5py.HLObject, name: str, default: Any) -> Any:
+        held = self._held_attrs(obj)
+        if held is not None:
+            read = held.get(name)
+            return default if read is None or read.value is None else read.value
         try:
             return obj.attrs[name]
         except (KeyError, OSError):
@@ -161,6 +217,9 @@ class ProjectReader:
             uid = L.canonical_uuid(uuid)
         except ValueError as err:
             raise LayoutError(f"{uuid!r} is not a UUID") from err
+        held = self._held
+        if held is not None and held[0] == top and held[1] == uid:
+            return held[2]
         try:
             g = self._f[top][uid]
         except KeyError:
@@ -310,7 +369,8 @@ class ProjectReader:
     # ------------------------------------------------------------ records
     def read_image(self, uuid: str, with_data: bool = True) -> Image:
         with H5_LOCK:
-            packed = self._packed_uuid(uuid)
+            held = self._held is not None and self._held[:2] == (L.GROUP_IMAGES, uuid)
+            packed = None if held else self._packed_uuid(uuid)
             if packed is not None:
                 return self._read_packed_image(packed, with_data)
             g = self._group(L.GROUP_IMAGES, uuid, "image")
@@ -452,31 +512,59 @@ class ProjectReader:
                 return f"/{top}/{name}: damaged object header: {err}"
             return None
 
-    def verify(self, top: str, name: str, valid_size: int | None = None) -> str | None:
+    def verify(
+        self,
+        top: str,
+        name: str,
+        valid_size: int | None = None,
+        inspect: Inspect | None = None,
+        max_attribute_bytes: int | None = None,
+    ) -> str | None:
         """None when ``/<top>/<name>`` reads completely, else why not.
 
         ``valid_size``: bytes of the file known to hold real data (a truncated file padded
-        with zeros); raw data stored beyond it counts as lost.
+        with zeros); raw data stored beyond it counts as lost. ``inspect``: a further check of
+        the group and its attributes (an upload's policy), run before the record is read;
+        ``max_attribute_bytes``: attributes larger than that are not read (``inspect`` sees
+        their size). The group is opened and each attribute read once for all of it.
         """
+        if top not in (L.GROUP_IMAGES, L.GROUP_POINTCLOUDS, L.GROUP_INTRINSICS, L.GROUP_TF,
+                       L.GROUP_TF_STATIC):
+            return f"/{top} is not a data group"
         with H5_LOCK:
             try:
-                if top == L.GROUP_IMAGES:
-                    self.read_image(name, with_data=False)
-                    return _dataset_problem(self._f[top][name][L.DATASET_RAWDATA], valid_size)
-                if top == L.GROUP_POINTCLOUDS:
-                    self.read_pointcloud(name, with_data=False)
-                    return _dataset_problem(self._f[top][name][L.DATASET_POINTS], valid_size)
-                if top == L.GROUP_INTRINSICS:
-                    self.read_intrinsics(name)
-                    return None
-                if top in (L.GROUP_TF, L.GROUP_TF_STATIC):
-                    self._series(self._f[top][name], top == L.GROUP_TF_STATIC)
-                    return None
+                obj = self._f[top][name]
+                attrs = read_attributes(obj, max_attribute_bytes)
+                if inspect is not None:
+                    problem = inspect(top, obj, attrs)
+                    if problem:
+                        return problem
+                self._held = (top, name, obj, attrs)
+                try:
+                    return self._verify_held(top, name, obj, valid_size)
+                finally:
+                    self._held = None
             except LayoutError as err:
                 return str(err)
             except (OSError, KeyError, ValueError, TypeError, RuntimeError) as err:
                 return f"{self._path}: /{top}/{name} does not read: {err}"
-            return f"/{top} is not a data group"
+
+    def _verify_held(
+        self, top: str, name: str, obj: h5py.HLObject, valid_size: int | None
+    ) -> str | None:
+        if top in (L.GROUP_TF, L.GROUP_TF_STATIC):
+            self._series(obj, top == L.GROUP_TF_STATIC)
+            return None
+        if not isinstance(obj, h5py.Group):
+            raise LayoutError(f"{self._path}: /{top}/{name} is not a group")
+        if top == L.GROUP_INTRINSICS:
+            self.read_intrinsics(name)
+            return None
+        if top == L.GROUP_IMAGES:
+            self.read_image(name, with_data=False)
+            return _dataset_problem(obj[L.DATASET_RAWDATA], valid_size)
+        self.read_pointcloud(name, with_data=False)
+        return _dataset_problem(obj[L.DATASET_POINTS], valid_size)
 
     def tf_valid_rows(self, top: str, name: str, valid_size: int | None = None) -> int:
         """Rows of a tf group that read: ``size``, the datasets' lengths, and (when

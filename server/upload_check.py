@@ -11,8 +11,11 @@ there); an upload comes from the network, so before it is placed every data grou
 - every tf group, and every data group (up to :data:`MAX_DEEP_CHECKS` of them, else a seeded
   sample of that many, so a large mission is checked in seconds) reads in full
   (``ProjectReader.verify``: attributes, raw data location), with uint8 raw data, a
-  string ``frame_id`` and integer stamps. A damaged group outside the sample still fails
-  cleanly when queried (DATA_LOSS for that datum).
+  string ``frame_id`` and integer stamps. Each group is opened and each of its attributes
+  read once for all of these checks (libhdf5 2.0 takes ~25-40 us per attribute read here,
+  which is most of a check: 51 groups of 6 MiB images took ~90 ms reading them twice).
+  A damaged group outside the sample still fails cleanly when queried (DATA_LOSS for that
+  datum).
 
 Anything else raises :class:`recorder.errors.LayoutError` with the first reason. h5py calls
 take :data:`recorder.h5lock.H5_LOCK` one group at a time, so queries keep being answered
@@ -31,7 +34,7 @@ import numpy as np
 from recorder import layout as L
 from recorder.errors import LayoutError
 from recorder.h5lock import H5_LOCK
-from recorder.h5reader import ProjectReader
+from recorder.h5reader import Attributes, ProjectReader, read_attributes
 from recorder.model import Summary
 
 MAX_ATTRIBUTE_BYTES = 64 * 1024  # far above any real attribute (names, matrices, stamps)
@@ -40,29 +43,50 @@ _DATA_TOPS = (L.GROUP_IMAGES, L.GROUP_POINTCLOUDS, L.GROUP_INTRINSICS)
 _TF_TOPS = (L.GROUP_TF, L.GROUP_TF_STATIC)
 
 
-def _attribute_problem(obj: h5py.HLObject) -> str | None:
-    """Too large an attribute (variable-length strings measured by their text), or a
-    ``frame_id`` that is not a string."""
-    for name in obj.attrs:
-        aid = obj.attrs.get_id(name)
-        size = int(aid.get_storage_size())
-        is_text = h5py.check_string_dtype(aid.dtype) is not None
-        if is_text or aid.dtype.kind == "O":
-            value = obj.attrs[name]
+def _is_text(value: object) -> bool:
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind in "OSU"
+    return isinstance(value, str | bytes)
+
+
+def _attribute_problem(where: str, attrs: Attributes) -> str | None:
+    """Too large an attribute (variable-length strings measured by their text), an unreadable
+    one, a ``frame_id`` that is not a string, or stamps that are not integers (``attrs``:
+    those of ``where``, as h5py returns them)."""
+    for name, read in attrs.items():
+        if read.error:
+            return f"attribute {name!r} on {where} does not read: {read.error}"
+        value, size = read.value, read.storage_size
+        is_text = _is_text(value)
+        if is_text:
             items = value.ravel().tolist() if isinstance(value, np.ndarray) else [value]
             size = max(size, sum(len(v) for v in items if isinstance(v, str | bytes)))
         if size > MAX_ATTRIBUTE_BYTES:
             return (
-                f"attribute {name!r} on {obj.name} holds {size} bytes "
+                f"attribute {name!r} on {where} holds {size} bytes "
                 f"(limit {MAX_ATTRIBUTE_BYTES})"
             )
-        if name == L.ATTR_FRAME_ID and not (is_text or aid.dtype.kind == "S"):
-            return f"attribute {name!r} on {obj.name} is not a string ({aid.dtype})"
-        if name in (L.ATTR_STAMP_SECONDS, L.ATTR_STAMP_NANOS) and (
-            aid.dtype.kind not in "iu" or aid.shape not in ((), (1,))
+        if name == L.ATTR_FRAME_ID and not is_text:
+            return f"attribute {name!r} on {where} is not a string ({_kind(value)})"
+        if name in (L.ATTR_STAMP_SECONDS, L.ATTR_STAMP_NANOS) and not (
+            isinstance(value, np.integer)
+            or (isinstance(value, np.ndarray) and value.dtype.kind in "iu" and value.size == 1
+                and value.ndim == 1)
         ):
-            return f"attribute {name!r} on {obj.name} is not an integer ({aid.dtype} {aid.shape})"
+            return f"attribute {name!r} on {where} is not an integer ({_kind(value)})"
     return None
+
+
+def _kind(value: object) -> str:
+    """What an attribute value is, for a message: its dtype and shape, or its Python type."""
+    if isinstance(value, np.ndarray | np.generic):
+        return f"{value.dtype} {value.shape}"
+    return type(value).__name__
+
+
+def _group_problem(top: str, obj: h5py.HLObject, attrs: Attributes) -> str | None:
+    """The upload's checks of one data or tf group beside ``ProjectReader.verify``'s."""
+    return _attribute_problem(obj.name, attrs) or _dataset_problem(obj, top)
 
 
 def _dataset_problem(obj: h5py.HLObject, top: str) -> str | None:
@@ -96,7 +120,7 @@ def check_upload(
         summary = reader.index_tables()
         f = reader._f  # read-only structural walk beside the reader
         with H5_LOCK:
-            problem = _attribute_problem(f)
+            problem = _attribute_problem(f.name, read_attributes(f, MAX_ATTRIBUTE_BYTES))
         if problem:
             raise LayoutError(problem)
         present: dict[str, set[str]] = {}
@@ -135,11 +159,9 @@ def check_upload(
             data = [g for g in groups if g[0] not in _TF_TOPS]
             groups = tf + random.Random(seed).sample(data, max(0, max_deep - len(tf)))
         for top, name in groups:
-            problem = reader.verify(top, name)
-            if problem is None:
-                with H5_LOCK:
-                    obj = f[top][name]
-                    problem = _attribute_problem(obj) or _dataset_problem(obj, top)
+            problem = reader.verify(
+                top, name, inspect=_group_problem, max_attribute_bytes=MAX_ATTRIBUTE_BYTES
+            )
             if problem:
                 raise LayoutError(problem)
     return summary
