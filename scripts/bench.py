@@ -198,9 +198,11 @@ def summary_text(folder: Path, info: dict[str, Any], quick: bool, link_prefix: s
         when = runs.get(name, {})
         if when:
             mode = " --quick" if when.get("quick") else ""
+            if when.get("only", when.get("workdir")):  # older records: --only went with it
+                mode += f" --only {name}"
             where = ""
             if when.get("workdir"):
-                mode += f" --only {name} --workdir {when['workdir']}"
+                mode += f" --workdir {when['workdir']}"
                 where = f", outputs in {when['workdir']}" + (
                     " (tmpfs: no disk below)" if str(when["workdir"]).startswith("/dev/shm")
                     else "")
@@ -298,6 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         elapsed = time.perf_counter() - t0
         runs[name] = {"at": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
                       "seconds": round(elapsed, 1), "quick": args.quick,
+                      "only": bool(args.only),
                       "workdir": str(args.workdir) if args.workdir else None}
         print(f"[{name}] {elapsed:.1f} s", flush=True)
     seconds = time.perf_counter() - started

@@ -6,6 +6,7 @@ No timing is asserted: the smoke run checks that every experiment ran and wrote 
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -115,3 +116,22 @@ def test_live_rate_without_drops_counts_only_when_the_publisher_kept_pace() -> N
     assert bench_live._verdict({"ok": True, "paced": True}) == "yes"
     assert bench_live._verdict({"ok": True, "paced": False}) == "no drops, publisher behind"
     assert bench_live._verdict({"ok": False, "paced": True}) == "no"
+
+
+def test_summary_header_names_the_command_each_experiment_ran_with(tmp_path: Path) -> None:
+    (tmp_path / "handoff.md").write_text("### handoff table\n")
+    (tmp_path / "conversion.md").write_text("### conversion table\n")
+    (tmp_path / "server_load.md").write_text("### load table\n")
+    runs = {
+        "handoff": {"at": "T1", "seconds": 60.0, "quick": False, "only": True, "workdir": None},
+        "convert": {"at": "T2", "seconds": 120.0, "quick": False, "only": False,
+                    "workdir": None},
+        "server": {"at": "T3", "seconds": 6.0, "quick": True, "only": True,
+                   "workdir": "/dev/shm"},
+    }
+    (tmp_path / "runs.json").write_text(json.dumps(runs))
+    text = bench.summary_text(tmp_path, bench.machine_info(), quick=False)
+    assert "*handoff: run T1, 1.0 min (`python scripts/bench.py --only handoff`)*" in text
+    assert "*convert: run T2, 2.0 min (`python scripts/bench.py`)*" in text
+    assert ("*server: run T3, 0.1 min (`python scripts/bench.py --quick --only server "
+            "--workdir /dev/shm`), outputs in /dev/shm (tmpfs: no disk below)*") in text
