@@ -197,6 +197,9 @@ _BEHIND_MIN: int = 64 << 10  # raw datasets from this size on are written behind
 _BEHIND_DEPTH: Final = 2  # payloads being written behind at most (the one before waits)
 _BEHIND_PIECE: Final = 1 << 62  # bytes per buffered pwrite there: all (see _raw_dataset)
 _SIEVE_BYTES: Final = 1  # the file's data sieve buffer (see _raw_dataset)
+# buffered payloads written behind by the C library's AIO thread (recorder.writebehind), not
+# a Python thread; False: the Python thread (scripts/bench_fig4.py --ab-behind compares them)
+_BEHIND_AIO: bool = True
 
 
 @dataclass(slots=True)
@@ -865,7 +868,8 @@ class ProjectWriter:
                 os.close(own)
                 os.close(null)
                 raise WriterError(str(err)) from err
-        return _Behind(self._fd, own, null, WriteBehind(_BEHIND_DEPTH, _BEHIND_PIECE, writers),
+        return _Behind(self._fd, own, null, WriteBehind(_BEHIND_DEPTH, _BEHIND_PIECE, writers,
+                                                         _BEHIND_AIO),
                        writers)  # fmt: skip
 
     @property

@@ -1,23 +1,37 @@
-"""One background thread that writes raw bytes into space already allocated in a file.
+"""Raw bytes written into space already allocated in a file, behind the caller.
 
-The writer creates a message's HDF5 metadata (libhdf5 through ctypes, which releases the GIL)
-while the raw bytes of the previous message go out with ``os.pwrite`` (which releases it
-too), so on two cores the two overlap. At most ``depth`` writes are outstanding: the writer
-calls :meth:`WriteBehind.make_room` before it submits the next one and :meth:`drain` before
-every flush and close, so a write call has done its work by the time the file is flushed.
-A failed write is raised, as an OSError, by the next :meth:`make_room` / :meth:`drain`
-(the writer maps it like a failed libhdf5 write). Only immutable buffers may be submitted
-(the caller may reuse a mutable one as soon as its write call returns).
+The writer creates a message's HDF5 metadata (libhdf5 through ctypes, keeping the GIL) while
+the raw bytes of the previous message go out. At most ``depth`` writes are outstanding: the
+writer calls :meth:`WriteBehind.make_room` before it submits the next one and :meth:`drain`
+before every flush and close, so a write call has done its work by the time the file is
+flushed. A failed write is raised, as an OSError, by the next :meth:`make_room` /
+:meth:`drain` (the writer maps it like a failed libhdf5 write). Only immutable buffers may be
+submitted (the caller may reuse a mutable one as soon as its write call returns).
+
+Who writes: buffered payloads go to the C library's POSIX AIO (glibc's ``aio_write``: one
+helper thread per file descriptor doing one ``pwrite`` per request, in C). That thread never
+needs the GIL, so a payload starts the moment it is submitted and the next one the moment
+the previous one ends, however long the caller keeps the GIL in its metadata calls. A Python
+thread (the fallback without glibc AIO, and for direct I/O) needs the GIL after every write
+to take the next job, and the caller releases it only when it waits: measured on /dev/shm
+(2 vCPUs, the other core idle), that thread sat idle 0.3-0.5 ms between payloads in 10-15 %
+of the gaps (600 KiB), ~1/3 of the elapsed time. Direct I/O (:mod:`recorder.directio`) keeps
+the Python threads.
 """
 
 from __future__ import annotations
 
+import collections
+import ctypes
+import ctypes.util
 import errno
 import os
 import queue
 import threading
 from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 _Job = tuple[int, Any, int, int] | None  # (fd, buffer, offset, piece); None ends the thread
 
@@ -34,12 +48,64 @@ def pwrite_full(fd: int, data: Any, offset: int, piece: int = 1 << 62) -> None:
         offset += n
 
 
+class _Aiocb(ctypes.Structure):
+    """glibc's ``struct aiocb`` on 64-bit Linux (168 bytes; checked against <aio.h>)."""
+
+    _fields_ = [
+        ("fildes", ctypes.c_int),
+        ("lio_opcode", ctypes.c_int),
+        ("reqprio", ctypes.c_int),
+        ("_pad0", ctypes.c_int),
+        ("buf", ctypes.c_void_p),
+        ("nbytes", ctypes.c_size_t),
+        ("sigev_value", ctypes.c_void_p),  # struct sigevent (64 bytes) from here
+        ("sigev_signo", ctypes.c_int),
+        ("sigev_notify", ctypes.c_int),
+        ("_sigev_rest", ctypes.c_byte * 48),
+        ("_next_prio", ctypes.c_void_p),  # glibc's own members from here
+        ("_abs_prio", ctypes.c_int),
+        ("_policy", ctypes.c_int),
+        ("_error_code", ctypes.c_int),
+        ("_pad1", ctypes.c_int),
+        ("_return_value", ctypes.c_ssize_t),
+        ("offset", ctypes.c_int64),
+        ("_reserved", ctypes.c_byte * 32),
+    ]
+
+
+_SIGEV_NONE = 1
+
+
+def _find_aio() -> tuple[Any, Any] | None:
+    """(PyDLL, CDLL) handles of the C library with POSIX AIO (glibc >= 2.34: libc itself),
+    or None (not Linux x86-64/aarch64 glibc, or the functions are missing)."""
+    if ctypes.sizeof(_Aiocb) != 168 or ctypes.sizeof(ctypes.c_void_p) != 8:
+        return None
+    for name in (ctypes.util.find_library("c"), ctypes.util.find_library("rt")):
+        if not name:
+            continue
+        try:
+            cdll, pydll = ctypes.CDLL(name, use_errno=True), ctypes.PyDLL(name, use_errno=True)
+            for lib in (cdll, pydll):
+                for fn in (lib.aio_write, lib.aio_error, lib.aio_return, lib.aio_suspend):
+                    fn.restype = ctypes.c_ssize_t if fn is lib.aio_return else ctypes.c_int
+                    fn.argtypes = [ctypes.c_void_p] if fn is not lib.aio_suspend else [
+                        ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
+        except (OSError, AttributeError):
+            continue
+        return pydll, cdll
+    return None
+
+
+_AIO = _find_aio()
+
+
 class WriteBehind:
     """Positional writes done by daemon threads (one, in order, unless several direct
     writers are given), ``depth`` at most pending."""
 
-    def __init__(self, depth: int = 1, piece: int = 1 << 62, direct: Sequence[Any] = ()
-                 ) -> None:
+    def __init__(self, depth: int = 1, piece: int = 1 << 62, direct: Sequence[Any] = (),
+                 aio: bool = True) -> None:
         """``direct``: :class:`recorder.directio.DirectWriter` s, one per thread, that write
         the payloads (their ``write(data, offset, piece)``) instead of a plain ``pwrite`` on
         the job's fd; with more than one, that many payloads are written at once (a direct
@@ -52,9 +118,21 @@ class WriteBehind:
         self._pending = 0
         self._error: BaseException | None = None
         self._threads: list[threading.Thread] = []
+        self._aio = _AIO if aio and not direct else None
+        # requests handed to the C library: (control block, the bytes, fd, offset)
+        self._inflight: collections.deque[tuple[_Aiocb, memoryview, int, int]] = (
+            collections.deque())
+
+    @property
+    def uses_aio(self) -> bool:
+        """Whether the payloads are written by the C library's AIO thread."""
+        return self._aio is not None
 
     def submit(self, fd: int, data: Any, offset: int) -> None:
         """Queue ``data`` to be written at ``offset`` (call :meth:`make_room` first)."""
+        if self._aio is not None:
+            self._submit_aio(fd, data, offset)
+            return
         if not self._threads:
             self._threads = [threading.Thread(target=self._run, args=(d,), daemon=True,
                                               name="sensorvault-rawdata")
@@ -74,6 +152,8 @@ class WriteBehind:
         self._wait_until(0)
 
     def _wait_until(self, most: int) -> None:
+        while len(self._inflight) > most:
+            self._finish_aio()
         while self._pending > most:
             self._collect()
         if self._error is not None:
@@ -83,6 +163,8 @@ class WriteBehind:
     def close(self) -> None:
         """Wait for pending writes (errors dropped: the caller is abandoning the file) and
         end the thread."""
+        while self._inflight:
+            self._finish_aio()
         while self._pending:
             self._collect()
         self._error = None
@@ -92,11 +174,55 @@ class WriteBehind:
             t.join()
         self._threads = []
 
+    def _submit_aio(self, fd: int, data: Any, offset: int) -> None:
+        assert self._aio is not None
+        view = memoryview(data).cast("B")
+        if not view.nbytes:
+            return
+        cb = _Aiocb()
+        cb.fildes = fd
+        cb.buf = np.frombuffer(view, np.uint8).ctypes.data
+        cb.nbytes = view.nbytes
+        cb.offset = offset
+        cb.sigev_notify = _SIGEV_NONE
+        if self._aio[0].aio_write(ctypes.byref(cb)) == 0:
+            self._inflight.append((cb, view, fd, offset))  # both kept until it is done
+            return
+        try:  # no thread or memory for a request (EAGAIN): written here, now
+            pwrite_full(fd, view, offset)
+        except OSError as err:
+            self._keep(err)
+
+    def _finish_aio(self) -> None:
+        """Wait for the oldest request; write what a short write left here; keep the first
+        error."""
+        assert self._aio is not None
+        pydll, cdll = self._aio
+        cb, view, fd, offset = self._inflight[0]
+        ref = ctypes.byref(cb)
+        if (err := pydll.aio_error(ref)) == errno.EINPROGRESS:
+            wait = (ctypes.c_void_p * 1)(ctypes.addressof(cb))
+            while (err := pydll.aio_error(ref)) == errno.EINPROGRESS:
+                cdll.aio_suspend(wait, 1, None)  # the GIL released; EINTR: ask again
+        done = pydll.aio_return(ref)
+        self._inflight.popleft()
+        try:
+            if err:
+                raise OSError(err, os.strerror(err))
+            if done < view.nbytes:
+                pwrite_full(fd, view[done:], offset + done)
+        except OSError as e:
+            self._keep(e)
+
+    def _keep(self, err: BaseException) -> None:
+        if self._error is None:
+            self._error = err
+
     def _collect(self) -> None:
         err = self._done.get()
         self._pending -= 1
-        if err is not None and self._error is None:
-            self._error = err
+        if err is not None:
+            self._keep(err)
 
     def _run(self, direct: Any) -> None:
         jobs, done = self._jobs, self._done

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from bench_report import Plot, Series, Spread, Table, markdown, save_table
 
-from recorder import layout
+from recorder import h5writer, layout
 from recorder.fsync import fsync_path
 from recorder.h5writer import ProjectWriter
 from recorder.model import Header, Image
@@ -161,11 +161,19 @@ def rosbags_mcap(folder: Path, msgs: Messages, _: list[Image]) -> tuple[float, f
     return busy, clock() - t_run
 
 
-def _ours(pack_below: int | None) -> Writer:
-    """Our writer; ``pack_below`` None = its default (the one record and import use)."""
+def _ours(pack_below: int | None, aio: bool = True) -> Writer:
+    """Our writer; ``pack_below`` None = its default (the one record and import use);
+    ``aio`` False: payloads written behind by a Python thread (A/B of ``--ab-behind``)."""
     kw: dict[str, Any] = {} if pack_below is None else {"pack_below": pack_below}
 
     def run(folder: Path, _: Messages, images: list[Image]) -> tuple[float, float]:
+        h5writer._BEHIND_AIO = aio
+        try:
+            return _run(folder, images)
+        finally:
+            h5writer._BEHIND_AIO = True
+
+    def _run(folder: Path, images: list[Image]) -> tuple[float, float]:
         clock = time.perf_counter
         t_run = clock()
         pid = str(uuid_mod.uuid4())
@@ -192,6 +200,8 @@ WRITERS: dict[str, Writer] = {
     "ours SEEREP only": _ours(0),
 }
 OURS = ("ours", "ours SEEREP only")
+# --ab-behind: ours with the Python write-behind thread (before 2026-12-15 06:00), beside ours
+AB_BEHIND: dict[str, Writer] = {"ours thread behind": _ours(None, aio=False)}
 
 
 def size_label(size: int) -> str:
@@ -229,7 +239,7 @@ def run(
                    for n in chosen}
             log(f"  fig4 {size_label(size):>7}: " + "  ".join(
                 f"{n} {v:.2f}" for n, v in med.items()) + " GiB/s")
-            for name in (n for n in OURS if n in chosen and "write()" in chosen):
+            for name in (n for n in (*OURS, *AB_BEHIND) if n in chosen and "write()" in chosen):
                 # per interleaved run: the same run's write() beside it (less drift than
                 # the ratio of the medians on a machine whose load changes)
                 per_run = Spread.of([w / o for o, w in zip(write_s[(size, name)],
@@ -358,14 +368,20 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"writers, comma separated (all: {', '.join(WRITERS)})")
     p.add_argument("--dir", type=Path, default=None, help="work directory (temp files)")
     p.add_argument("--out", type=Path, default=None, help="also save CSV + markdown here")
+    p.add_argument("--ab-behind", action="store_true",
+                   help="add 'ours thread behind' (payloads written behind by a Python "
+                        "thread instead of the C library's AIO thread), interleaved")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.writers.split(",") if n.strip()]
-    unknown = [n for n in names if n not in WRITERS]
+    known = {**WRITERS, **AB_BEHIND}
+    if args.ab_behind:
+        names += [n for n in AB_BEHIND if n not in names]
+    unknown = [n for n in names if n not in known]
     if unknown:
         p.error(f"unknown writer(s) {unknown}; known: {', '.join(WRITERS)}")
     sizes = tuple(_size_arg(t) for t in args.sizes.split(","))
     tables, _ = run(sizes=sizes, total=args.total, runs=args.runs, workdir=args.dir,
-                    writers={n: WRITERS[n] for n in names})
+                    writers={n: known[n] for n in names})
     for table in tables:
         print(f"\n### {table.title}\n\n{markdown(table)}")
         if args.out is not None:

@@ -53,10 +53,10 @@ def _behind_threads() -> list[threading.Thread]:
     return [t for t in threading.enumerate() if t.name == "sensorvault-rawdata"]
 
 
-def _new(tmp_path: Path) -> W.ProjectWriter:
+def _new(tmp_path: Path, direct_io: bool | None = None) -> W.ProjectWriter:
     path = tmp_path / f"{uuid.uuid4()}.h5"
     return W.ProjectWriter(path, project_uuid=path.stem, name="b", frame_id="map",
-                           pack_below=0)  # fmt: skip
+                           pack_below=0, direct_io=direct_io)  # fmt: skip
 
 
 def test_the_crash_writer_payload_is_written_behind() -> None:
@@ -125,8 +125,13 @@ def test_kill9_while_writing_behind_keeps_every_flushed_message(
     h5tools_ok(path)
 
 
-def test_payloads_written_behind_are_in_the_file_after_flush(tmp_path: Path) -> None:
-    w = _new(tmp_path)
+@pytest.mark.parametrize("direct_io", [None, False])  # None: direct I/O where it helps
+def test_payloads_written_behind_are_in_the_file_after_flush(tmp_path: Path,
+                                                             direct_io: bool | None) -> None:
+    w = _new(tmp_path, direct_io)
+    assert w._behind is not None
+    # buffered payloads go to the C library's AIO thread, direct ones to Python threads
+    assert w._behind.queue.uses_aio == (not w.direct_io)
     rng = np.random.default_rng(3)
     sizes = [SIZE + 1, 3 * SIZE + 7, 256 << 10, (4 << 20) + 3, SIZE]
     datas = [rng.integers(0, 256, n, dtype=np.uint8).tobytes() for n in sizes]
@@ -213,3 +218,26 @@ def test_a_large_point_cloud_is_written_behind_like_an_image(tmp_path: Path) -> 
     with h5py.File(w.path, "r") as f:
         assert f[L.GROUP_POINTCLOUDS][pc.uuid][L.DATASET_POINTS][()].tobytes() == pc.data
         assert f[L.GROUP_IMAGES][img.uuid][L.DATASET_RAWDATA][()].tobytes() == img.data
+
+
+def test_a_failed_aio_write_behind_is_raised_by_the_next_call_and_the_flush_is_kept(
+    tmp_path: Path,
+) -> None:
+    w = _new(tmp_path, direct_io=False)
+    assert w._behind is not None and w._behind.queue.uses_aio
+    kept = _image(0, b"k" * SIZE)
+    w.write_image(kept)
+    w.flush()
+    full = os.open("/dev/full", os.O_WRONLY)
+    os.dup2(full, w._behind.own)  # the payloads' descriptor now refuses every write: ENOSPC
+    os.close(full)
+    w.write_image(_image(1, b"x" * SIZE))  # accepted; its bytes fail in the C library
+    with pytest.raises(DiskFullError, match="disk full"):  # once it waits for them
+        for i in range(2, 3 + W._BEHIND_DEPTH):
+            w.write_image(_image(i, b"y" * SIZE))
+    assert w.closed
+    w.close()
+    recover(w.path)
+    with ProjectReader(w.path) as r:
+        assert r.image_uuids() == [kept.uuid]
+        assert bytes(r.read_image(kept.uuid).data) == kept.data

@@ -1,0 +1,143 @@
+"""recorder.writebehind on its own: payloads land at their offsets, make_room / drain wait for
+them, and a failed write is raised by the next wait; both with the C library's AIO thread
+(buffered payloads, the default) and with the Python thread (``aio=False``)."""
+
+from __future__ import annotations
+
+import errno
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recorder import writebehind
+from recorder.writebehind import WriteBehind
+
+MODES = [True, False]  # aio
+
+
+@pytest.fixture
+def fd(tmp_path: Path) -> Iterator[int]:
+    f = os.open(tmp_path / "out.bin", os.O_RDWR | os.O_CREAT | os.O_TRUNC)
+    yield f
+    os.close(f)
+
+
+def test_glibc_aio_is_found_here() -> None:
+    # the benchmark machine and CI run glibc >= 2.34 (aio_* in libc.so.6)
+    assert writebehind._AIO is not None
+    assert WriteBehind().uses_aio and not WriteBehind(aio=False).uses_aio
+
+
+@pytest.mark.parametrize("aio", MODES)
+def test_payloads_land_at_their_offsets(fd: int, aio: bool) -> None:
+    rng = np.random.default_rng(5)
+    wb = WriteBehind(2, aio=aio)
+    payloads: list[tuple[int, bytes | np.ndarray]] = []
+    offset = 0
+    for n in (1, 4096, 100_001, 0, 5 << 20, 3):
+        data = rng.integers(0, 256, n, dtype=np.uint8)
+        payloads.append((offset, data.tobytes() if n % 2 else data))  # bytes and arrays
+        offset += n + 17  # gaps between them, as the metadata leaves
+    for off, data in reversed(payloads):  # not in file order
+        wb.make_room()
+        wb.submit(fd, data, off)
+    wb.drain()
+    for off, written in payloads:
+        want = bytes(written)
+        assert os.pread(fd, len(want), off) == want
+    assert os.fstat(fd).st_size == payloads[-1][0] + 3
+    wb.close()
+
+
+@pytest.mark.parametrize("aio", MODES)
+def test_make_room_returns_once_the_older_payload_is_written(fd: int, aio: bool) -> None:
+    wb = WriteBehind(1, aio=aio)
+    for i in range(20):
+        data = bytes([i]) * (1 << 20)
+        wb.make_room()
+        if i:  # depth 1: the one before is in the file now
+            assert os.pread(fd, 1 << 20, (i - 1) << 20) == bytes([i - 1]) * (1 << 20)
+        wb.submit(fd, data, i << 20)
+    wb.close()  # waits for the last one
+    assert os.pread(fd, 1 << 20, 19 << 20) == bytes([19]) * (1 << 20)
+
+
+@pytest.mark.parametrize("aio", MODES)
+def test_a_failed_write_is_raised_once_by_the_next_wait(aio: bool) -> None:
+    full = os.open("/dev/full", os.O_WRONLY)  # every write: ENOSPC
+    try:
+        wb = WriteBehind(2, aio=aio)
+        wb.submit(full, b"x" * 70_000, 0)  # accepted: the error comes later
+        wb.submit(full, b"y" * 10, 0)
+        for wait in (wb.make_room, wb.drain):  # the first failure, then the second
+            with pytest.raises(OSError) as info:
+                wait()
+            assert info.value.errno == errno.ENOSPC
+        wb.drain()  # nothing pending, nothing raised again
+        wb.close()
+    finally:
+        os.close(full)
+
+
+@pytest.mark.parametrize("aio", MODES)
+def test_a_write_to_a_read_only_descriptor_is_raised_by_drain(tmp_path: Path, aio: bool
+                                                              ) -> None:
+    path = tmp_path / "ro.bin"
+    path.write_bytes(b"")
+    ro = os.open(path, os.O_RDONLY)
+    try:
+        wb = WriteBehind(2, aio=aio)
+        wb.submit(ro, b"z" * 100, 0)
+        with pytest.raises(OSError) as info:
+            wb.drain()
+        assert info.value.errno == errno.EBADF
+        wb.close()
+    finally:
+        os.close(ro)
+    assert path.read_bytes() == b""
+
+
+@pytest.mark.parametrize("aio", MODES)
+def test_close_waits_and_drops_errors(fd: int, aio: bool) -> None:
+    full = os.open("/dev/full", os.O_WRONLY)
+    try:
+        wb = WriteBehind(2, aio=aio)
+        wb.submit(full, b"x" * 10, 0)
+        wb.submit(fd, b"k" * 3_000_000, 5)
+        wb.close()  # no error raised: the caller is abandoning the file
+    finally:
+        os.close(full)
+    assert os.pread(fd, 3_000_000, 5) == b"k" * 3_000_000
+
+
+class _Refusing:
+    """Stands in for the C library: every aio_write refused (as EAGAIN would be)."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def aio_write(self, _cb: object) -> int:
+        self.calls += 1
+        return -1
+
+
+def test_a_request_the_c_library_refuses_is_written_by_the_caller(fd: int) -> None:
+    wb = WriteBehind(2)
+    assert writebehind._AIO is not None
+    refusing = _Refusing()
+    wb._aio = (refusing, writebehind._AIO[1])
+    wb.submit(fd, b"r" * 200_000, 10)
+    assert refusing.calls == 1
+    assert os.pread(fd, 200_000, 10) == b"r" * 200_000  # before any wait
+    full = os.open("/dev/full", os.O_WRONLY)
+    try:
+        wb.submit(full, b"f", 0)  # written here too: its error is raised by the next wait
+    finally:
+        os.close(full)
+    with pytest.raises(OSError) as info:
+        wb.make_room()
+    assert info.value.errno == errno.ENOSPC
+    wb.close()
