@@ -26,10 +26,12 @@ import ctypes
 import ctypes.util
 import errno
 import os
+import platform
 import queue
+import sys
 import threading
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Iterator, Sequence
+from typing import Any, Final
 
 import numpy as np
 
@@ -76,27 +78,42 @@ class _Aiocb(ctypes.Structure):
 _SIGEV_NONE = 1
 
 
+def _library_names() -> Iterator[str]:
+    yield "libc.so.6"  # first: find_library runs ldconfig (subprocesses)
+    for lib in ("c", "rt"):
+        if (found := ctypes.util.find_library(lib)) is not None:
+            yield found
+
+
 def _find_aio() -> tuple[Any, Any] | None:
-    """(PyDLL, CDLL) handles of the C library with POSIX AIO (glibc >= 2.34: libc itself),
-    or None (not Linux x86-64/aarch64 glibc, or the functions are missing)."""
-    if ctypes.sizeof(_Aiocb) != 168 or ctypes.sizeof(ctypes.c_void_p) != 8:
+    """(PyDLL, CDLL) handles of glibc's POSIX AIO (glibc >= 2.34: in libc itself, before in
+    librt), or None: not glibc on a 64-bit Linux (where :class:`_Aiocb` is its layout)."""
+    try:
+        glibc = os.confstr("CS_GNU_LIBC_VERSION") or ""
+    except (ValueError, OSError):
+        glibc = ""
+    if not (sys.platform == "linux" and glibc.startswith("glibc")
+            and platform.machine() in ("x86_64", "aarch64")):
         return None
-    for name in (ctypes.util.find_library("c"), ctypes.util.find_library("rt")):
-        if not name:
-            continue
+    for name in _library_names():
         try:
-            cdll, pydll = ctypes.CDLL(name, use_errno=True), ctypes.PyDLL(name, use_errno=True)
-            for lib in (cdll, pydll):
-                for fn in (lib.aio_write, lib.aio_error, lib.aio_return, lib.aio_suspend):
-                    fn.restype = ctypes.c_ssize_t if fn is lib.aio_return else ctypes.c_int
-                    fn.argtypes = [ctypes.c_void_p] if fn is not lib.aio_suspend else [
-                        ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]
+            libs = ctypes.PyDLL(name, use_errno=True), ctypes.CDLL(name, use_errno=True)
+            for lib in libs:
+                for fname, res, args in _AIO_FUNCTIONS:
+                    fn = getattr(lib, fname)
+                    fn.restype, fn.argtypes = res, args
         except (OSError, AttributeError):
             continue
-        return pydll, cdll
+        return libs
     return None
 
 
+_AIO_FUNCTIONS: Final = (
+    ("aio_write", ctypes.c_int, [ctypes.c_void_p]),
+    ("aio_error", ctypes.c_int, [ctypes.c_void_p]),
+    ("aio_return", ctypes.c_ssize_t, [ctypes.c_void_p]),
+    ("aio_suspend", ctypes.c_int, [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]),
+)
 _AIO = _find_aio()
 
 
