@@ -246,9 +246,10 @@ def _raw_dataset(gid: Any, name: str, data: np.ndarray, behind: _Behind | None =
     would put the group's symbol-table node, allocated when ``rawdata`` is linked into the
     group, behind them). With ``behind``, an immutable payload of ``_BEHIND_MIN`` bytes or
     more is written behind: H5Dwrite writes its first byte only (allocating the same space
-    at the same point), and the whole payload goes out with pwrite on the write-behind
-    thread while the caller creates the next message's metadata (pwrite releases the GIL;
-    the metadata calls keep it, ``recorder.h5capi``). Up to ``_BEHIND_DEPTH`` payloads are
+    at the same point), and the whole payload goes out with one pwrite behind the caller
+    while it creates the next message's metadata (the metadata calls keep the GIL,
+    ``recorder.h5capi``; buffered payloads are written by glibc's AIO thread, which never
+    needs the GIL, see ``recorder.writebehind``). Up to ``_BEHIND_DEPTH`` payloads are
     pending (the writer waits for the older ones first; every flush waits for all). That
     first byte sits in the file's 1-byte sieve buffer (``_SIEVE_BYTES``; with libhdf5's
     default of 64 KiB closing would write 64 KiB of the byte and zeros) and is written to
