@@ -191,6 +191,12 @@ class WriteBehind:
             t.join()
         self._threads = []
 
+    def __del__(self) -> None:
+        # the C library writes each request's result into its control block when it ends:
+        # those blocks must outlive the requests, also when a caller never calls close
+        while getattr(self, "_inflight", None):
+            self._finish_aio()
+
     def _submit_aio(self, fd: int, data: Any, offset: int) -> None:
         assert self._aio is not None
         view = memoryview(data).cast("B")

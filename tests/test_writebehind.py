@@ -141,3 +141,13 @@ def test_a_request_the_c_library_refuses_is_written_by_the_caller(fd: int) -> No
         wb.make_room()
     assert info.value.errno == errno.ENOSPC
     wb.close()
+
+
+def test_a_dropped_write_behind_waits_for_its_requests(fd: int) -> None:
+    # the C library writes each request's result into its control block when it is done,
+    # so a WriteBehind dropped without close waits for them first
+    wb = WriteBehind(2)
+    wb.submit(fd, b"d" * (8 << 20), 0)
+    wb.submit(fd, b"e" * (8 << 20), 8 << 20)
+    del wb
+    assert os.pread(fd, 16 << 20, 0) == b"d" * (8 << 20) + b"e" * (8 << 20)
