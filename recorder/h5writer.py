@@ -53,7 +53,7 @@ import h5py
 import numpy as np
 from h5py import h5a, h5d, h5f, h5g, h5p, h5s, h5t
 
-from recorder import directio, writebehind
+from recorder import directio
 from recorder import h5capi as C
 from recorder import layout as L
 from recorder.errors import DiskFullError, LayoutError, WriterError
@@ -195,10 +195,6 @@ _N_IS_DENSE: Final = L.ATTR_IS_DENSE.encode()
 
 _BEHIND_MIN: int = 64 << 10  # raw datasets from this size on are written behind (below)
 _BEHIND_DEPTH: Final = 2  # payloads being written behind at most (the one before waits)
-# ... when glibc's AIO thread writes them: one more queued absorbs the writer's scheduling
-# jitter (/dev/shm, the other core busy: 0.49 / 0.56 x write() at 600 KiB / 1 MiB, 0.45 /
-# 0.55 with 2; quiet: equal)
-_BEHIND_DEPTH_AIO: Final = 3
 _BEHIND_PIECE: Final = 1 << 62  # bytes per buffered pwrite there: all (see _raw_dataset)
 _SIEVE_BYTES: Final = 1  # the file's data sieve buffer (see _raw_dataset)
 # buffered payloads written behind by the C library's AIO thread (recorder.writebehind), not
@@ -254,8 +250,7 @@ def _raw_dataset(gid: Any, name: str, data: np.ndarray, behind: _Behind | None =
     while it creates the next message's metadata (the metadata calls keep the GIL,
     ``recorder.h5capi``; buffered payloads are written by glibc's AIO thread, which never
     needs the GIL, see ``recorder.writebehind``). Up to ``_BEHIND_DEPTH`` payloads are
-    pending (``_BEHIND_DEPTH_AIO`` for the AIO thread; the writer waits for the older ones
-    first; every flush waits for all). That
+    pending (the writer waits for the older ones first; every flush waits for all). That
     first byte sits in the file's 1-byte sieve buffer (``_SIEVE_BYTES``; with libhdf5's
     default of 64 KiB closing would write 64 KiB of the byte and zeros) and is written to
     /dev/null when the dataset is closed (:meth:`_Behind.close_allocated`: a write to the
@@ -874,10 +869,9 @@ class ProjectWriter:
                 os.close(own)
                 os.close(null)
                 raise WriterError(str(err)) from err
-        aio = _BEHIND_AIO and not writers and writebehind.HAVE_AIO
-        queue = WriteBehind(_BEHIND_DEPTH_AIO if aio else _BEHIND_DEPTH, _BEHIND_PIECE, writers,
-                            aio)
-        return _Behind(self._fd, own, null, queue, writers)
+        return _Behind(self._fd, own, null, WriteBehind(_BEHIND_DEPTH, _BEHIND_PIECE, writers,
+                                                         _BEHIND_AIO),
+                       writers)  # fmt: skip
 
     @property
     def direct_io(self) -> bool:

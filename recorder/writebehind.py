@@ -115,7 +115,6 @@ _AIO_FUNCTIONS: Final = (
     ("aio_suspend", ctypes.c_int, [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]),
 )
 _AIO = _find_aio()
-HAVE_AIO: Final = _AIO is not None  # WriteBehind writes buffered payloads with it
 
 
 class WriteBehind:

@@ -233,7 +233,7 @@ def test_a_failed_aio_write_behind_is_raised_by_the_next_call_and_the_flush_is_k
     os.close(full)
     w.write_image(_image(1, b"x" * SIZE))  # accepted; its bytes fail in the C library
     with pytest.raises(DiskFullError, match="disk full"):  # once it waits for them
-        for i in range(2, 3 + W._BEHIND_DEPTH_AIO):
+        for i in range(2, 3 + W._BEHIND_DEPTH):
             w.write_image(_image(i, b"y" * SIZE))
     assert w.closed
     w.close()
