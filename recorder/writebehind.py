@@ -13,10 +13,13 @@ helper thread per file descriptor doing one ``pwrite`` per request, in C). That 
 needs the GIL, so a payload starts the moment it is submitted and the next one the moment
 the previous one ends, however long the caller keeps the GIL in its metadata calls. A Python
 thread (the fallback without glibc AIO, and for direct I/O) needs the GIL after every write
-to take the next job, and the caller releases it only when it waits: measured on /dev/shm
-(2 vCPUs, the other core idle), that thread sat idle 0.3-0.5 ms between payloads in 10-15 %
-of the gaps (600 KiB), ~1/3 of the elapsed time. Direct I/O (:mod:`recorder.directio`) keeps
-the Python threads.
+to take the next job, and the caller releases it only when it waits: in a traced run on
+/dev/shm (600 KiB payloads) that thread sat idle 0.3-0.5 ms in over 10 % of the gaps between
+payloads, ~30 % of the elapsed time. Interleaved A/B there (``scripts/bench_fig4.py
+--ab-behind``), ours / write() per run with the other core idle: 600 KiB 0.92 (p25-p75
+0.81-0.96) with AIO vs 0.81 (0.74-0.85) with the Python thread, 1 MiB 0.97 vs 0.92; with
+another process busy on one core 0.45 vs 0.48 and 0.56 vs 0.56 (no overlap either way).
+Direct I/O (:mod:`recorder.directio`) keeps the Python threads.
 """
 
 from __future__ import annotations

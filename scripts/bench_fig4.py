@@ -316,11 +316,12 @@ def _tables(
         "unchanged, and the group's symbol-table node stays before the pixels), one pwrite "
         "of the whole payload by glibc's AIO thread (aio_write; C, so it never waits for the "
         "GIL between payloads) writes them while the next message's metadata is made (two "
-        "pending at most; flush and close wait for them). On 2 vCPUs "
-        "the overlap gains ~1.3x, not 2x: the two "
-        "threads hand the GIL back and forth and the copy into the page cache slows down "
-        "beside the metadata work, and with the other core busy it gains nothing; measured "
-        "on tmpfs at 600 KiB 0.72-0.83 x write(), at 1 MiB 0.53-0.92, at 4 MiB 0.82-1.0",
+        "pending at most; flush and close wait for them). The overlap needs the second "
+        "core: on /dev/shm with it idle ours / write() per run was 0.92 (p25-p75 0.81-0.96) "
+        "at 600 KiB and 0.97 (0.92-1.04) at 1 MiB (a Python write-behind thread, which "
+        "waits for the GIL between payloads: 0.81 and 0.92); with another process using "
+        "one core 0.45 and 0.56 (Python thread 0.48 and 0.56): our two threads then share "
+        "one core and the metadata (~130-200 us per message) adds to the copy",
         "write() here is one syscall copying into the page cache (~1.5-3.5 GiB/s, noisy on a "
         "shared machine); all ratios are of medians of the same interleaved run",
     ]
