@@ -1,23 +1,42 @@
-"""One background thread that writes raw bytes into space already allocated in a file.
+"""Raw bytes written into space already allocated in a file, behind the caller.
 
-The writer creates a message's HDF5 metadata (libhdf5 through ctypes, which releases the GIL)
-while the raw bytes of the previous message go out with ``os.pwrite`` (which releases it
-too), so on two cores the two overlap. At most ``depth`` writes are outstanding: the writer
-calls :meth:`WriteBehind.make_room` before it submits the next one and :meth:`drain` before
-every flush and close, so a write call has done its work by the time the file is flushed.
-A failed write is raised, as an OSError, by the next :meth:`make_room` / :meth:`drain`
-(the writer maps it like a failed libhdf5 write). Only immutable buffers may be submitted
-(the caller may reuse a mutable one as soon as its write call returns).
+The writer creates a message's HDF5 metadata (libhdf5 through ctypes, keeping the GIL) while
+the raw bytes of the previous message go out. At most ``depth`` writes are outstanding: the
+writer calls :meth:`WriteBehind.make_room` before it submits the next one and :meth:`drain`
+before every flush and close, so a write call has done its work by the time the file is
+flushed. A failed write is raised, as an OSError, by the next :meth:`make_room` /
+:meth:`drain` (the writer maps it like a failed libhdf5 write). Only immutable buffers may be
+submitted (the caller may reuse a mutable one as soon as its write call returns).
+
+Who writes: buffered payloads go to the C library's POSIX AIO (glibc's ``aio_write``: one
+helper thread per file descriptor doing one ``pwrite`` per request, in C). That thread never
+needs the GIL, so a payload starts the moment it is submitted and the next one the moment
+the previous one ends, however long the caller keeps the GIL in its metadata calls. A Python
+thread (the fallback without glibc AIO, and for direct I/O) needs the GIL after every write
+to take the next job, and the caller releases it only when it waits: in a traced run on
+/dev/shm (600 KiB payloads) that thread sat idle 0.3-0.5 ms in over 10 % of the gaps between
+payloads, ~30 % of the elapsed time. Interleaved A/B there (``scripts/bench_fig4.py
+--ab-behind``), ours / write() per run with the other core idle: 600 KiB 0.92 (p25-p75
+0.81-0.96) with AIO vs 0.81 (0.74-0.85) with the Python thread, 1 MiB 0.97 vs 0.92; with
+another process busy on one core 0.45 vs 0.48 and 0.56 vs 0.56 (no overlap either way).
+Direct I/O (:mod:`recorder.directio`) keeps the Python threads.
 """
 
 from __future__ import annotations
 
+import collections
+import ctypes
+import ctypes.util
 import errno
 import os
+import platform
 import queue
+import sys
 import threading
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Iterator, Sequence
+from typing import Any, Final
+
+import numpy as np
 
 _Job = tuple[int, Any, int, int] | None  # (fd, buffer, offset, piece); None ends the thread
 
@@ -34,12 +53,79 @@ def pwrite_full(fd: int, data: Any, offset: int, piece: int = 1 << 62) -> None:
         offset += n
 
 
+class _Aiocb(ctypes.Structure):
+    """glibc's ``struct aiocb`` on 64-bit Linux (168 bytes; checked against <aio.h>)."""
+
+    _fields_ = [
+        ("fildes", ctypes.c_int),
+        ("lio_opcode", ctypes.c_int),
+        ("reqprio", ctypes.c_int),
+        ("_pad0", ctypes.c_int),
+        ("buf", ctypes.c_void_p),
+        ("nbytes", ctypes.c_size_t),
+        ("sigev_value", ctypes.c_void_p),  # struct sigevent (64 bytes) from here
+        ("sigev_signo", ctypes.c_int),
+        ("sigev_notify", ctypes.c_int),
+        ("_sigev_rest", ctypes.c_byte * 48),
+        ("_next_prio", ctypes.c_void_p),  # glibc's own members from here
+        ("_abs_prio", ctypes.c_int),
+        ("_policy", ctypes.c_int),
+        ("_error_code", ctypes.c_int),
+        ("_pad1", ctypes.c_int),
+        ("_return_value", ctypes.c_ssize_t),
+        ("offset", ctypes.c_int64),
+        ("_reserved", ctypes.c_byte * 32),
+    ]
+
+
+_SIGEV_NONE = 1
+
+
+def _library_names() -> Iterator[str]:
+    yield "libc.so.6"  # first: find_library runs ldconfig (subprocesses)
+    for lib in ("c", "rt"):
+        if (found := ctypes.util.find_library(lib)) is not None:
+            yield found
+
+
+def _find_aio() -> tuple[Any, Any] | None:
+    """(PyDLL, CDLL) handles of glibc's POSIX AIO (glibc >= 2.34: in libc itself, before in
+    librt), or None: not glibc on a 64-bit Linux (where :class:`_Aiocb` is its layout)."""
+    try:
+        glibc = os.confstr("CS_GNU_LIBC_VERSION") or ""
+    except (ValueError, OSError):
+        glibc = ""
+    if not (sys.platform == "linux" and glibc.startswith("glibc")
+            and platform.machine() in ("x86_64", "aarch64")):
+        return None
+    for name in _library_names():
+        try:
+            libs = ctypes.PyDLL(name, use_errno=True), ctypes.CDLL(name, use_errno=True)
+            for lib in libs:
+                for fname, res, args in _AIO_FUNCTIONS:
+                    fn = getattr(lib, fname)
+                    fn.restype, fn.argtypes = res, args
+        except (OSError, AttributeError):
+            continue
+        return libs
+    return None
+
+
+_AIO_FUNCTIONS: Final = (
+    ("aio_write", ctypes.c_int, [ctypes.c_void_p]),
+    ("aio_error", ctypes.c_int, [ctypes.c_void_p]),
+    ("aio_return", ctypes.c_ssize_t, [ctypes.c_void_p]),
+    ("aio_suspend", ctypes.c_int, [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]),
+)
+_AIO = _find_aio()
+
+
 class WriteBehind:
     """Positional writes done by daemon threads (one, in order, unless several direct
     writers are given), ``depth`` at most pending."""
 
-    def __init__(self, depth: int = 1, piece: int = 1 << 62, direct: Sequence[Any] = ()
-                 ) -> None:
+    def __init__(self, depth: int = 1, piece: int = 1 << 62, direct: Sequence[Any] = (),
+                 aio: bool = True) -> None:
         """``direct``: :class:`recorder.directio.DirectWriter` s, one per thread, that write
         the payloads (their ``write(data, offset, piece)``) instead of a plain ``pwrite`` on
         the job's fd; with more than one, that many payloads are written at once (a direct
@@ -52,9 +138,21 @@ class WriteBehind:
         self._pending = 0
         self._error: BaseException | None = None
         self._threads: list[threading.Thread] = []
+        self._aio = _AIO if aio and not direct else None
+        # requests handed to the C library: (control block, the bytes, fd, offset)
+        self._inflight: collections.deque[tuple[_Aiocb, memoryview, int, int]] = (
+            collections.deque())
+
+    @property
+    def uses_aio(self) -> bool:
+        """Whether the payloads are written by the C library's AIO thread."""
+        return self._aio is not None
 
     def submit(self, fd: int, data: Any, offset: int) -> None:
         """Queue ``data`` to be written at ``offset`` (call :meth:`make_room` first)."""
+        if self._aio is not None:
+            self._submit_aio(fd, data, offset)
+            return
         if not self._threads:
             self._threads = [threading.Thread(target=self._run, args=(d,), daemon=True,
                                               name="sensorvault-rawdata")
@@ -74,6 +172,8 @@ class WriteBehind:
         self._wait_until(0)
 
     def _wait_until(self, most: int) -> None:
+        while len(self._inflight) > most:
+            self._finish_aio()
         while self._pending > most:
             self._collect()
         if self._error is not None:
@@ -83,6 +183,8 @@ class WriteBehind:
     def close(self) -> None:
         """Wait for pending writes (errors dropped: the caller is abandoning the file) and
         end the thread."""
+        while self._inflight:
+            self._finish_aio()
         while self._pending:
             self._collect()
         self._error = None
@@ -92,11 +194,61 @@ class WriteBehind:
             t.join()
         self._threads = []
 
+    def __del__(self) -> None:
+        # the C library writes each request's result into its control block when it ends:
+        # those blocks must outlive the requests, also when a caller never calls close
+        while getattr(self, "_inflight", None):
+            self._finish_aio()
+
+    def _submit_aio(self, fd: int, data: Any, offset: int) -> None:
+        assert self._aio is not None
+        view = memoryview(data).cast("B")
+        if not view.nbytes:
+            return
+        cb = _Aiocb()
+        cb.fildes = fd
+        cb.buf = np.frombuffer(view, np.uint8).ctypes.data
+        cb.nbytes = view.nbytes
+        cb.offset = offset
+        cb.sigev_notify = _SIGEV_NONE
+        if self._aio[0].aio_write(ctypes.byref(cb)) == 0:
+            self._inflight.append((cb, view, fd, offset))  # both kept until it is done
+            return
+        try:  # no thread or memory for a request (EAGAIN): written here, now
+            pwrite_full(fd, view, offset)
+        except OSError as err:
+            self._keep(err)
+
+    def _finish_aio(self) -> None:
+        """Wait for the oldest request; write what a short write left here; keep the first
+        error."""
+        assert self._aio is not None
+        pydll, cdll = self._aio
+        cb, view, fd, offset = self._inflight[0]
+        ref = ctypes.byref(cb)
+        if (err := pydll.aio_error(ref)) == errno.EINPROGRESS:
+            wait = (ctypes.c_void_p * 1)(ctypes.addressof(cb))
+            while (err := pydll.aio_error(ref)) == errno.EINPROGRESS:
+                cdll.aio_suspend(wait, 1, None)  # the GIL released; EINTR: ask again
+        done = pydll.aio_return(ref)
+        self._inflight.popleft()
+        try:
+            if err:
+                raise OSError(err, os.strerror(err))
+            if done < view.nbytes:
+                pwrite_full(fd, view[done:], offset + done)
+        except OSError as e:
+            self._keep(e)
+
+    def _keep(self, err: BaseException) -> None:
+        if self._error is None:
+            self._error = err
+
     def _collect(self) -> None:
         err = self._done.get()
         self._pending -= 1
-        if err is not None and self._error is None:
-            self._error = err
+        if err is not None:
+            self._keep(err)
 
     def _run(self, direct: Any) -> None:
         jobs, done = self._jobs, self._done

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from bench_report import Plot, Series, Spread, Table, markdown, save_table
 
-from recorder import layout
+from recorder import h5writer, layout
 from recorder.fsync import fsync_path
 from recorder.h5writer import ProjectWriter
 from recorder.model import Header, Image
@@ -161,11 +161,19 @@ def rosbags_mcap(folder: Path, msgs: Messages, _: list[Image]) -> tuple[float, f
     return busy, clock() - t_run
 
 
-def _ours(pack_below: int | None) -> Writer:
-    """Our writer; ``pack_below`` None = its default (the one record and import use)."""
+def _ours(pack_below: int | None, aio: bool = True) -> Writer:
+    """Our writer; ``pack_below`` None = its default (the one record and import use);
+    ``aio`` False: payloads written behind by a Python thread (A/B of ``--ab-behind``)."""
     kw: dict[str, Any] = {} if pack_below is None else {"pack_below": pack_below}
 
     def run(folder: Path, _: Messages, images: list[Image]) -> tuple[float, float]:
+        h5writer._BEHIND_AIO = aio
+        try:
+            return _run(folder, images)
+        finally:
+            h5writer._BEHIND_AIO = True
+
+    def _run(folder: Path, images: list[Image]) -> tuple[float, float]:
         clock = time.perf_counter
         t_run = clock()
         pid = str(uuid_mod.uuid4())
@@ -192,6 +200,8 @@ WRITERS: dict[str, Writer] = {
     "ours SEEREP only": _ours(0),
 }
 OURS = ("ours", "ours SEEREP only")
+# --ab-behind: ours with the Python write-behind thread (before 2026-12-15 06:00), beside ours
+AB_BEHIND: dict[str, Writer] = {"ours thread behind": _ours(None, aio=False)}
 
 
 def size_label(size: int) -> str:
@@ -229,7 +239,7 @@ def run(
                    for n in chosen}
             log(f"  fig4 {size_label(size):>7}: " + "  ".join(
                 f"{n} {v:.2f}" for n, v in med.items()) + " GiB/s")
-            for name in (n for n in OURS if n in chosen and "write()" in chosen):
+            for name in (n for n in (*OURS, *AB_BEHIND) if n in chosen and "write()" in chosen):
                 # per interleaved run: the same run's write() beside it (less drift than
                 # the ratio of the medians on a machine whose load changes)
                 per_run = Spread.of([w / o for o, w in zip(write_s[(size, name)],
@@ -304,12 +314,14 @@ def _tables(
         "written behind (recorder/writebehind.py): H5Dwrite of the first byte allocates the "
         "space exactly where a full write would (so the layout and h5dump -p -H are "
         "unchanged, and the group's symbol-table node stays before the pixels), one pwrite "
-        "of the whole payload on a background thread writes them while the next message's "
-        "metadata is made (two pending at most; flush and close wait for them). On 2 vCPUs "
-        "the overlap gains ~1.3x, not 2x: the two "
-        "threads hand the GIL back and forth and the copy into the page cache slows down "
-        "beside the metadata work, and with the other core busy it gains nothing; measured "
-        "on tmpfs at 600 KiB 0.72-0.83 x write(), at 1 MiB 0.53-0.92, at 4 MiB 0.82-1.0",
+        "of the whole payload by glibc's AIO thread (aio_write; C, so it never waits for the "
+        "GIL between payloads) writes them while the next message's metadata is made (two "
+        "pending at most; flush and close wait for them). The overlap needs the second "
+        "core: on /dev/shm with it idle ours / write() per run was 0.92 (p25-p75 0.81-0.96) "
+        "at 600 KiB and 0.97 (0.92-1.04) at 1 MiB (a Python write-behind thread, which "
+        "waits for the GIL between payloads: 0.81 and 0.92); with another process using "
+        "one core 0.45 and 0.56 (Python thread 0.48 and 0.56): our two threads then share "
+        "one core and the metadata (~130-200 us per message) adds to the copy",
         "write() here is one syscall copying into the page cache (~1.5-3.5 GiB/s, noisy on a "
         "shared machine); all ratios are of medians of the same interleaved run",
     ]
@@ -358,14 +370,20 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"writers, comma separated (all: {', '.join(WRITERS)})")
     p.add_argument("--dir", type=Path, default=None, help="work directory (temp files)")
     p.add_argument("--out", type=Path, default=None, help="also save CSV + markdown here")
+    p.add_argument("--ab-behind", action="store_true",
+                   help="add 'ours thread behind' (payloads written behind by a Python "
+                        "thread instead of the C library's AIO thread), interleaved")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.writers.split(",") if n.strip()]
-    unknown = [n for n in names if n not in WRITERS]
+    known = {**WRITERS, **AB_BEHIND}
+    if args.ab_behind:
+        names += [n for n in AB_BEHIND if n not in names]
+    unknown = [n for n in names if n not in known]
     if unknown:
         p.error(f"unknown writer(s) {unknown}; known: {', '.join(WRITERS)}")
     sizes = tuple(_size_arg(t) for t in args.sizes.split(","))
     tables, _ = run(sizes=sizes, total=args.total, runs=args.runs, workdir=args.dir,
-                    writers={n: WRITERS[n] for n in names})
+                    writers={n: known[n] for n in names})
     for table in tables:
         print(f"\n### {table.title}\n\n{markdown(table)}")
         if args.out is not None:
