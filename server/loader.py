@@ -12,8 +12,13 @@ inside the folder are considered; a symlink that resolves outside the folder is 
 
 from __future__ import annotations
 
+import ctypes
 import logging
+import os
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -130,6 +135,60 @@ def project_files(data_dir: Path) -> tuple[list[tuple[str, Path]], list[SkippedF
     return sorted((u, r) for u, (_, r) in found.items()), skipped
 
 
+# glibc malloc tunables (mallopt): allocations above the mmap threshold get fresh pages from
+# the kernel and give them back when freed; the heap's top is trimmed above the trim one.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_LOAD_MMAP_THRESHOLD = 1 << 30  # while loading: the index's temporaries come from the heap
+# after: what glibc's own adaptive thresholds settle at once big blocks were freed (its
+# DEFAULT_MMAP_THRESHOLD_MAX on 64 bit, trim at twice that)
+_AFTER_MMAP_THRESHOLD, _AFTER_TRIM_THRESHOLD = 32 << 20, 64 << 20
+_heap_lock = threading.Lock()
+_heap_loads = 0
+
+
+def _glibc() -> ctypes.CDLL | None:
+    try:
+        if not os.confstr("CS_GNU_LIBC_VERSION"):
+            return None
+        return ctypes.CDLL("libc.so.6")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+_LIBC = _glibc()
+
+
+@contextmanager
+def reused_heap() -> Iterator[None]:
+    """Let the big temporaries of index building reuse freed heap memory (glibc only).
+
+    A build of 1e6 data allocates and frees many arrays of 8-48 MB; glibc serves each from
+    fresh mmapped pages and unmaps it when freed, so every one is first-touched again (on a
+    VM whose idle memory went back to the host that costs ~8 ms/MiB). While a load runs the
+    mmap threshold is raised so they come from the heap and reuse each other's pages; at the
+    end the free heap memory is given back (``malloc_trim``) and the thresholds are set to
+    where glibc's adaptive ones settle. Elsewhere (musl, macOS) it does nothing."""
+    global _heap_loads
+    libc = _LIBC
+    if libc is None:
+        yield
+        return
+    with _heap_lock:
+        _heap_loads += 1
+        if _heap_loads == 1:
+            libc.mallopt(_M_MMAP_THRESHOLD, _LOAD_MMAP_THRESHOLD)
+            libc.mallopt(_M_TRIM_THRESHOLD, _LOAD_MMAP_THRESHOLD)
+    try:
+        yield
+    finally:
+        with _heap_lock:
+            _heap_loads -= 1
+            if _heap_loads == 0:
+                libc.malloc_trim(0)
+                libc.mallopt(_M_MMAP_THRESHOLD, _AFTER_MMAP_THRESHOLD)
+                libc.mallopt(_M_TRIM_THRESHOLD, _AFTER_TRIM_THRESHOLD)
+
+
 def read_summary(path: Path) -> Summary:
     from recorder.h5reader import ProjectReader
 
@@ -141,9 +200,14 @@ def load_project(uuid: str, path: Path) -> LoadedProject:
     """Read and index one project file; raises LoadFailed when it cannot be read."""
     t0 = time.perf_counter()
     try:
-        summary = read_summary(path)
-        summary.info.uuid = uuid  # SEEREP's rule: the file name names the project
-        index = ProjectIndex.build(summary, summary.info.frame_id)
+        with reused_heap():
+            summary = read_summary(path)
+            summary.info.uuid = uuid  # SEEREP's rule: the file name names the project
+            index = ProjectIndex.build(summary, summary.info.frame_id)
+            info, images, clouds = summary.info, len(summary.images), len(summary.pointclouds)
+            tf_samples = sum(len(s.stamps_ns) for s in summary.transforms)
+            from_summary = bool(summary.from_summary_tables)
+            del summary  # the tables go before the heap is trimmed
     except SensorvaultError as err:  # names the file itself
         raise LoadFailed(str(err)) from err
     except Exception as err:  # any failure of one file must not stop the others
@@ -151,12 +215,12 @@ def load_project(uuid: str, path: Path) -> LoadedProject:
     return LoadedProject(
         uuid=uuid,
         path=path,
-        info=summary.info,
+        info=info,
         index=index,
-        image_count=len(summary.images),
-        pointcloud_count=len(summary.pointclouds),
-        tf_samples=sum(len(s.stamps_ns) for s in summary.transforms),
-        from_summary_tables=bool(summary.from_summary_tables),
+        image_count=images,
+        pointcloud_count=clouds,
+        tf_samples=tf_samples,
+        from_summary_tables=from_summary,
         seconds=time.perf_counter() - t0,
     )
 
