@@ -26,20 +26,25 @@ class Coded:
     strings: list[str]
 
     def factorized(self) -> tuple[np.ndarray, list[str]]:
-        """(codes, names): ``names`` the sorted distinct values used, codes into it."""
+        """(codes, names): ``names`` the sorted distinct values used, codes into it (int32,
+        or int64 for more than 2**31 - 1 strings)."""
         n = len(self.strings)
         if self.codes.size == 0:
             return self.codes.astype(np.int64), []
-        used = np.flatnonzero(np.bincount(self.codes, minlength=n))
+        seen = np.zeros(n, dtype=bool)  # a scatter: no int64 copy of the codes (bincount)
+        seen[self.codes] = True
+        used = np.flatnonzero(seen)
         names_used = [self.strings[i] for i in used.tolist()]
         # Python's sort of str is code-point order, as np.unique's; several times faster
         # for the ~1e5 instance uuids of a large project (no fixed-width copies)
         order = sorted(range(len(names_used)), key=names_used.__getitem__)
         ordered = [names_used[i] for i in order]
         first = [True, *(a != b for a, b in zip(ordered[1:], ordered[:-1], strict=True))]
-        inv = np.empty(len(order), dtype=np.int64)  # equal strings (a foreign table) merge
+        # int32 codes when they fit (half the memory of a column of 1e6 labels)
+        kind = np.int32 if n < np.iinfo(np.int32).max else np.int64
+        inv = np.empty(len(order), dtype=kind)  # equal strings (a foreign table) merge
         inv[np.asarray(order, dtype=np.int64)] = np.cumsum(first) - 1
-        remap = np.zeros(n, dtype=np.int64)
+        remap = np.zeros(n, dtype=kind)
         remap[used] = inv
         return remap[self.codes], [v for v, f in zip(ordered, first, strict=True) if f]
 

@@ -109,36 +109,46 @@ _DIGITS = np.array([i for i in range(36) if i not in (8, 13, 18, 23)])
 _KEY_CHUNK = 32_768
 
 
-def _uuid_key(uuids: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def _uuid_key(
+    uuids: np.ndarray | Sequence[np.ndarray],
+) -> tuple[np.ndarray, np.ndarray] | None:
     """(high, low) uint64 words of canonical lowercase uuid strings (S36), ordered like the
     strings; None when any entry is not canonical (then the strings themselves are used).
+    ``uuids`` may be several arrays (table columns): the keys of their concatenation.
 
     Works in blocks of rows, so its temporaries are small reused memory rather than fresh
     pages (first-touching ~100 MB of temporaries per million uuids cost more than the
     arithmetic)."""
-    u = np.asarray(uuids, dtype=layout.UUID_DTYPE).reshape(-1)  # a table's column: a view
-    n = u.shape[0]
+    parts = [uuids] if isinstance(uuids, np.ndarray) else list(uuids)
+    cols = [np.asarray(p, dtype=layout.UUID_DTYPE).reshape(-1) for p in parts]  # views
+    n = sum(c.shape[0] for c in cols)
     hi, lo = np.empty(n, dtype=np.uint64), np.empty(n, dtype=np.uint64)
-    for start in range(0, n, _KEY_CHUNK):
-        blk = np.ascontiguousarray(u[start:start + _KEY_CHUNK]).view(np.uint8).reshape(-1, 36)
-        if not bool(np.all(blk[:, _DASHES] == ord("-"))):
-            return None
-        nib = _HEX[blk[:, _DIGITS]]
-        if int(nib.max()) == 255:
-            return None
-        byte = (nib[:, 0::2] << 4) | nib[:, 1::2]  # (rows, 16) big-endian bytes
-        words = np.ascontiguousarray(byte).view(">u8")  # (rows, 2)
-        hi[start:start + blk.shape[0]] = words[:, 0]
-        lo[start:start + blk.shape[0]] = words[:, 1]
+    at = 0
+    for u in cols:
+        for start in range(0, u.shape[0], _KEY_CHUNK):
+            blk = np.ascontiguousarray(u[start:start + _KEY_CHUNK]).view(np.uint8)
+            blk = blk.reshape(-1, 36)
+            if not bool(np.all(blk[:, _DASHES] == ord("-"))):
+                return None
+            nib = _HEX[blk[:, _DIGITS]]
+            if int(nib.max()) == 255:
+                return None
+            byte = (nib[:, 0::2] << 4) | nib[:, 1::2]  # (rows, 16) big-endian bytes
+            words = np.ascontiguousarray(byte).view(">u8")  # (rows, 2)
+            hi[at:at + blk.shape[0]] = words[:, 0]
+            lo[at:at + blk.shape[0]] = words[:, 1]
+            at += blk.shape[0]
     return hi, lo
 
 
 def _first_sorted(
-    uuids: np.ndarray,
+    uuids: np.ndarray | Sequence[np.ndarray],
 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
     """Positions of the first occurrence of each distinct uuid, in uuid order (as
     ``np.unique(..., return_index=True)``), and the sorted rows' integer keys when the high
-    words alone are distinct (then a searchsorted on them finds a uuid)."""
+    words alone are distinct (then a searchsorted on them finds a uuid). ``uuids`` may be
+    several arrays: positions are then in their concatenation (made only when the strings
+    are not canonical)."""
     key = _uuid_key(uuids)
     if key is not None:
         hi, lo = key
@@ -146,12 +156,29 @@ def _first_sorted(
         hs = hi[order]
         if bool(np.all(hs[1:] != hs[:-1])):  # no ties: the order is the uuid order
             return order, (hs, lo[order])
+        del hs
         order = np.lexsort((lo, hi))  # stable: first occurrences lead each run
         hs, ls = hi[order], lo[order]
         first = np.r_[True, (hs[1:] != hs[:-1]) | (ls[1:] != ls[:-1])]
         return order[first], None
-    _, first_idx = np.unique(uuids, return_index=True)
+    whole = uuids if isinstance(uuids, np.ndarray) else np.concatenate(
+        [np.asarray(u, dtype=layout.UUID_DTYPE).reshape(-1) for u in uuids])
+    _, first_idx = np.unique(whole, return_index=True)
     return first_idx, None
+
+
+def _gather_rows(cols: Sequence[np.ndarray], order: np.ndarray) -> np.ndarray:
+    """``np.concatenate(cols)[order]`` without the concatenation (in blocks of rows)."""
+    out = np.empty(order.shape[0], dtype=cols[0].dtype)
+    bounds = np.cumsum([0] + [c.shape[0] for c in cols])
+    for start in range(0, order.shape[0], _KEY_CHUNK):
+        o = order[start:start + _KEY_CHUNK]
+        dst = out[start:start + _KEY_CHUNK]
+        part = np.searchsorted(bounds, o, side="right") - 1
+        for k, c in enumerate(cols):
+            sel = part == k
+            dst[sel] = c[o[sel] - bounds[k]]
+    return out
 
 
 def _column(summary: Summary, table_name: str, table: np.ndarray, col: str,
@@ -327,18 +354,19 @@ class ProjectIndex:
         self.tf = TfTree(summary.transforms, self.project_frame)
         img, pc = summary.images, summary.pointclouds
         ni, npc = len(img), len(pc)
-        uuids = np.concatenate([np.asarray(img[layout.COL_UUID], dtype=layout.UUID_DTYPE),
-                                np.asarray(pc[layout.COL_UUID], dtype=layout.UUID_DTYPE)])
-        kinds = np.concatenate([np.full(ni, layout.SUMMARY_KIND_IMAGE, np.uint8),
-                                np.full(npc, layout.SUMMARY_KIND_POINTCLOUD, np.uint8)])
-        src = np.concatenate([np.arange(ni), np.arange(npc)]).astype(np.int64)
-        order, self._ukey = _first_sorted(uuids)  # sorted by uuid, duplicates dropped
+        # the two uuid columns (views of the tables) as if concatenated, never copied whole
+        cols = [np.asarray(img[layout.COL_UUID], dtype=layout.UUID_DTYPE),
+                np.asarray(pc[layout.COL_UUID], dtype=layout.UUID_DTYPE)]
+        order, self._ukey = _first_sorted(cols)  # sorted by uuid, duplicates dropped
         self.n = n = order.size
-        self.uuids = uuids[order]
-        self.kind = kinds[order]
-        src = src[order]
-        is_img = self.kind == layout.SUMMARY_KIND_IMAGE
-        img_src, pc_src = src[is_img], src[~is_img]
+        self.uuids = _gather_rows(cols, order)
+        is_img = order < ni
+        self.kind = np.full(n, layout.SUMMARY_KIND_POINTCLOUD, dtype=np.uint8)
+        self.kind[is_img] = layout.SUMMARY_KIND_IMAGE
+        img_src = order[is_img]
+        pc_src = order[~is_img]
+        pc_src -= ni
+        del order
         self.kidx = np.zeros(n, dtype=np.int64)
         self.kidx[is_img] = np.arange(img_src.size)
         self.kidx[~is_img] = np.arange(pc_src.size)
@@ -530,11 +558,21 @@ class ProjectIndex:
         if self._ukey is not None and dkey is not None:  # integer keys: much faster
             # labels in key order (stable: a datum's labels keep their order), so the
             # search walks the data keys once and the rows come out sorted
-            lord = np.argsort(dkey[0], kind="stable")
-            hs = dkey[0][lord]
-            pos = np.clip(np.searchsorted(self._ukey[0], hs), 0, self.n - 1)
-            hit = np.flatnonzero((self._ukey[0][pos] == hs) & (self._ukey[1][pos] == dkey[1][lord]))
+            dhi, dlo = dkey
+            del dkey
+            lord = np.argsort(dhi, kind="stable")
+            hs = dhi[lord]
+            del dhi  # temporaries go as soon as they are used: less memory touched
+            pos = np.searchsorted(self._ukey[0], hs)
+            np.minimum(pos, self.n - 1, out=pos)
+            m = self._ukey[0][pos] == hs
+            del hs
+            m &= self._ukey[1][pos] == dlo[lord]
+            del dlo
+            hit = np.flatnonzero(m)
+            del m
             rows, keep = pos[hit], lord[hit]  # the data's high words are distinct
+            del pos, lord, hit
         else:
             pos = np.clip(np.searchsorted(self.uuids, du), 0, self.n - 1)
             keep = np.flatnonzero(self.uuids[pos] == du)
@@ -547,14 +585,19 @@ class ProjectIndex:
         self._lab_cat, self._lab_name = cat_codes, name_codes
         inst_codes, inst_names = _column(summary, table, labels, layout.COL_INSTANCE_UUID, keep)
         if inst_names and inst_names[0] == "":  # "" sorts first: no instance
-            inst_codes, inst_names = inst_codes - 1, inst_names[1:]
+            inst_codes -= 1  # a fresh array of _column
+            inst_names = inst_names[1:]
         self._lab_inst, self._inst_names = inst_codes, inst_names
         self._lab_conf = np.asarray(labels[layout.COL_CONFIDENCE], dtype=np.float32)[keep]
-        self._lab_off = np.searchsorted(rows, np.arange(self.n + 1)).astype(np.int64)
+        self._lab_off = np.searchsorted(rows, np.arange(self.n + 1)).astype(np.int64,
+                                                                          copy=False)
         nn = max(1, len(self._name_names))
-        key = cat_codes * nn + name_codes
+        key = cat_codes.astype(np.int64)  # codes may be int32: the product must not wrap
+        key *= nn
+        key += name_codes
         korder = np.argsort(key, kind="stable")
         ks = key[korder]
+        del key
         starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
         ends = np.r_[starts[1:], ks.size]
         rs = rows[korder]  # ascending within each key: both sorts are stable
