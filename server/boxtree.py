@@ -66,21 +66,27 @@ def _groups(stamps: np.ndarray) -> np.ndarray:
     return np.searchsorted(edges, stamps, side="right").astype(np.int64)
 
 
-def _str_order(mins: np.ndarray, maxs: np.ndarray,
+def _str_order(boxes: np.ndarray, rows: np.ndarray | None = None,
                groups: np.ndarray | None = None) -> np.ndarray:
-    """Sort-Tile-Recursive order: slabs by centre x (quantiles of a sample), y within each
-    slab; one argsort of a composite key. With ``groups``, (group, slab, y) order. Only the
-    search speed depends on it."""
-    n = mins.shape[0]
+    """Sort-Tile-Recursive order of the (n, 6) ``boxes`` (of their ``rows`` when given):
+    slabs by centre x (quantiles of a sample), y within each slab; one argsort of a
+    composite key. With ``groups``, (group, slab, y) order. Only the search speed depends
+    on it."""
+
+    def col(k: int) -> np.ndarray:
+        return boxes[:, k] if rows is None else boxes[rows, k]
+
     with np.errstate(all="ignore"):  # in place where possible: fewer fresh temporaries
-        cx = np.add(mins[:, 0], maxs[:, 0])
+        cx = col(0)
+        cx = np.add(cx, col(3), out=None if rows is None else cx)
+        n = cx.shape[0]
         slabs = max(1, math.ceil(math.sqrt(math.ceil(n / LEAF))))
         sample = np.sort(cx[:: max(1, n // 16384)])
         edges = sample[(np.arange(1, slabs) * sample.size) // slabs]
         key = np.searchsorted(edges, cx).astype(np.float64)
         if groups is not None:
             key += groups * float(slabs)
-        cy = np.add(mins[:, 1], maxs[:, 1], out=cx)  # cx is no longer needed
+        cy = np.add(col(1), col(4), out=cx)  # cx is no longer needed
         finite = np.isfinite(cy)
         y0 = float(cy[finite].min()) if finite.any() else 0.0
         span = (float(cy[finite].max()) - y0 if finite.any() else 0.0) * 1.0000001 + 1.0
@@ -115,17 +121,23 @@ class BoxTree:
 
     def _pack(self, ids: np.ndarray | None, boxes: np.ndarray,
               stamps: np.ndarray | None = None) -> None:
-        # a NaN bound never passes a closed interval test, so such a box is never found
-        if np.isnan(boxes).any():
-            ok = np.flatnonzero(~np.isnan(boxes).any(axis=1))
-            ids, boxes = (ok if ids is None else ids[ok]), boxes[ok]
-            stamps = None if stamps is None else stamps[ok]
-        n = self.n = boxes.shape[0]
+        # a NaN bound never passes a closed interval test, so such a box is never found;
+        # the others are gathered once, in packed order (no copy of the valid rows first)
+        nan_rows = np.isnan(boxes).any(axis=1)
+        rows = np.flatnonzero(~nan_rows) if nan_rows.any() else None
+        del nan_rows
+        n = self.n = boxes.shape[0] if rows is None else rows.size
+        if stamps is not None and rows is not None:
+            stamps = stamps[rows]
         groups = None if stamps is None else _groups(stamps)
-        order = (_str_order(boxes[:, :3], boxes[:, 3:], groups) if n
-                 else np.zeros(0, dtype=np.int64))
-        self.ids = order if ids is None else ids[order]
-        packed = boxes[order]  # one gather of whole rows; mins and maxs are views of it
+        order = _str_order(boxes, rows, groups) if n else np.zeros(0, dtype=np.int64)
+        del groups
+        take = order if rows is None else rows[order]
+        # row ids as int32 when they fit (search results are int64)
+        rd = np.int32 if n < np.iinfo(np.int32).max and (ids is None or ids.size == 0 or (
+            int(ids.min()) >= 0 and int(ids.max()) < np.iinfo(np.int32).max)) else np.int64
+        self.ids = (take if ids is None else ids[take]).astype(rd, copy=False)
+        packed = boxes[take]  # one gather of whole rows; mins and maxs are views of it
         self.mins, self.maxs = packed[:, :3], packed[:, 3:]
         leaf_starts = np.arange(0, n, LEAF)
         if n:
@@ -191,4 +203,4 @@ class BoxTree:
             st = self.stamps[rows]
             rows = rows[_overlap_spans(st, st, sp)]
         rows = rows[_hits(self.mins[rows], self.maxs[rows], lo, hi)]
-        return np.sort(self.ids[rows])
+        return np.sort(self.ids[rows]).astype(np.int64, copy=False)

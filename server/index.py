@@ -181,6 +181,11 @@ def _gather_rows(cols: Sequence[np.ndarray], order: np.ndarray) -> np.ndarray:
     return out
 
 
+def _row_dtype(n: int) -> type[np.signedinteger]:
+    """The integer type of row numbers and codes of a project of ``n`` rows (exact)."""
+    return np.int32 if n < np.iinfo(np.int32).max else np.int64
+
+
 def _column(summary: Summary, table_name: str, table: np.ndarray, col: str,
             rows: np.ndarray) -> tuple[np.ndarray, list[str]]:
     """Codes and sorted distinct values of string column ``col`` of ``table`` at ``rows``:
@@ -367,7 +372,8 @@ class ProjectIndex:
         pc_src = order[~is_img]
         pc_src -= ni
         del order
-        self.kidx = np.zeros(n, dtype=np.int64)
+        rd = _row_dtype(n)  # row numbers and codes: int32 below 2**31 rows (half the memory)
+        self.kidx = np.zeros(n, dtype=rd)
         self.kidx[is_img] = np.arange(img_src.size)
         self.kidx[~is_img] = np.arange(pc_src.size)
         stamps = np.zeros(n, dtype=np.int64)
@@ -381,7 +387,7 @@ class ProjectIndex:
         pcodes, pnames = _column(summary, layout.SUMMARY_POINTCLOUDS, pc, layout.COL_FRAME_ID,
                                  pc_src)
         names = sorted(set(inames) | set(pnames))
-        codes = np.zeros(n, dtype=np.int64)
+        codes = np.zeros(n, dtype=rd)
         if names:
             table = np.asarray(names, dtype=str)
             if inames:
@@ -390,8 +396,10 @@ class ProjectIndex:
                 codes[~is_img] = np.searchsorted(table, np.asarray(pnames, dtype=str))[pcodes]
         norm = [layout.normalize_frame(f) for f in names]
         ncodes, self.frame_names = _factorize(norm)
-        self.frame_code = ncodes[codes] if n else np.zeros(0, dtype=np.int64)
-        self._t_order = np.argsort(self.stamp)  # ties in any order: users sort rows again
+        self.frame_code = ncodes.astype(rd)[codes] if n else np.zeros(0, dtype=np.int64)
+        del codes
+        # ties in any order: users sort rows again
+        self._t_order = np.argsort(self.stamp).astype(rd, copy=False)
         self._t_sorted = self.stamp[self._t_order]
         self._build_extents(summary, is_img, img_src, pc_src)
         self._build_labels(summary)
@@ -415,9 +423,10 @@ class ProjectIndex:
         ni = img_src.size
         # images share a few local pyramids: pyr_id (per image) indexes local_pyr
         local_pyr = np.zeros((0, 5, 3))
-        pyr_id = np.full(ni, -1, dtype=np.int64)
+        rd = _row_dtype(n)
+        pyr_id = np.full(ni, -1, dtype=rd)
         img_ok = np.zeros(ni, dtype=bool)
-        self.intr_code = np.full(n, -1, dtype=np.int64)
+        self.intr_code = np.full(n, -1, dtype=rd)
         self.intr_names = []
         if ni:
             iu = np.asarray(np.asarray(img[layout.COL_INTRINSICS_UUID])[img_src],
@@ -471,7 +480,7 @@ class ProjectIndex:
         self.has_tf = np.zeros(n, dtype=bool)
         self.sensor = np.empty((n, 3))  # the translation of the datum's tf
         self._quat = np.empty((n, 4))  # its rotation, at _quat_pos[row]
-        self._quat_pos = np.empty(n, dtype=np.int64)
+        self._quat_pos = np.empty(n, dtype=rd)
         self.aabb = np.empty((n, 6))
         usable = np.zeros(n, dtype=bool)  # a local extent exists (intrinsics / bbox)
         usable[is_img] = img_ok[self.kidx[is_img]]
