@@ -181,6 +181,20 @@ def _gather_rows(cols: Sequence[np.ndarray], order: np.ndarray) -> np.ndarray:
     return out
 
 
+_TABLE_FIELDS = {layout.SUMMARY_IMAGES: "images", layout.SUMMARY_POINTCLOUDS: "pointclouds",
+                 layout.SUMMARY_INTRINSICS: "intrinsics", layout.SUMMARY_LABELS: "labels"}
+
+
+def _release(summary: Summary, tables: Sequence[str]) -> None:
+    """Replace ``tables`` of ``summary`` by empty ones of the same dtype and drop their
+    codes (which are views of them), so their memory can go."""
+    for name in tables:
+        attr = _TABLE_FIELDS[name]
+        setattr(summary, attr, np.zeros(0, dtype=getattr(summary, attr).dtype))
+        for key in [k for k in summary.coded if k.startswith(name + ".")]:
+            del summary.coded[key]
+
+
 def _row_dtype(n: int) -> type[np.signedinteger]:
     """The integer type of row numbers and codes of a project of ``n`` rows (exact)."""
     return np.int32 if n < np.iinfo(np.int32).max else np.int64
@@ -351,8 +365,14 @@ class ProjectIndex:
 
     # ------------------------------------------------------------ build
     @classmethod
-    def build(cls, summary: Summary, project_frame: str | None = None) -> ProjectIndex:
-        """Index one project's summary tables (pure, vectorized)."""
+    def build(cls, summary: Summary, project_frame: str | None = None, *,
+              release_tables: bool = False) -> ProjectIndex:
+        """Index one project's summary tables (pure, vectorized).
+
+        ``release_tables``: each table of ``summary`` is replaced by an empty one (and its
+        codes dropped) once the build has taken what it needs from it, so a caller that
+        holds ``summary`` only to build does not keep ~150 MB per 1e6 data alive through
+        the rest of the build (the loader; counts must be taken before)."""
         self = cls()
         self.project = summary.info.uuid
         self.project_frame = layout.normalize_frame(project_frame or summary.info.frame_id)
@@ -402,7 +422,13 @@ class ProjectIndex:
         self._t_order = np.argsort(self.stamp).astype(rd, copy=False)
         self._t_sorted = self.stamp[self._t_order]
         self._build_extents(summary, is_img, img_src, pc_src)
+        del img, pc, cols  # views of the tables
+        if release_tables:
+            _release(summary, (layout.SUMMARY_IMAGES, layout.SUMMARY_POINTCLOUDS,
+                               layout.SUMMARY_INTRINSICS))
         self._build_labels(summary)
+        if release_tables:
+            _release(summary, (layout.SUMMARY_LABELS,))
         # rows without an extent have NaN boxes, which the tree leaves out
         # with the stamps: a query with intervals searches only the nodes of those times
         self._rt = BoxTree.from_boxes(self.aabb, stamps=self.stamp)
@@ -418,56 +444,10 @@ class ProjectIndex:
     def _build_extents(self, summary: Summary, is_img: np.ndarray, img_src: np.ndarray,
                        pc_src: np.ndarray) -> None:
         n = self.n
-        img, pc, intr = summary.images, summary.pointclouds, summary.intrinsics
-        # --- local (sensor frame) extents
-        ni = img_src.size
-        # images share a few local pyramids: pyr_id (per image) indexes local_pyr
-        local_pyr = np.zeros((0, 5, 3))
         rd = _row_dtype(n)
-        pyr_id = np.full(ni, -1, dtype=rd)
-        img_ok = np.zeros(ni, dtype=bool)
-        self.intr_code = np.full(n, -1, dtype=rd)
-        self.intr_names = []
-        if ni:
-            iu = np.asarray(np.asarray(img[layout.COL_INTRINSICS_UUID])[img_src],
-                            dtype=layout.UUID_DTYPE)  # gather first: one copy
-            if len(intr):
-                tu = np.asarray(intr[layout.COL_UUID], dtype=layout.UUID_DTYPE)
-                self.intr_names = [u.decode() for u in tu.tolist()]
-                tord = np.argsort(tu)
-                pos = np.searchsorted(tu[tord], iu)
-                pos = np.clip(pos, 0, len(tu) - 1)
-                found = tu[tord][pos] == iu
-                irow = tord[pos]
-                # an image referring to intrinsics the file does not hold gets no reference
-                self.intr_code[is_img] = np.where(found, irow, -1)
-                w = np.asarray(img[layout.COL_WIDTH], dtype=np.float64)[img_src]
-                h = np.asarray(img[layout.COL_HEIGHT], dtype=np.float64)[img_src]
-                w = np.where(w > 0, w, np.asarray(intr[layout.COL_WIDTH], np.float64)[irow])
-                h = np.where(h > 0, h, np.asarray(intr[layout.COL_HEIGHT], np.float64)[irow])
-                # K and the distance are per intrinsics row: test those once, not per image
-                kk = np.asarray(intr[layout.COL_INTRINSIC_MATRIX], np.float64).reshape(-1, 9)
-                dist_i = np.asarray(intr[layout.COL_MAX_VIEWING_DISTANCE], dtype=np.float64)
-                dist_i = np.where(np.isfinite(dist_i) & (dist_i > 0), dist_i,
-                                  layout.DEFAULT_MAX_VIEWING_DISTANCE)
-                k_ok = np.all(np.isfinite(kk), axis=1) & (kk[:, 0] != 0) & (kk[:, 4] != 0)
-                with np.errstate(all="ignore"):
-                    k_ok &= np.abs(np.linalg.det(kk.reshape(-1, 3, 3))) > 0
-                good = found & (w > 0) & (h > 0) & k_ok[irow]
-                sel = np.flatnonzero(good)
-                if sel.size:
-                    # one pyramid per distinct (intrinsics, width, height); dist follows irow
-                    iw, ih = w[sel].astype(np.int64), h[sel].astype(np.int64)
-                    if iw.max() < (1 << 21) and ih.max() < (1 << 21) and len(intr) < (1 << 21):
-                        key = (irow[sel] << 42) | (iw << 21) | ih
-                        _, first, inv = np.unique(key, return_index=True, return_inverse=True)
-                    else:
-                        _, first, inv = np.unique(np.column_stack([irow[sel], iw, ih]), axis=0,
-                                                  return_index=True, return_inverse=True)
-                    u = sel[first]
-                    local_pyr = geometry.view_pyramids(kk[irow[u]], w[u], h[u], dist_i[irow[u]])
-                    pyr_id[sel] = inv.reshape(-1)
-                    img_ok[sel] = np.all(np.isfinite(local_pyr), axis=(1, 2))[pyr_id[sel]]
+        pc = summary.pointclouds
+        # --- local (sensor frame) extents (a method of their own: its temporaries go first)
+        local_pyr, pyr_id, img_ok = self._image_pyramids(summary, is_img, img_src)
         npc = pc_src.size
         bb = (np.asarray(np.asarray(pc[layout.COL_BOUNDINGBOX]).reshape(-1, 6)[pc_src],
                          dtype=np.float64) if npc else np.zeros((0, 6)))
@@ -518,6 +498,62 @@ class ProjectIndex:
         self.has_extent = self.has_tf & usable
         self.sensor[~self.has_tf] = np.nan
         self.aabb[~self.has_extent] = np.nan
+
+    def _image_pyramids(self, summary: Summary, is_img: np.ndarray, img_src: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The distinct local view pyramids of the images, each image's one (by image
+        position; -1: none) and whether it is usable; sets ``intr_code``/``intr_names``."""
+        n = self.n
+        img, intr = summary.images, summary.intrinsics
+        ni = img_src.size
+        # images share a few local pyramids: pyr_id (per image) indexes local_pyr
+        local_pyr = np.zeros((0, 5, 3))
+        rd = _row_dtype(n)
+        pyr_id = np.full(ni, -1, dtype=rd)
+        img_ok = np.zeros(ni, dtype=bool)
+        self.intr_code = np.full(n, -1, dtype=rd)
+        self.intr_names = []
+        if ni:
+            iu = np.asarray(np.asarray(img[layout.COL_INTRINSICS_UUID])[img_src],
+                            dtype=layout.UUID_DTYPE)  # gather first: one copy
+            if len(intr):
+                tu = np.asarray(intr[layout.COL_UUID], dtype=layout.UUID_DTYPE)
+                self.intr_names = [u.decode() for u in tu.tolist()]
+                tord = np.argsort(tu)
+                pos = np.searchsorted(tu[tord], iu)
+                pos = np.clip(pos, 0, len(tu) - 1)
+                found = tu[tord][pos] == iu
+                irow = tord[pos]
+                # an image referring to intrinsics the file does not hold gets no reference
+                self.intr_code[is_img] = np.where(found, irow, -1)
+                w = np.asarray(img[layout.COL_WIDTH], dtype=np.float64)[img_src]
+                h = np.asarray(img[layout.COL_HEIGHT], dtype=np.float64)[img_src]
+                w = np.where(w > 0, w, np.asarray(intr[layout.COL_WIDTH], np.float64)[irow])
+                h = np.where(h > 0, h, np.asarray(intr[layout.COL_HEIGHT], np.float64)[irow])
+                # K and the distance are per intrinsics row: test those once, not per image
+                kk = np.asarray(intr[layout.COL_INTRINSIC_MATRIX], np.float64).reshape(-1, 9)
+                dist_i = np.asarray(intr[layout.COL_MAX_VIEWING_DISTANCE], dtype=np.float64)
+                dist_i = np.where(np.isfinite(dist_i) & (dist_i > 0), dist_i,
+                                  layout.DEFAULT_MAX_VIEWING_DISTANCE)
+                k_ok = np.all(np.isfinite(kk), axis=1) & (kk[:, 0] != 0) & (kk[:, 4] != 0)
+                with np.errstate(all="ignore"):
+                    k_ok &= np.abs(np.linalg.det(kk.reshape(-1, 3, 3))) > 0
+                good = found & (w > 0) & (h > 0) & k_ok[irow]
+                sel = np.flatnonzero(good)
+                if sel.size:
+                    # one pyramid per distinct (intrinsics, width, height); dist follows irow
+                    iw, ih = w[sel].astype(np.int64), h[sel].astype(np.int64)
+                    if iw.max() < (1 << 21) and ih.max() < (1 << 21) and len(intr) < (1 << 21):
+                        key = (irow[sel] << 42) | (iw << 21) | ih
+                        _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+                    else:
+                        _, first, inv = np.unique(np.column_stack([irow[sel], iw, ih]), axis=0,
+                                                  return_index=True, return_inverse=True)
+                    u = sel[first]
+                    local_pyr = geometry.view_pyramids(kk[irow[u]], w[u], h[u], dist_i[irow[u]])
+                    pyr_id[sel] = inv.reshape(-1)
+                    img_ok[sel] = np.all(np.isfinite(local_pyr), axis=(1, 2))[pyr_id[sel]]
+        return local_pyr, pyr_id, img_ok
 
     def _world(self, rows: np.ndarray) -> np.ndarray:
         """World extents of ``rows`` (all images or all clouds, all with an extent): (m, 5, 3)

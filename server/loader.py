@@ -203,11 +203,12 @@ def load_project(uuid: str, path: Path) -> LoadedProject:
         with reused_heap():
             summary = read_summary(path)
             summary.info.uuid = uuid  # SEEREP's rule: the file name names the project
-            index = ProjectIndex.build(summary, summary.info.frame_id)
             info, images, clouds = summary.info, len(summary.images), len(summary.pointclouds)
             tf_samples = sum(len(s.stamps_ns) for s in summary.transforms)
             from_summary = bool(summary.from_summary_tables)
-            del summary  # the tables go before the heap is trimmed
+            # each table goes as soon as the build has what it needs from it
+            index = ProjectIndex.build(summary, summary.info.frame_id, release_tables=True)
+            del summary  # the rest goes before the heap is trimmed
     except SensorvaultError as err:  # names the file itself
         raise LoadFailed(str(err)) from err
     except Exception as err:  # any failure of one file must not stop the others

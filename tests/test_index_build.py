@@ -387,3 +387,34 @@ def test_records_of_many_rows_equal_single_records() -> None:
                      (rec.sensor_position, one.sensor_position)):
             assert (a is None) == (b is None) and (a is None or np.array_equal(a, b))
     assert ix.records(np.zeros(0, dtype=np.int64)) == []
+
+
+def test_release_tables_builds_the_same_index_and_lets_the_tables_go(tmp_path: Path) -> None:
+    """The loader's build (``release_tables``) from a dictionary-coded file equals the plain
+    build of the same file, and leaves the summary's tables empty and its codes dropped."""
+    from bench_server import summary_only_file
+
+    from server.loader import read_summary
+
+    path = summary_only_file(tmp_path, _synthetic())
+    kept, freed = read_summary(path), read_summary(path)
+    assert freed.coded  # the codes of the coded string columns (views of the tables)
+    a = ProjectIndex.build(kept, kept.info.frame_id)
+    b = ProjectIndex.build(freed, freed.info.frame_id, release_tables=True)
+    assert len(kept.images) + len(kept.pointclouds) == 3000 and len(kept.labels) > 0
+    assert (len(freed.images), len(freed.pointclouds), len(freed.intrinsics),
+            len(freed.labels), freed.coded) == (0, 0, 0, 0, {})
+    for name in ("uuids", "kind", "stamp", "frame_code", "intr_code", "kidx", "aabb",
+                 "sensor", "has_tf", "has_extent", "_quat", "_lab_off", "_lab_cat",
+                 "_lab_name", "_lab_inst", "_lab_conf", "_t_order"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert (a.frame_names, a.intr_names, a._inst_names) == (b.frame_names, b.intr_names,
+                                                             b._inst_names)
+    rng = np.random.default_rng(2)
+    base = kept.transforms[1]
+    for k in rng.integers(0, base.stamps_ns.size, 10).tolist():
+        poly = star(rng, float(base.translations[k, 0]), float(base.translations[k, 1]), 60.0)
+        q = Query(polygon=poly, labels=(LabelFilter("", "class000"),)).validate()
+        assert np.array_equal(a.query_rows(q), b.query_rows(q))
+    rows = np.arange(0, a.n, 7)
+    assert [r.labels for r in a.records(rows)] == [r.labels for r in b.records(rows)]
