@@ -142,8 +142,10 @@ _LOAD_MMAP_THRESHOLD = 1 << 30  # while loading: the index's temporaries come fr
 # after: what glibc's own adaptive thresholds settle at once big blocks were freed (its
 # DEFAULT_MMAP_THRESHOLD_MAX on 64 bit, trim at twice that)
 _AFTER_MMAP_THRESHOLD, _AFTER_TRIM_THRESHOLD = 32 << 20, 64 << 20
+_TRIM_AFTER_S = 0.2  # malloc_trim takes ~1 ms: only after loads long enough to free much
 _heap_lock = threading.Lock()
 _heap_loads = 0
+_heap_since = 0.0
 
 
 def _glibc() -> ctypes.CDLL | None:
@@ -166,9 +168,11 @@ def reused_heap() -> Iterator[None]:
     fresh mmapped pages and unmaps it when freed, so every one is first-touched again (on a
     VM whose idle memory went back to the host that costs ~8 ms/MiB). While a load runs the
     mmap threshold is raised so they come from the heap and reuse each other's pages; at the
-    end the free heap memory is given back (``malloc_trim``) and the thresholds are set to
-    where glibc's adaptive ones settle. Elsewhere (musl, macOS) it does nothing."""
-    global _heap_loads
+    end the free heap memory is given back (``malloc_trim``, after loads of more than
+    ``_TRIM_AFTER_S``; small ones free little and glibc trims the heap's top itself) and the
+    thresholds are set to where glibc's adaptive ones settle. Elsewhere (musl, macOS) it
+    does nothing."""
+    global _heap_loads, _heap_since
     libc = _LIBC
     if libc is None:
         yield
@@ -176,6 +180,7 @@ def reused_heap() -> Iterator[None]:
     with _heap_lock:
         _heap_loads += 1
         if _heap_loads == 1:
+            _heap_since = time.perf_counter()
             libc.mallopt(_M_MMAP_THRESHOLD, _LOAD_MMAP_THRESHOLD)
             libc.mallopt(_M_TRIM_THRESHOLD, _LOAD_MMAP_THRESHOLD)
     try:
@@ -184,7 +189,8 @@ def reused_heap() -> Iterator[None]:
         with _heap_lock:
             _heap_loads -= 1
             if _heap_loads == 0:
-                libc.malloc_trim(0)
+                if time.perf_counter() - _heap_since > _TRIM_AFTER_S:
+                    libc.malloc_trim(0)
                 libc.mallopt(_M_MMAP_THRESHOLD, _AFTER_MMAP_THRESHOLD)
                 libc.mallopt(_M_TRIM_THRESHOLD, _AFTER_TRIM_THRESHOLD)
 
