@@ -333,7 +333,7 @@ class ProjectIndex:
         self.kidx = np.zeros(0, dtype=np.int64)  # position among the rows of its kind
         self._local_pyr = np.zeros((0, 5, 3))  # the distinct local view pyramids
         self._pyr_id = np.zeros(0, dtype=np.int64)  # image position -> _local_pyr row
-        self._bb = np.zeros((0, 6))  # cloud position -> local bounding box
+        self._bb = np.zeros((0, 6), dtype=np.float32)  # cloud position -> local bounding box
         self._quat = np.zeros((0, 4))
         self._quat_pos = np.zeros(0, dtype=np.int64)
         self._pyramids_all: np.ndarray | None = None
@@ -449,8 +449,9 @@ class ProjectIndex:
         # --- local (sensor frame) extents (a method of their own: its temporaries go first)
         local_pyr, pyr_id, img_ok = self._image_pyramids(summary, is_img, img_src)
         npc = pc_src.size
-        bb = (np.asarray(np.asarray(pc[layout.COL_BOUNDINGBOX]).reshape(-1, 6)[pc_src],
-                         dtype=np.float64) if npc else np.zeros((0, 6)))
+        # kept as stored (float32: exact, half the memory of float64); made float64 where used
+        bb = (np.asarray(pc[layout.COL_BOUNDINGBOX]).reshape(-1, 6)[pc_src] if npc
+              else np.zeros((0, 6), dtype=np.float32))
         pc_ok = np.all(np.isfinite(bb), axis=1) & np.all(bb[:, :3] <= bb[:, 3:], axis=1)
         # the local extents stay; world extents are made from them on demand (_world)
         self._local_pyr, self._pyr_id, self._bb = local_pyr, pyr_id, bb
@@ -494,7 +495,8 @@ class ProjectIndex:
                             continue
                         rw, rr, tt, kr = rows[idx], r[idx], t[idx], krow[idx]
                     self.aabb[rw] = (_points_bounds(_apply(rr, tt, local_pyr[pyr_id[kr]]))
-                                     if want_img else _box_bounds(rr, tt, bb[kr]))
+                                     if want_img else
+                                     _box_bounds(rr, tt, bb[kr].astype(np.float64)))
         self.has_extent = self.has_tf & usable
         self.sensor[~self.has_tf] = np.nan
         self.aabb[~self.has_extent] = np.nan
@@ -564,7 +566,8 @@ class ProjectIndex:
         if rows.size == 0:
             return np.empty((0, 5 if img else 8, 3))
         k = self.kidx[rows]
-        local = self._local_pyr[self._pyr_id[k]] if img else geometry.boxes_corners(self._bb[k])
+        local = self._local_pyr[self._pyr_id[k]] if img else geometry.boxes_corners(
+            self._bb[k].astype(np.float64))
         r = quat_to_matrix(self._quat[self._quat_pos[rows]])
         return _apply(r, self.sensor[rows], local)
 
