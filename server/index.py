@@ -141,6 +141,24 @@ def _uuid_key(
     return hi, lo
 
 
+_HEXCHARS = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
+
+
+def _uuid_strings(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
+    """Canonical lowercase uuid strings (S36) of (high, low) uint64 words (``_uuid_key``'s
+    inverse)."""
+    m = hi.shape[0]
+    words = np.empty((m, 2), dtype=">u8")
+    words[:, 0], words[:, 1] = hi, lo
+    byte = words.view(np.uint8).reshape(m, 16)
+    out = np.full((m, 36), ord("-"), dtype=np.uint8)
+    digits = np.empty((m, 32), dtype=np.uint8)
+    digits[:, 0::2] = _HEXCHARS[byte >> 4]
+    digits[:, 1::2] = _HEXCHARS[byte & 15]
+    out[:, _DIGITS] = digits
+    return out.view(layout.UUID_DTYPE).reshape(m)
+
+
 def _first_sorted(
     uuids: np.ndarray | Sequence[np.ndarray],
 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
@@ -322,7 +340,8 @@ class ProjectIndex:
         self.project_frame = ""
         self.tf = TfTree([], "")
         self.n = 0
-        self.uuids = np.zeros(0, dtype=layout.UUID_DTYPE)
+        # uuid strings by row; None while the integer keys stand for them (see ``uuids``)
+        self._uuids: np.ndarray | None = np.zeros(0, dtype=layout.UUID_DTYPE)
         self._ukey: tuple[np.ndarray, np.ndarray] | None = None  # uint64 words of uuids
         self.kind = np.zeros(0, dtype=np.uint8)
         self.stamp = np.zeros(0, dtype=np.int64)
@@ -384,7 +403,8 @@ class ProjectIndex:
                 np.asarray(pc[layout.COL_UUID], dtype=layout.UUID_DTYPE)]
         order, self._ukey = _first_sorted(cols)  # sorted by uuid, duplicates dropped
         self.n = n = order.size
-        self.uuids = _gather_rows(cols, order)
+        # canonical uuids are their keys: the strings are made for the rows asked for only
+        self._uuids = _gather_rows(cols, order) if self._ukey is None else None
         is_img = order < ni
         self.kind = np.full(n, layout.SUMMARY_KIND_POINTCLOUD, dtype=np.uint8)
         self.kind[is_img] = layout.SUMMARY_KIND_IMAGE
@@ -705,7 +725,7 @@ class ProjectIndex:
             aabb = self.aabb[row].copy()
         ic = int(self.intr_code[row])
         return DatumRecord(
-            uuid=self.uuids[row].decode(),
+            uuid=self._uuid_text(np.asarray([row]))[0].decode(),
             project=self.project,
             kind=kind,
             stamp_ns=int(self.stamp[row]),
@@ -718,14 +738,48 @@ class ProjectIndex:
             has_tf=bool(self.has_tf[row]),
         )
 
+    @property
+    def uuids(self) -> np.ndarray:
+        """The uuid of every row (S36, sorted); made from the integer keys on first use when
+        the build kept only those."""
+        if self._uuids is None:
+            self._uuids = self._uuid_text(np.arange(self.n))
+        return self._uuids
+
+    def _uuid_text(self, rows: np.ndarray) -> np.ndarray:
+        """The uuids (S36) of ``rows``."""
+        if self._uuids is not None or self._ukey is None:
+            return self.uuids[rows]
+        return _uuid_strings(self._ukey[0][rows], self._ukey[1][rows])
+
+    def _find_rows(self, keys: np.ndarray) -> np.ndarray:
+        """The row of each uuid of ``keys`` (S36), -1 where there is none."""
+        keys = np.asarray(keys, dtype=layout.UUID_DTYPE).reshape(-1)
+        out = np.full(keys.shape[0], -1, dtype=np.int64)
+        if self.n == 0 or keys.size == 0:
+            return out
+        if self._uuids is not None or self._ukey is None:
+            pos = np.clip(np.searchsorted(self.uuids, keys), 0, self.n - 1)
+            hit = self.uuids[pos] == keys
+        else:  # every row's uuid is canonical: a string that is not matches none
+            kk = _uuid_key(keys)
+            if kk is not None:
+                hi, lo, valid = kk[0], kk[1], np.ones(keys.size, dtype=bool)
+            else:
+                hi, lo = np.zeros(keys.size, np.uint64), np.zeros(keys.size, np.uint64)
+                valid = np.zeros(keys.size, dtype=bool)
+                for i in range(keys.size):
+                    one = _uuid_key(keys[i:i + 1])
+                    if one is not None:
+                        hi[i], lo[i], valid[i] = one[0][0], one[1][0], True
+            pos = np.clip(np.searchsorted(self._ukey[0], hi), 0, self.n - 1)
+            hit = valid & (self._ukey[0][pos] == hi) & (self._ukey[1][pos] == lo)
+        out[hit] = pos[hit]
+        return out
+
     def row_of(self, uuid: str) -> int | None:
-        key = np.asarray([uuid.encode()], dtype=layout.UUID_DTYPE)
-        if self.n == 0:
-            return None
-        pos = int(np.searchsorted(self.uuids, key)[0])
-        if pos < self.n and self.uuids[pos] == key[0]:
-            return pos
-        return None
+        row = int(self._find_rows(np.asarray([uuid.encode()], dtype=layout.UUID_DTYPE))[0])
+        return None if row < 0 else row
 
     def get(self, uuid: str) -> DatumRecord | None:
         row = self.row_of(uuid)
@@ -734,12 +788,13 @@ class ProjectIndex:
     @property
     def missing_tf(self) -> list[str]:
         """Uuids of data whose tf cannot be resolved at their stamp (sorted)."""
-        return [u.decode() for u in self.uuids[~self.has_tf]]
+        return [u.decode() for u in self._uuid_text(np.flatnonzero(~self.has_tf))]
 
     @property
     def no_extent(self) -> list[str]:
         """Uuids of data with tf but no extent (image without intrinsics, cloud without bbox)."""
-        return [u.decode() for u in self.uuids[self.has_tf & ~self.has_extent]]
+        return [u.decode() for u in
+                self._uuid_text(np.flatnonzero(self.has_tf & ~self.has_extent))]
 
     # ------------------------------------------------------------ metadata
     def stats(self) -> IndexStats:
@@ -816,9 +871,8 @@ class ProjectIndex:
     def _rows_of_uuids(self, uuids: Sequence[str]) -> np.ndarray:
         if self.n == 0 or not uuids:
             return np.zeros(0, dtype=np.int64)
-        keys = np.asarray([u.encode() for u in uuids], dtype=layout.UUID_DTYPE)
-        pos = np.clip(np.searchsorted(self.uuids, keys), 0, self.n - 1)
-        return np.unique(pos[self.uuids[pos] == keys]).astype(np.int64)
+        rows = self._find_rows(np.asarray([u.encode() for u in uuids], dtype=layout.UUID_DTYPE))
+        return np.unique(rows[rows >= 0]).astype(np.int64)
 
     def _filters(self, q: Query) -> list[_Filter]:
         fl: list[_Filter] = []
@@ -996,7 +1050,7 @@ class ProjectIndex:
         intr_names, frame_names, project = self.intr_names, self.frame_names, self.project
         labels = self._labels_of_rows(rows)
         for k, (u, kind, st, fc, ic, e, tf) in enumerate(zip(
-                self.uuids[rows].tolist(), kinds.tolist(), self.stamp[rows].tolist(),
+                self._uuid_text(rows).tolist(), kinds.tolist(), self.stamp[rows].tolist(),
                 self.frame_code[rows].tolist(), self.intr_code[rows].tolist(), ext.tolist(),
                 has_tf.tolist(), strict=True)):
             extent: np.ndarray | None = None

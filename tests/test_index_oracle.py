@@ -19,8 +19,10 @@ excluded from the comparison.
 from __future__ import annotations
 
 import math
+import sys
 import uuid as uuid_mod
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -612,3 +614,34 @@ def test_uuid_sort_and_dedup_equal_numpy_unique() -> None:
         assert (key is not None) == (what == "distinct high words"), what
         if key is not None:  # the integer keys order like the strings
             assert bool(np.all(key[0][1:] > key[0][:-1]))
+
+
+def test_uuids_from_integer_keys_equal_the_strings() -> None:
+    """With canonical uuids the index keeps only their integer keys: the strings it makes
+    from them (all rows, some rows, records) and its uuid lookups equal those of the
+    strings themselves."""
+    rng = np.random.default_rng(8)
+    ids = [str(uuid_mod.UUID(bytes=rng.bytes(16))) for _ in range(500)]
+    arr = np.asarray([u.encode() for u in ids], dtype=layout.UUID_DTYPE)
+    key = index_mod._uuid_key(arr)
+    assert key is not None
+    assert index_mod._uuid_strings(*key).tolist() == arr.tolist()
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from bench_index import synthetic_summary
+
+    summary = synthetic_summary(400, rng)[0]
+    ix = ProjectIndex.build(summary, "map")
+    assert ix._ukey is not None and ix._uuids is None  # keys only
+    given = np.concatenate([np.asarray(summary.images["uuid"]),
+                            np.asarray(summary.pointclouds["uuid"])]).astype(layout.UUID_DTYPE)
+    rows = rng.choice(ix.n, 50, replace=False)
+    assert [r.uuid for r in ix.records(rows)] == [
+        bytes(u).decode() for u in np.unique(given)[rows]]
+    assert ix.record(int(rows[0])).uuid == np.unique(given)[rows[0]].decode()
+    probes = [u.decode() for u in given[:20].tolist()]
+    probes += [probes[0].upper(), probes[1] + "x", probes[2][:-1], "not-a-uuid", ""]
+    want = [int(np.searchsorted(np.unique(given), p.encode()[:36]))
+            if p.encode()[:36] in set(given.tolist()) else None for p in probes]
+    assert [ix.row_of(p) for p in probes] == want  # S36 semantics: longer ones truncated
+    assert ix._rows_of_uuids(probes).tolist() == sorted({w for w in want if w is not None})
+    assert ix.uuids.tolist() == np.unique(given).tolist()  # all of them, made on demand
