@@ -141,7 +141,8 @@ def _uuid_key(
     return hi, lo
 
 
-_HEXCHARS = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
+# the two lowercase hex digits of every byte value, as one uint16 each (bytes in order)
+_HEXPAIRS = np.frombuffer(b"".join(b"%02x" % i for i in range(256)), dtype=np.uint16)
 
 
 def _uuid_strings(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
@@ -150,12 +151,11 @@ def _uuid_strings(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
     m = hi.shape[0]
     words = np.empty((m, 2), dtype=">u8")
     words[:, 0], words[:, 1] = hi, lo
-    byte = words.view(np.uint8).reshape(m, 16)
-    out = np.full((m, 36), ord("-"), dtype=np.uint8)
-    digits = np.empty((m, 32), dtype=np.uint8)
-    digits[:, 0::2] = _HEXCHARS[byte >> 4]
-    digits[:, 1::2] = _HEXCHARS[byte & 15]
-    out[:, _DIGITS] = digits
+    digits = _HEXPAIRS.take(words.view(np.uint8).reshape(m, 16)).view(np.uint8)  # (m, 32)
+    out = np.empty((m, 36), dtype=np.uint8)
+    out[:, _DASHES] = ord("-")
+    for d0, d1, at in ((0, 8, 0), (8, 12, 9), (12, 16, 14), (16, 20, 19), (20, 32, 24)):
+        out[:, at:at + d1 - d0] = digits[:, d0:d1]  # the 8-4-4-4-12 digit groups
     return out.view(layout.UUID_DTYPE).reshape(m)
 
 
