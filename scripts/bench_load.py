@@ -173,6 +173,16 @@ _CHILD = """
 import gc, json, resource, sys, time
 from pathlib import Path
 from server.loader import load_directory
+
+def peak_kib():  # VmHWM: this process's own peak (ru_maxrss keeps the parent's across exec)
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
 out = []
 for _ in range(int(sys.argv[2])):
     report = None
@@ -184,7 +194,7 @@ for _ in range(int(sys.argv[2])):
     ru = resource.getrusage(resource.RUSAGE_SELF)
     assert not report.skipped, report.skipped
     out.append({"data": report.data_count, "wall": wall, "cpu": cpu,
-                "minflt": ru.ru_minflt - f0, "maxrss_kib": ru.ru_maxrss})
+                "minflt": ru.ru_minflt - f0, "maxrss_kib": peak_kib()})
 print(json.dumps(out))
 """
 
