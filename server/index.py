@@ -109,36 +109,64 @@ _DIGITS = np.array([i for i in range(36) if i not in (8, 13, 18, 23)])
 _KEY_CHUNK = 32_768
 
 
-def _uuid_key(uuids: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def _uuid_key(
+    uuids: np.ndarray | Sequence[np.ndarray],
+) -> tuple[np.ndarray, np.ndarray] | None:
     """(high, low) uint64 words of canonical lowercase uuid strings (S36), ordered like the
     strings; None when any entry is not canonical (then the strings themselves are used).
+    ``uuids`` may be several arrays (table columns): the keys of their concatenation.
 
     Works in blocks of rows, so its temporaries are small reused memory rather than fresh
     pages (first-touching ~100 MB of temporaries per million uuids cost more than the
     arithmetic)."""
-    u = np.asarray(uuids, dtype=layout.UUID_DTYPE).reshape(-1)  # a table's column: a view
-    n = u.shape[0]
+    parts = [uuids] if isinstance(uuids, np.ndarray) else list(uuids)
+    cols = [np.asarray(p, dtype=layout.UUID_DTYPE).reshape(-1) for p in parts]  # views
+    n = sum(c.shape[0] for c in cols)
     hi, lo = np.empty(n, dtype=np.uint64), np.empty(n, dtype=np.uint64)
-    for start in range(0, n, _KEY_CHUNK):
-        blk = np.ascontiguousarray(u[start:start + _KEY_CHUNK]).view(np.uint8).reshape(-1, 36)
-        if not bool(np.all(blk[:, _DASHES] == ord("-"))):
-            return None
-        nib = _HEX[blk[:, _DIGITS]]
-        if int(nib.max()) == 255:
-            return None
-        byte = (nib[:, 0::2] << 4) | nib[:, 1::2]  # (rows, 16) big-endian bytes
-        words = np.ascontiguousarray(byte).view(">u8")  # (rows, 2)
-        hi[start:start + blk.shape[0]] = words[:, 0]
-        lo[start:start + blk.shape[0]] = words[:, 1]
+    at = 0
+    for u in cols:
+        for start in range(0, u.shape[0], _KEY_CHUNK):
+            blk = np.ascontiguousarray(u[start:start + _KEY_CHUNK]).view(np.uint8)
+            blk = blk.reshape(-1, 36)
+            if not bool(np.all(blk[:, _DASHES] == ord("-"))):
+                return None
+            nib = _HEX[blk[:, _DIGITS]]
+            if int(nib.max()) == 255:
+                return None
+            byte = (nib[:, 0::2] << 4) | nib[:, 1::2]  # (rows, 16) big-endian bytes
+            words = np.ascontiguousarray(byte).view(">u8")  # (rows, 2)
+            hi[at:at + blk.shape[0]] = words[:, 0]
+            lo[at:at + blk.shape[0]] = words[:, 1]
+            at += blk.shape[0]
     return hi, lo
 
 
+# the two lowercase hex digits of every byte value, as one uint16 each (bytes in order)
+_HEXPAIRS = np.frombuffer(b"".join(b"%02x" % i for i in range(256)), dtype=np.uint16)
+
+
+def _uuid_strings(hi: np.ndarray, lo: np.ndarray) -> np.ndarray:
+    """Canonical lowercase uuid strings (S36) of (high, low) uint64 words (``_uuid_key``'s
+    inverse)."""
+    m = hi.shape[0]
+    words = np.empty((m, 2), dtype=">u8")
+    words[:, 0], words[:, 1] = hi, lo
+    digits = _HEXPAIRS.take(words.view(np.uint8).reshape(m, 16)).view(np.uint8)  # (m, 32)
+    out = np.empty((m, 36), dtype=np.uint8)
+    out[:, _DASHES] = ord("-")
+    for d0, d1, at in ((0, 8, 0), (8, 12, 9), (12, 16, 14), (16, 20, 19), (20, 32, 24)):
+        out[:, at:at + d1 - d0] = digits[:, d0:d1]  # the 8-4-4-4-12 digit groups
+    return out.view(layout.UUID_DTYPE).reshape(m)
+
+
 def _first_sorted(
-    uuids: np.ndarray,
+    uuids: np.ndarray | Sequence[np.ndarray],
 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
     """Positions of the first occurrence of each distinct uuid, in uuid order (as
     ``np.unique(..., return_index=True)``), and the sorted rows' integer keys when the high
-    words alone are distinct (then a searchsorted on them finds a uuid)."""
+    words alone are distinct (then a searchsorted on them finds a uuid). ``uuids`` may be
+    several arrays: positions are then in their concatenation (made only when the strings
+    are not canonical)."""
     key = _uuid_key(uuids)
     if key is not None:
         hi, lo = key
@@ -146,12 +174,48 @@ def _first_sorted(
         hs = hi[order]
         if bool(np.all(hs[1:] != hs[:-1])):  # no ties: the order is the uuid order
             return order, (hs, lo[order])
+        del hs
         order = np.lexsort((lo, hi))  # stable: first occurrences lead each run
         hs, ls = hi[order], lo[order]
         first = np.r_[True, (hs[1:] != hs[:-1]) | (ls[1:] != ls[:-1])]
         return order[first], None
-    _, first_idx = np.unique(uuids, return_index=True)
+    whole = uuids if isinstance(uuids, np.ndarray) else np.concatenate(
+        [np.asarray(u, dtype=layout.UUID_DTYPE).reshape(-1) for u in uuids])
+    _, first_idx = np.unique(whole, return_index=True)
     return first_idx, None
+
+
+def _gather_rows(cols: Sequence[np.ndarray], order: np.ndarray) -> np.ndarray:
+    """``np.concatenate(cols)[order]`` without the concatenation (in blocks of rows)."""
+    out = np.empty(order.shape[0], dtype=cols[0].dtype)
+    bounds = np.cumsum([0] + [c.shape[0] for c in cols])
+    for start in range(0, order.shape[0], _KEY_CHUNK):
+        o = order[start:start + _KEY_CHUNK]
+        dst = out[start:start + _KEY_CHUNK]
+        part = np.searchsorted(bounds, o, side="right") - 1
+        for k, c in enumerate(cols):
+            sel = part == k
+            dst[sel] = c[o[sel] - bounds[k]]
+    return out
+
+
+_TABLE_FIELDS = {layout.SUMMARY_IMAGES: "images", layout.SUMMARY_POINTCLOUDS: "pointclouds",
+                 layout.SUMMARY_INTRINSICS: "intrinsics", layout.SUMMARY_LABELS: "labels"}
+
+
+def _release(summary: Summary, tables: Sequence[str]) -> None:
+    """Replace ``tables`` of ``summary`` by empty ones of the same dtype and drop their
+    codes (which are views of them), so their memory can go."""
+    for name in tables:
+        attr = _TABLE_FIELDS[name]
+        setattr(summary, attr, np.zeros(0, dtype=getattr(summary, attr).dtype))
+        for key in [k for k in summary.coded if k.startswith(name + ".")]:
+            del summary.coded[key]
+
+
+def _row_dtype(n: int) -> type[np.signedinteger]:
+    """The integer type of row numbers and codes of a project of ``n`` rows (exact)."""
+    return np.int32 if n < np.iinfo(np.int32).max else np.int64
 
 
 def _column(summary: Summary, table_name: str, table: np.ndarray, col: str,
@@ -276,7 +340,8 @@ class ProjectIndex:
         self.project_frame = ""
         self.tf = TfTree([], "")
         self.n = 0
-        self.uuids = np.zeros(0, dtype=layout.UUID_DTYPE)
+        # uuid strings by row; None while the integer keys stand for them (see ``uuids``)
+        self._uuids: np.ndarray | None = np.zeros(0, dtype=layout.UUID_DTYPE)
         self._ukey: tuple[np.ndarray, np.ndarray] | None = None  # uint64 words of uuids
         self.kind = np.zeros(0, dtype=np.uint8)
         self.stamp = np.zeros(0, dtype=np.int64)
@@ -287,7 +352,7 @@ class ProjectIndex:
         self.kidx = np.zeros(0, dtype=np.int64)  # position among the rows of its kind
         self._local_pyr = np.zeros((0, 5, 3))  # the distinct local view pyramids
         self._pyr_id = np.zeros(0, dtype=np.int64)  # image position -> _local_pyr row
-        self._bb = np.zeros((0, 6))  # cloud position -> local bounding box
+        self._bb = np.zeros((0, 6), dtype=np.float32)  # cloud position -> local bounding box
         self._quat = np.zeros((0, 4))
         self._quat_pos = np.zeros(0, dtype=np.int64)
         self._pyramids_all: np.ndarray | None = None
@@ -319,27 +384,36 @@ class ProjectIndex:
 
     # ------------------------------------------------------------ build
     @classmethod
-    def build(cls, summary: Summary, project_frame: str | None = None) -> ProjectIndex:
-        """Index one project's summary tables (pure, vectorized)."""
+    def build(cls, summary: Summary, project_frame: str | None = None, *,
+              release_tables: bool = False) -> ProjectIndex:
+        """Index one project's summary tables (pure, vectorized).
+
+        ``release_tables``: each table of ``summary`` is replaced by an empty one (and its
+        codes dropped) once the build has taken what it needs from it, so a caller that
+        holds ``summary`` only to build does not keep ~150 MB per 1e6 data alive through
+        the rest of the build (the loader; counts must be taken before)."""
         self = cls()
         self.project = summary.info.uuid
         self.project_frame = layout.normalize_frame(project_frame or summary.info.frame_id)
         self.tf = TfTree(summary.transforms, self.project_frame)
         img, pc = summary.images, summary.pointclouds
         ni, npc = len(img), len(pc)
-        uuids = np.concatenate([np.asarray(img[layout.COL_UUID], dtype=layout.UUID_DTYPE),
-                                np.asarray(pc[layout.COL_UUID], dtype=layout.UUID_DTYPE)])
-        kinds = np.concatenate([np.full(ni, layout.SUMMARY_KIND_IMAGE, np.uint8),
-                                np.full(npc, layout.SUMMARY_KIND_POINTCLOUD, np.uint8)])
-        src = np.concatenate([np.arange(ni), np.arange(npc)]).astype(np.int64)
-        order, self._ukey = _first_sorted(uuids)  # sorted by uuid, duplicates dropped
+        # the two uuid columns (views of the tables) as if concatenated, never copied whole
+        cols = [np.asarray(img[layout.COL_UUID], dtype=layout.UUID_DTYPE),
+                np.asarray(pc[layout.COL_UUID], dtype=layout.UUID_DTYPE)]
+        order, self._ukey = _first_sorted(cols)  # sorted by uuid, duplicates dropped
         self.n = n = order.size
-        self.uuids = uuids[order]
-        self.kind = kinds[order]
-        src = src[order]
-        is_img = self.kind == layout.SUMMARY_KIND_IMAGE
-        img_src, pc_src = src[is_img], src[~is_img]
-        self.kidx = np.zeros(n, dtype=np.int64)
+        # canonical uuids are their keys: the strings are made for the rows asked for only
+        self._uuids = _gather_rows(cols, order) if self._ukey is None else None
+        is_img = order < ni
+        self.kind = np.full(n, layout.SUMMARY_KIND_POINTCLOUD, dtype=np.uint8)
+        self.kind[is_img] = layout.SUMMARY_KIND_IMAGE
+        img_src = order[is_img]
+        pc_src = order[~is_img]
+        pc_src -= ni
+        del order
+        rd = _row_dtype(n)  # row numbers and codes: int32 below 2**31 rows (half the memory)
+        self.kidx = np.zeros(n, dtype=rd)
         self.kidx[is_img] = np.arange(img_src.size)
         self.kidx[~is_img] = np.arange(pc_src.size)
         stamps = np.zeros(n, dtype=np.int64)
@@ -353,7 +427,7 @@ class ProjectIndex:
         pcodes, pnames = _column(summary, layout.SUMMARY_POINTCLOUDS, pc, layout.COL_FRAME_ID,
                                  pc_src)
         names = sorted(set(inames) | set(pnames))
-        codes = np.zeros(n, dtype=np.int64)
+        codes = np.zeros(n, dtype=rd)
         if names:
             table = np.asarray(names, dtype=str)
             if inames:
@@ -362,11 +436,19 @@ class ProjectIndex:
                 codes[~is_img] = np.searchsorted(table, np.asarray(pnames, dtype=str))[pcodes]
         norm = [layout.normalize_frame(f) for f in names]
         ncodes, self.frame_names = _factorize(norm)
-        self.frame_code = ncodes[codes] if n else np.zeros(0, dtype=np.int64)
-        self._t_order = np.argsort(self.stamp)  # ties in any order: users sort rows again
+        self.frame_code = ncodes.astype(rd)[codes] if n else np.zeros(0, dtype=np.int64)
+        del codes
+        # ties in any order: users sort rows again
+        self._t_order = np.argsort(self.stamp).astype(rd, copy=False)
         self._t_sorted = self.stamp[self._t_order]
         self._build_extents(summary, is_img, img_src, pc_src)
+        del img, pc, cols  # views of the tables
+        if release_tables:
+            _release(summary, (layout.SUMMARY_IMAGES, layout.SUMMARY_POINTCLOUDS,
+                               layout.SUMMARY_INTRINSICS))
         self._build_labels(summary)
+        if release_tables:
+            _release(summary, (layout.SUMMARY_LABELS,))
         # rows without an extent have NaN boxes, which the tree leaves out
         # with the stamps: a query with intervals searches only the nodes of those times
         self._rt = BoxTree.from_boxes(self.aabb, stamps=self.stamp)
@@ -382,14 +464,76 @@ class ProjectIndex:
     def _build_extents(self, summary: Summary, is_img: np.ndarray, img_src: np.ndarray,
                        pc_src: np.ndarray) -> None:
         n = self.n
-        img, pc, intr = summary.images, summary.pointclouds, summary.intrinsics
-        # --- local (sensor frame) extents
+        rd = _row_dtype(n)
+        pc = summary.pointclouds
+        # --- local (sensor frame) extents (a method of their own: its temporaries go first)
+        local_pyr, pyr_id, img_ok = self._image_pyramids(summary, is_img, img_src)
+        npc = pc_src.size
+        # kept as stored (float32: exact, half the memory of float64); made float64 where used
+        bb = (np.asarray(pc[layout.COL_BOUNDINGBOX]).reshape(-1, 6)[pc_src] if npc
+              else np.zeros((0, 6), dtype=np.float32))
+        pc_ok = np.all(np.isfinite(bb), axis=1) & np.all(bb[:, :3] <= bb[:, 3:], axis=1)
+        # the local extents stay; world extents are made from them on demand (_world)
+        self._local_pyr, self._pyr_id, self._bb = local_pyr, pyr_id, bb
+        self._pyramids_all = self._boxes_all = None
+        # --- transform per frame, in chunks small enough that the temporaries are reused
+        # memory; only each datum's axis-aligned box and sensor origin are kept
+        self.has_tf = np.zeros(n, dtype=bool)
+        self.sensor = np.empty((n, 3))  # the translation of the datum's tf
+        self._quat = np.empty((n, 4))  # its rotation, at _quat_pos[row]
+        self._quat_pos = np.empty(n, dtype=rd)
+        self.aabb = np.empty((n, 6))
+        usable = np.zeros(n, dtype=bool)  # a local extent exists (intrinsics / bbox)
+        usable[is_img] = img_ok[self.kidx[is_img]]
+        usable[~is_img] = pc_ok[self.kidx[~is_img]]
+        # rows by frame, each frame's by stamp: the tf lookups then walk the samples in order
+        by_frame = self._t_order[np.argsort(self.frame_code[self._t_order], kind="stable")]
+        bounds = np.searchsorted(self.frame_code[by_frame], np.arange(len(self.frame_names) + 1))
+        for code, frame in enumerate(self.frame_names):
+            rows_f = by_frame[bounds[code]:bounds[code + 1]]
+            for start in range(0, rows_f.size, _TF_CHUNK):
+                rows = rows_f[start:start + _TF_CHUNK]
+                q, t, ok = self.tf.quat_at(frame, self.stamp[rows])
+                m = rows.size
+                r = np.broadcast_to(quat_to_matrix(q), (m, 3, 3))
+                t = np.broadcast_to(t, (m, 3))
+                self.has_tf[rows] = ok
+                self.sensor[rows] = t
+                base = int(bounds[code]) + start  # rotations in this walk's order (no scatter)
+                self._quat[base:base + m] = q
+                self._quat_pos[rows] = np.arange(base, base + m)
+                krow = self.kidx[rows]
+                ri = is_img[rows]
+                good = ok & usable[rows]
+                for want_img in (True, False):
+                    sel = good & (ri if want_img else ~ri)
+                    if sel.all():  # the usual case: one kind per frame, all with tf
+                        rw, rr, tt, kr = rows, r, t, krow
+                    else:
+                        idx = np.flatnonzero(sel)
+                        if idx.size == 0:
+                            continue
+                        rw, rr, tt, kr = rows[idx], r[idx], t[idx], krow[idx]
+                    self.aabb[rw] = (_points_bounds(_apply(rr, tt, local_pyr[pyr_id[kr]]))
+                                     if want_img else
+                                     _box_bounds(rr, tt, bb[kr].astype(np.float64)))
+        self.has_extent = self.has_tf & usable
+        self.sensor[~self.has_tf] = np.nan
+        self.aabb[~self.has_extent] = np.nan
+
+    def _image_pyramids(self, summary: Summary, is_img: np.ndarray, img_src: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The distinct local view pyramids of the images, each image's one (by image
+        position; -1: none) and whether it is usable; sets ``intr_code``/``intr_names``."""
+        n = self.n
+        img, intr = summary.images, summary.intrinsics
         ni = img_src.size
         # images share a few local pyramids: pyr_id (per image) indexes local_pyr
         local_pyr = np.zeros((0, 5, 3))
-        pyr_id = np.full(ni, -1, dtype=np.int64)
+        rd = _row_dtype(n)
+        pyr_id = np.full(ni, -1, dtype=rd)
         img_ok = np.zeros(ni, dtype=bool)
-        self.intr_code = np.full(n, -1, dtype=np.int64)
+        self.intr_code = np.full(n, -1, dtype=rd)
         self.intr_names = []
         if ni:
             iu = np.asarray(np.asarray(img[layout.COL_INTRINSICS_UUID])[img_src],
@@ -431,56 +575,7 @@ class ProjectIndex:
                     local_pyr = geometry.view_pyramids(kk[irow[u]], w[u], h[u], dist_i[irow[u]])
                     pyr_id[sel] = inv.reshape(-1)
                     img_ok[sel] = np.all(np.isfinite(local_pyr), axis=(1, 2))[pyr_id[sel]]
-        npc = pc_src.size
-        bb = (np.asarray(np.asarray(pc[layout.COL_BOUNDINGBOX]).reshape(-1, 6)[pc_src],
-                         dtype=np.float64) if npc else np.zeros((0, 6)))
-        pc_ok = np.all(np.isfinite(bb), axis=1) & np.all(bb[:, :3] <= bb[:, 3:], axis=1)
-        # the local extents stay; world extents are made from them on demand (_world)
-        self._local_pyr, self._pyr_id, self._bb = local_pyr, pyr_id, bb
-        self._pyramids_all = self._boxes_all = None
-        # --- transform per frame, in chunks small enough that the temporaries are reused
-        # memory; only each datum's axis-aligned box and sensor origin are kept
-        self.has_tf = np.zeros(n, dtype=bool)
-        self.sensor = np.empty((n, 3))  # the translation of the datum's tf
-        self._quat = np.empty((n, 4))  # its rotation, at _quat_pos[row]
-        self._quat_pos = np.empty(n, dtype=np.int64)
-        self.aabb = np.empty((n, 6))
-        usable = np.zeros(n, dtype=bool)  # a local extent exists (intrinsics / bbox)
-        usable[is_img] = img_ok[self.kidx[is_img]]
-        usable[~is_img] = pc_ok[self.kidx[~is_img]]
-        # rows by frame, each frame's by stamp: the tf lookups then walk the samples in order
-        by_frame = self._t_order[np.argsort(self.frame_code[self._t_order], kind="stable")]
-        bounds = np.searchsorted(self.frame_code[by_frame], np.arange(len(self.frame_names) + 1))
-        for code, frame in enumerate(self.frame_names):
-            rows_f = by_frame[bounds[code]:bounds[code + 1]]
-            for start in range(0, rows_f.size, _TF_CHUNK):
-                rows = rows_f[start:start + _TF_CHUNK]
-                q, t, ok = self.tf.quat_at(frame, self.stamp[rows])
-                m = rows.size
-                r = np.broadcast_to(quat_to_matrix(q), (m, 3, 3))
-                t = np.broadcast_to(t, (m, 3))
-                self.has_tf[rows] = ok
-                self.sensor[rows] = t
-                base = int(bounds[code]) + start  # rotations in this walk's order (no scatter)
-                self._quat[base:base + m] = q
-                self._quat_pos[rows] = np.arange(base, base + m)
-                krow = self.kidx[rows]
-                ri = is_img[rows]
-                good = ok & usable[rows]
-                for want_img in (True, False):
-                    sel = good & (ri if want_img else ~ri)
-                    if sel.all():  # the usual case: one kind per frame, all with tf
-                        rw, rr, tt, kr = rows, r, t, krow
-                    else:
-                        idx = np.flatnonzero(sel)
-                        if idx.size == 0:
-                            continue
-                        rw, rr, tt, kr = rows[idx], r[idx], t[idx], krow[idx]
-                    self.aabb[rw] = (_points_bounds(_apply(rr, tt, local_pyr[pyr_id[kr]]))
-                                     if want_img else _box_bounds(rr, tt, bb[kr]))
-        self.has_extent = self.has_tf & usable
-        self.sensor[~self.has_tf] = np.nan
-        self.aabb[~self.has_extent] = np.nan
+        return local_pyr, pyr_id, img_ok
 
     def _world(self, rows: np.ndarray) -> np.ndarray:
         """World extents of ``rows`` (all images or all clouds, all with an extent): (m, 5, 3)
@@ -491,7 +586,8 @@ class ProjectIndex:
         if rows.size == 0:
             return np.empty((0, 5 if img else 8, 3))
         k = self.kidx[rows]
-        local = self._local_pyr[self._pyr_id[k]] if img else geometry.boxes_corners(self._bb[k])
+        local = self._local_pyr[self._pyr_id[k]] if img else geometry.boxes_corners(
+            self._bb[k].astype(np.float64))
         r = quat_to_matrix(self._quat[self._quat_pos[rows]])
         return _apply(r, self.sensor[rows], local)
 
@@ -530,11 +626,21 @@ class ProjectIndex:
         if self._ukey is not None and dkey is not None:  # integer keys: much faster
             # labels in key order (stable: a datum's labels keep their order), so the
             # search walks the data keys once and the rows come out sorted
-            lord = np.argsort(dkey[0], kind="stable")
-            hs = dkey[0][lord]
-            pos = np.clip(np.searchsorted(self._ukey[0], hs), 0, self.n - 1)
-            hit = np.flatnonzero((self._ukey[0][pos] == hs) & (self._ukey[1][pos] == dkey[1][lord]))
+            dhi, dlo = dkey
+            del dkey
+            lord = np.argsort(dhi, kind="stable")
+            hs = dhi[lord]
+            del dhi  # temporaries go as soon as they are used: less memory touched
+            pos = np.searchsorted(self._ukey[0], hs)
+            np.minimum(pos, self.n - 1, out=pos)
+            m = self._ukey[0][pos] == hs
+            del hs
+            m &= self._ukey[1][pos] == dlo[lord]
+            del dlo
+            hit = np.flatnonzero(m)
+            del m
             rows, keep = pos[hit], lord[hit]  # the data's high words are distinct
+            del pos, lord, hit
         else:
             pos = np.clip(np.searchsorted(self.uuids, du), 0, self.n - 1)
             keep = np.flatnonzero(self.uuids[pos] == du)
@@ -547,14 +653,19 @@ class ProjectIndex:
         self._lab_cat, self._lab_name = cat_codes, name_codes
         inst_codes, inst_names = _column(summary, table, labels, layout.COL_INSTANCE_UUID, keep)
         if inst_names and inst_names[0] == "":  # "" sorts first: no instance
-            inst_codes, inst_names = inst_codes - 1, inst_names[1:]
+            inst_codes -= 1  # a fresh array of _column
+            inst_names = inst_names[1:]
         self._lab_inst, self._inst_names = inst_codes, inst_names
         self._lab_conf = np.asarray(labels[layout.COL_CONFIDENCE], dtype=np.float32)[keep]
-        self._lab_off = np.searchsorted(rows, np.arange(self.n + 1)).astype(np.int64)
+        self._lab_off = np.searchsorted(rows, np.arange(self.n + 1)).astype(np.int64,
+                                                                          copy=False)
         nn = max(1, len(self._name_names))
-        key = cat_codes * nn + name_codes
+        key = cat_codes.astype(np.int64)  # codes may be int32: the product must not wrap
+        key *= nn
+        key += name_codes
         korder = np.argsort(key, kind="stable")
         ks = key[korder]
+        del key
         starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
         ends = np.r_[starts[1:], ks.size]
         rs = rows[korder]  # ascending within each key: both sorts are stable
@@ -614,7 +725,7 @@ class ProjectIndex:
             aabb = self.aabb[row].copy()
         ic = int(self.intr_code[row])
         return DatumRecord(
-            uuid=self.uuids[row].decode(),
+            uuid=self._uuid_text(np.asarray([row]))[0].decode(),
             project=self.project,
             kind=kind,
             stamp_ns=int(self.stamp[row]),
@@ -627,14 +738,48 @@ class ProjectIndex:
             has_tf=bool(self.has_tf[row]),
         )
 
+    @property
+    def uuids(self) -> np.ndarray:
+        """The uuid of every row (S36, sorted); made from the integer keys on first use when
+        the build kept only those."""
+        if self._uuids is None:
+            self._uuids = self._uuid_text(np.arange(self.n))
+        return self._uuids
+
+    def _uuid_text(self, rows: np.ndarray) -> np.ndarray:
+        """The uuids (S36) of ``rows``."""
+        if self._uuids is not None or self._ukey is None:
+            return self.uuids[rows]
+        return _uuid_strings(self._ukey[0][rows], self._ukey[1][rows])
+
+    def _find_rows(self, keys: np.ndarray) -> np.ndarray:
+        """The row of each uuid of ``keys`` (S36), -1 where there is none."""
+        keys = np.asarray(keys, dtype=layout.UUID_DTYPE).reshape(-1)
+        out = np.full(keys.shape[0], -1, dtype=np.int64)
+        if self.n == 0 or keys.size == 0:
+            return out
+        if self._uuids is not None or self._ukey is None:
+            pos = np.clip(np.searchsorted(self.uuids, keys), 0, self.n - 1)
+            hit = self.uuids[pos] == keys
+        else:  # every row's uuid is canonical: a string that is not matches none
+            kk = _uuid_key(keys)
+            if kk is not None:
+                hi, lo, valid = kk[0], kk[1], np.ones(keys.size, dtype=bool)
+            else:
+                hi, lo = np.zeros(keys.size, np.uint64), np.zeros(keys.size, np.uint64)
+                valid = np.zeros(keys.size, dtype=bool)
+                for i in range(keys.size):
+                    one = _uuid_key(keys[i:i + 1])
+                    if one is not None:
+                        hi[i], lo[i], valid[i] = one[0][0], one[1][0], True
+            pos = np.clip(np.searchsorted(self._ukey[0], hi), 0, self.n - 1)
+            hit = valid & (self._ukey[0][pos] == hi) & (self._ukey[1][pos] == lo)
+        out[hit] = pos[hit]
+        return out
+
     def row_of(self, uuid: str) -> int | None:
-        key = np.asarray([uuid.encode()], dtype=layout.UUID_DTYPE)
-        if self.n == 0:
-            return None
-        pos = int(np.searchsorted(self.uuids, key)[0])
-        if pos < self.n and self.uuids[pos] == key[0]:
-            return pos
-        return None
+        row = int(self._find_rows(np.asarray([uuid.encode()], dtype=layout.UUID_DTYPE))[0])
+        return None if row < 0 else row
 
     def get(self, uuid: str) -> DatumRecord | None:
         row = self.row_of(uuid)
@@ -643,12 +788,13 @@ class ProjectIndex:
     @property
     def missing_tf(self) -> list[str]:
         """Uuids of data whose tf cannot be resolved at their stamp (sorted)."""
-        return [u.decode() for u in self.uuids[~self.has_tf]]
+        return [u.decode() for u in self._uuid_text(np.flatnonzero(~self.has_tf))]
 
     @property
     def no_extent(self) -> list[str]:
         """Uuids of data with tf but no extent (image without intrinsics, cloud without bbox)."""
-        return [u.decode() for u in self.uuids[self.has_tf & ~self.has_extent]]
+        return [u.decode() for u in
+                self._uuid_text(np.flatnonzero(self.has_tf & ~self.has_extent))]
 
     # ------------------------------------------------------------ metadata
     def stats(self) -> IndexStats:
@@ -725,9 +871,8 @@ class ProjectIndex:
     def _rows_of_uuids(self, uuids: Sequence[str]) -> np.ndarray:
         if self.n == 0 or not uuids:
             return np.zeros(0, dtype=np.int64)
-        keys = np.asarray([u.encode() for u in uuids], dtype=layout.UUID_DTYPE)
-        pos = np.clip(np.searchsorted(self.uuids, keys), 0, self.n - 1)
-        return np.unique(pos[self.uuids[pos] == keys]).astype(np.int64)
+        rows = self._find_rows(np.asarray([u.encode() for u in uuids], dtype=layout.UUID_DTYPE))
+        return np.unique(rows[rows >= 0]).astype(np.int64)
 
     def _filters(self, q: Query) -> list[_Filter]:
         fl: list[_Filter] = []
@@ -905,7 +1050,7 @@ class ProjectIndex:
         intr_names, frame_names, project = self.intr_names, self.frame_names, self.project
         labels = self._labels_of_rows(rows)
         for k, (u, kind, st, fc, ic, e, tf) in enumerate(zip(
-                self.uuids[rows].tolist(), kinds.tolist(), self.stamp[rows].tolist(),
+                self._uuid_text(rows).tolist(), kinds.tolist(), self.stamp[rows].tolist(),
                 self.frame_code[rows].tolist(), self.intr_code[rows].tolist(), ext.tolist(),
                 has_tf.tolist(), strict=True)):
             extent: np.ndarray | None = None
