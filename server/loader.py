@@ -12,13 +12,8 @@ inside the folder are considered; a symlink that resolves outside the folder is 
 
 from __future__ import annotations
 
-import ctypes
 import logging
-import os
-import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +23,7 @@ from recorder.h5lock import H5_LOCK
 from recorder.model import ProjectInfo, Summary
 from server.errors import LoadFailed
 from server.index import ProjectIndex
+from server.malloc_tuning import reused_heap
 
 log = logging.getLogger("sensorvault.server.loader")
 
@@ -133,66 +129,6 @@ def project_files(data_dir: Path) -> tuple[list[tuple[str, Path]], list[SkippedF
         else:
             found[uuid] = (entry, resolved)
     return sorted((u, r) for u, (_, r) in found.items()), skipped
-
-
-# glibc malloc tunables (mallopt): allocations above the mmap threshold get fresh pages from
-# the kernel and give them back when freed; the heap's top is trimmed above the trim one.
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-_LOAD_MMAP_THRESHOLD = 1 << 30  # while loading: the index's temporaries come from the heap
-# after: what glibc's own adaptive thresholds settle at once big blocks were freed (its
-# DEFAULT_MMAP_THRESHOLD_MAX on 64 bit, trim at twice that)
-_AFTER_MMAP_THRESHOLD, _AFTER_TRIM_THRESHOLD = 32 << 20, 64 << 20
-_TRIM_AFTER_S = 0.2  # malloc_trim takes ~1 ms: only after loads long enough to free much
-_heap_lock = threading.Lock()
-_heap_loads = 0
-_heap_since = 0.0
-
-
-def _glibc() -> ctypes.CDLL | None:
-    try:
-        if not os.confstr("CS_GNU_LIBC_VERSION"):
-            return None
-        return ctypes.CDLL("libc.so.6")
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-_LIBC = _glibc()
-
-
-@contextmanager
-def reused_heap() -> Iterator[None]:
-    """Let the big temporaries of index building reuse freed heap memory (glibc only).
-
-    A build of 1e6 data allocates and frees many arrays of 8-48 MB; glibc serves each from
-    fresh mmapped pages and unmaps it when freed, so every one is first-touched again (on a
-    VM whose idle memory went back to the host that costs ~8 ms/MiB). While a load runs the
-    mmap threshold is raised so they come from the heap and reuse each other's pages; at the
-    end the free heap memory is given back (``malloc_trim``, after loads of more than
-    ``_TRIM_AFTER_S``; small ones free little and glibc trims the heap's top itself) and the
-    thresholds are set to where glibc's adaptive ones settle. Elsewhere (musl, macOS) it
-    does nothing."""
-    global _heap_loads, _heap_since
-    libc = _LIBC
-    if libc is None:
-        yield
-        return
-    with _heap_lock:
-        _heap_loads += 1
-        if _heap_loads == 1:
-            _heap_since = time.perf_counter()
-            libc.mallopt(_M_MMAP_THRESHOLD, _LOAD_MMAP_THRESHOLD)
-            libc.mallopt(_M_TRIM_THRESHOLD, _LOAD_MMAP_THRESHOLD)
-    try:
-        yield
-    finally:
-        with _heap_lock:
-            _heap_loads -= 1
-            if _heap_loads == 0:
-                if time.perf_counter() - _heap_since > _TRIM_AFTER_S:
-                    libc.malloc_trim(0)
-                libc.mallopt(_M_MMAP_THRESHOLD, _AFTER_MMAP_THRESHOLD)
-                libc.mallopt(_M_TRIM_THRESHOLD, _AFTER_TRIM_THRESHOLD)
 
 
 def read_summary(path: Path) -> Summary:

@@ -1,4 +1,5 @@
-"""glibc allocator settings for processes that move large buffers (the handoff).
+"""glibc allocator settings for processes that move large buffers (the handoff) and for
+index builds (:func:`reused_heap`).
 
 Every handoff chunk (a few MiB) passes through several short-lived buffers on both sides:
 the file read, the protobuf message, gRPC's slices. With glibc's defaults such a buffer is
@@ -12,21 +13,41 @@ stream went from about 200 to about 900 MiB/s.
 to that size come from the heap and are reused) and lets up to ``TRIM_THRESHOLD`` bytes of
 freed memory stay at the heap top. The cost is that much retained memory per malloc arena.
 It is a no-op where glibc's ``mallopt`` is not available (other C libraries, other systems).
+
+:func:`reused_heap` wraps an index build: a build of 1e6 data allocates and frees many arrays
+of 8-48 MB, which glibc serves from fresh mmapped pages and unmaps again when freed, so every
+one is first-touched again (on a VM whose idle memory went back to the host that costs
+~8 ms/MiB). While a build runs the thresholds are raised so they come from the heap and reuse
+each other's pages; after it the free heap is given back (``malloc_trim``) and the process's
+own settings return.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 M_TRIM_THRESHOLD = -1  # glibc's <malloc.h> parameter numbers
 M_MMAP_THRESHOLD = -3
-MMAP_THRESHOLD = 32 << 20  # the largest value glibc accepts (HEAP_MAX_SIZE / 2 on 64-bit)
+MMAP_THRESHOLD = 32 << 20  # the top of glibc's adaptive range (DEFAULT_MMAP_THRESHOLD_MAX)
 TRIM_THRESHOLD = 128 << 20
+
+# what glibc's adaptive thresholds settle at once big blocks were freed (its
+# DEFAULT_MMAP_THRESHOLD_MAX on 64 bit, trim at twice that): the settings after a build in a
+# process that did not call keep_large_buffers
+_ADAPTED_MMAP_THRESHOLD, _ADAPTED_TRIM_THRESHOLD = 32 << 20, 64 << 20
+LOAD_THRESHOLD = 1 << 30  # both thresholds while a build runs: its temporaries reuse the heap
+TRIM_AFTER_S = 0.2  # malloc_trim takes ~1 ms: only after builds long enough to free much
 
 _lock = threading.Lock()
 _applied: bool | None = None
+_building = 0  # builds running (reused_heap)
+_building_since = 0.0
 
 
 def keep_large_buffers() -> bool:
@@ -40,15 +61,52 @@ def keep_large_buffers() -> bool:
         return _applied
 
 
-def _mallopt(param: int, value: int) -> bool:
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
+def _glibc() -> ctypes.CDLL | None:
+    """glibc itself (its mallopt and malloc_trim), or None on other C libraries."""
     try:
-        libc = ctypes.CDLL(name)
-        fn = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    fn.argtypes = (ctypes.c_int, ctypes.c_int)
-    fn.restype = ctypes.c_int
-    return bool(fn(param, value))
+        if not os.confstr("CS_GNU_LIBC_VERSION"):
+            return None
+        libc = ctypes.CDLL("libc.so.6")  # not find_library: that runs ldconfig
+        libc.mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+        libc.mallopt.restype = ctypes.c_int
+        libc.malloc_trim.argtypes = (ctypes.c_size_t,)
+        libc.malloc_trim.restype = ctypes.c_int
+    except (ValueError, OSError, AttributeError):
+        return None
+    return libc
+
+
+_LIBC = _glibc()
+
+
+def _mallopt(param: int, value: int) -> bool:
+    return _LIBC is not None and bool(_LIBC.mallopt(param, value))
+
+
+@contextmanager
+def reused_heap() -> Iterator[None]:
+    """Lets the big temporaries of what runs inside reuse freed heap memory (see the module
+    docstring); nested and concurrent uses share one raised period. No-op off glibc."""
+    global _building, _building_since
+    libc = _LIBC
+    if libc is None:
+        yield
+        return
+    with _lock:
+        _building += 1
+        if _building == 1:
+            _building_since = time.perf_counter()
+            libc.mallopt(M_MMAP_THRESHOLD, LOAD_THRESHOLD)
+            libc.mallopt(M_TRIM_THRESHOLD, LOAD_THRESHOLD)
+    try:
+        yield
+    finally:
+        with _lock:
+            _building -= 1
+            if _building == 0:
+                if time.perf_counter() - _building_since > TRIM_AFTER_S:
+                    libc.malloc_trim(0)
+                mmap_at, trim_at = ((MMAP_THRESHOLD, TRIM_THRESHOLD) if _applied else
+                                    (_ADAPTED_MMAP_THRESHOLD, _ADAPTED_TRIM_THRESHOLD))
+                libc.mallopt(M_MMAP_THRESHOLD, mmap_at)
+                libc.mallopt(M_TRIM_THRESHOLD, trim_at)
