@@ -44,8 +44,11 @@ _TF_TOPS = (L.GROUP_TF, L.GROUP_TF_STATIC)
 
 
 def _is_text(value: object) -> bool:
+    """A string attribute as h5py returns it: str / bytes, or an array of strings (h5py marks
+    variable-length string dtypes; other object arrays -- variable-length numbers, object
+    references -- are not text)."""
     if isinstance(value, np.ndarray):
-        return value.dtype.kind in "OSU"
+        return value.dtype.kind in "SU" or h5py.check_string_dtype(value.dtype) is not None
     return isinstance(value, str | bytes)
 
 

@@ -109,12 +109,29 @@ def test_stamps_must_be_one_integer(tmp_path: Path, value: object, ok: bool) -> 
 
 @pytest.mark.parametrize(
     ("value", "ok"),
-    [("cam", True), (np.bytes_(b"cam"), True), (np.float64(1.5), False), (np.arange(3), False)],
+    [
+        ("cam", True),
+        (np.bytes_(b"cam"), True),
+        (np.array(["cam"], dtype=h5py.string_dtype()), True),  # a 1-element string array
+        (np.float64(1.5), False),
+        (np.arange(3), False),
+        ("vlen int32", False),  # an object array of numbers, not of text
+        ("reference", False),  # an object array of object references
+    ],
 )
 def test_frame_id_must_be_text(tmp_path: Path, value: object, ok: bool) -> None:
     path = tmp_path / "f.h5"
     with h5py.File(path, "w") as f:
-        f.attrs[L.ATTR_FRAME_ID] = value
+        if isinstance(value, str) and value == "vlen int32":
+            vlen = h5py.vlen_dtype(np.int32)
+            numbers = np.empty(1, dtype=vlen)
+            numbers[0] = np.array([1, 2, 3], np.int32)
+            f.attrs.create(L.ATTR_FRAME_ID, numbers, dtype=vlen)
+        elif isinstance(value, str) and value == "reference":
+            g = f.create_group("g")
+            f.attrs.create(L.ATTR_FRAME_ID, [g.ref], dtype=h5py.ref_dtype)
+        else:
+            f.attrs[L.ATTR_FRAME_ID] = value
     with h5py.File(path, "r") as f:
         problem = upload_check._attribute_problem("/g", read_attributes(f))
     assert (problem is None) == ok, problem
