@@ -176,24 +176,23 @@ class ProjectReader:
 
     def _req(self, obj: h5py.HLObject, name: str) -> Any:
         held = self._held_attrs(obj)
-        if held is not None:
-            if name not in held:
-                raise LayoutError(f"{self._path}: missing required attribute {name} on {obj.name}")
-            read = held[name]
-            if read.value is None:
-                why = read.error or f"{read.storage_size} bytes, larger than the limit"
-                raise LayoutError(f"{self._path}: unreadable attribute {name} on {obj.name}: {why}")
-            return read.value
         try:
-            return obj.attrs[name]
+            if held is None:
+                return obj.attrs[name]
+            read = held[name]
         except KeyError:
             raise LayoutError(
                 f"{self._path}: missing required attribute {name} on {obj.name}"
             ) from None
         except (OSError, RuntimeError) as err:
-            raise LayoutError(
-                f"{self._path}: unreadable attribute {name} on {obj.name}: {err}"
-            ) from err
+            raise self._unreadable(obj, name, err) from err
+        if read.value is None:
+            raise self._unreadable(
+                obj, name, read.error or f"{read.storage_size} bytes, larger than the limit")
+        return read.value
+
+    def _unreadable(self, obj: h5py.HLObject, name: str, why: object) -> LayoutError:
+        return LayoutError(f"{self._path}: unreadable attribute {name} on {obj.name}: {why}")
 
     def _opt(self, obj: h5py.HLObject, name: str, default: Any) -> Any:
         held = self._held_attrs(obj)
@@ -526,7 +525,8 @@ class ProjectReader:
         with zeros); raw data stored beyond it counts as lost. ``inspect``: a further check of
         the group and its attributes (an upload's policy), run before the record is read;
         ``max_attribute_bytes``: attributes larger than that are not read (``inspect`` sees
-        their size). The group is opened and each attribute read once for all of it.
+        their size). The group is opened once, and with ``inspect`` each attribute is read
+        once for both checks.
         """
         if top not in (L.GROUP_IMAGES, L.GROUP_POINTCLOUDS, L.GROUP_INTRINSICS, L.GROUP_TF,
                        L.GROUP_TF_STATIC):
@@ -534,14 +534,15 @@ class ProjectReader:
         with H5_LOCK:
             try:
                 obj = self._f[top][name]
+                if inspect is None:  # the record reads only the attributes it needs
+                    return self._verify_record(top, name, obj, valid_size)
                 attrs = read_attributes(obj, max_attribute_bytes)
-                if inspect is not None:
-                    problem = inspect(top, obj, attrs)
-                    if problem:
-                        return problem
+                problem = inspect(top, obj, attrs)
+                if problem:
+                    return problem
                 self._held = (top, name, obj, attrs)
                 try:
-                    return self._verify_held(top, name, obj, valid_size)
+                    return self._verify_record(top, name, obj, valid_size)
                 finally:
                     self._held = None
             except LayoutError as err:
@@ -549,7 +550,7 @@ class ProjectReader:
             except (OSError, KeyError, ValueError, TypeError, RuntimeError) as err:
                 return f"{self._path}: /{top}/{name} does not read: {err}"
 
-    def _verify_held(
+    def _verify_record(
         self, top: str, name: str, obj: h5py.HLObject, valid_size: int | None
     ) -> str | None:
         if top in (L.GROUP_TF, L.GROUP_TF_STATIC):

@@ -241,30 +241,29 @@ def _raw_dataset(gid: Any, name: str, data: np.ndarray, behind: _Behind | None =
     """A contiguous, unfiltered uint8 1-D dataset holding ``data``; returns the file offset
     of its raw bytes (None when empty), which the journal records.
 
-    The space is allocated when the bytes are written (H5Dwrite, straight from ``data``), so
-    a message's raw bytes follow its metadata in the file (allocating at creation instead
-    would put the group's symbol-table node, allocated when ``rawdata`` is linked into the
-    group, behind them). With ``behind``, an immutable payload of ``_BEHIND_MIN`` bytes or
-    more is written behind: H5Dwrite writes its first byte only (allocating the same space
-    at the same point), and the whole payload goes out with one pwrite behind the caller
-    while it creates the next message's metadata (the metadata calls keep the GIL,
-    ``recorder.h5capi``; buffered payloads are written by glibc's AIO thread, which never
-    needs the GIL, see ``recorder.writebehind``). Up to ``_BEHIND_DEPTH`` payloads are
-    pending (the writer waits for the older ones first; every flush waits for all). That
-    first byte sits in the file's 1-byte sieve buffer (``_SIEVE_BYTES``; with libhdf5's
-    default of 64 KiB closing would write 64 KiB of the byte and zeros) and is written to
-    /dev/null when the dataset is closed (:meth:`_Behind.close_allocated`: a write to the
-    file would wait for its inode lock held by a background write); a buffered background
-    write is one pwrite of the whole payload (``_BEHIND_PIECE``: the thread takes the GIL
-    once per payload, not once per piece, while the writer holds it for the metadata), or it
-    goes out with direct I/O (``recorder.directio``). Measured on /dev/shm (60 MiB runs, 8
-    interleaved, median GiB/s at 600 KiB / 1 MiB / 4 MiB; write() 2.93 / 2.65 / 2.85): depth
-    1 with the 64 KiB sieve 1.97 / 1.82 / 2.38, depth 2 with a 1-byte sieve and 256 KiB
-    pieces 2.44 / 2.38 / 2.86; with the metadata calls keeping the GIL, ours / write() per
-    run at 600 KiB (150 MiB runs, load 1.2-2.3: the other core mostly busy) 256 KiB pieces
-    0.44 (0.43-0.47) / whole payloads 0.77 (0.72-0.79) in one in-process A/B, 0.34
-    (0.31-0.36) / 0.46 (0.34-0.73) in another, equal (0.47) when the other core was fully
-    busy; 4 MiB 0.82 / 0.85."""
+    The space is allocated when the bytes are written (H5Dwrite, straight from ``data``), so a
+    message's raw bytes follow its metadata in the file (allocating at creation instead would
+    put the group's symbol-table node, allocated when ``rawdata`` is linked into the group,
+    behind them). With ``behind``, an immutable payload of ``_BEHIND_MIN`` bytes or more is
+    written behind: H5Dwrite writes its first byte only (allocating the same space at the same
+    point), and the whole payload goes out with one pwrite behind the caller while it creates
+    the next message's metadata (the metadata calls keep the GIL, ``recorder.h5capi``; buffered
+    payloads are written by glibc's AIO thread, which never needs the GIL, see
+    ``recorder.writebehind``). Up to ``_BEHIND_DEPTH`` payloads are pending (the writer waits
+    for the older ones first; every flush waits for all). That first byte sits in the file's
+    1-byte sieve buffer (``_SIEVE_BYTES``; with libhdf5's default of 64 KiB closing would write
+    64 KiB of the byte and zeros) and is written to /dev/null when the dataset is closed
+    (:meth:`_Behind.close_allocated`: a write to the file would wait for its inode lock held by
+    a background write); a buffered background write is one pwrite of the whole payload
+    (``_BEHIND_PIECE``: a Python write-behind thread -- without glibc AIO -- takes the GIL once
+    per payload, not once per piece, while the writer holds it for the metadata), or it goes out
+    with direct I/O (``recorder.directio``). Measured on /dev/shm (60 MiB runs, 8 interleaved,
+    median GiB/s at 600 KiB / 1 MiB / 4 MiB; write() 2.93 / 2.65 / 2.85): depth 1 with the 64
+    KiB sieve 1.97 / 1.82 / 2.38, depth 2 with a 1-byte sieve and 256 KiB pieces 2.44 / 2.38 /
+    2.86; with the metadata calls keeping the GIL, ours / write() per run at 600 KiB (150 MiB
+    runs, load 1.2-2.3: the other core mostly busy) 256 KiB pieces 0.44 (0.43-0.47) / whole
+    payloads 0.77 (0.72-0.79) in one in-process A/B, 0.34 (0.31-0.36) / 0.46 (0.34-0.73) in
+    another, equal (0.47) when the other core was fully busy; 4 MiB 0.82 / 0.85."""
     if _FAST:
         return _raw_dataset_at(gid.id, name, data, behind)
     n = int(data.size)

@@ -26,17 +26,17 @@ from __future__ import annotations
 
 import collections
 import ctypes
-import ctypes.util
 import errno
 import os
 import platform
 import queue
-import sys
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any, Final
 
 import numpy as np
+
+from recorder.glibc import open_glibc
 
 _Job = tuple[int, Any, int, int] | None  # (fd, buffer, offset, piece); None ends the thread
 
@@ -81,34 +81,21 @@ class _Aiocb(ctypes.Structure):
 _SIGEV_NONE = 1
 
 
-def _library_names() -> Iterator[str]:
-    yield "libc.so.6"  # first: find_library runs ldconfig (subprocesses)
-    for lib in ("c", "rt"):
-        if (found := ctypes.util.find_library(lib)) is not None:
-            yield found
-
-
 def _find_aio() -> tuple[Any, Any] | None:
     """(PyDLL, CDLL) handles of glibc's POSIX AIO (glibc >= 2.34: in libc itself, before in
     librt), or None: not glibc on a 64-bit Linux (where :class:`_Aiocb` is its layout)."""
-    try:
-        glibc = os.confstr("CS_GNU_LIBC_VERSION") or ""
-    except (ValueError, OSError):
-        glibc = ""
-    if not (sys.platform == "linux" and glibc.startswith("glibc")
-            and platform.machine() in ("x86_64", "aarch64")):
+    if platform.machine() not in ("x86_64", "aarch64"):
         return None
-    for name in _library_names():
-        try:
-            libs = ctypes.PyDLL(name, use_errno=True), ctypes.CDLL(name, use_errno=True)
-            for lib in libs:
-                for fname, res, args in _AIO_FUNCTIONS:
-                    fn = getattr(lib, fname)
-                    fn.restype, fn.argtypes = res, args
-        except (OSError, AttributeError):
-            continue
-        return libs
-    return None
+    names = tuple(name for name, _, _ in _AIO_FUNCTIONS)
+    pydll = open_glibc(ctypes.PyDLL, names, also=("rt",), use_errno=True)
+    cdll = open_glibc(ctypes.CDLL, names, also=("rt",), use_errno=True)
+    if pydll is None or cdll is None:
+        return None
+    for lib in (pydll, cdll):
+        for fname, res, args in _AIO_FUNCTIONS:
+            fn = getattr(lib, fname)
+            fn.restype, fn.argtypes = res, args
+    return pydll, cdll
 
 
 _AIO_FUNCTIONS: Final = (
@@ -118,6 +105,21 @@ _AIO_FUNCTIONS: Final = (
     ("aio_suspend", ctypes.c_int, [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p]),
 )
 _AIO = _find_aio()
+
+
+def _no_aio_in_child() -> None:
+    # glibc's AIO has no fork handler: a child inherits its queues but not its helper thread,
+    # so a request made (or inherited) there would never complete. Children use the threads.
+    global _AIO
+    _AIO = None
+
+
+os.register_at_fork(after_in_child=_no_aio_in_child)
+
+
+# requests whose wait failed in __del__: their control blocks and buffers stay alive for
+# the C library, which still writes each result into its block
+_ABANDONED: list[collections.deque[Any]] = []
 
 
 class WriteBehind:
@@ -139,9 +141,21 @@ class WriteBehind:
         self._error: BaseException | None = None
         self._threads: list[threading.Thread] = []
         self._aio = _AIO if aio and not direct else None
+        self._pid = os.getpid()
         # requests handed to the C library: (control block, the bytes, fd, offset)
         self._inflight: collections.deque[tuple[_Aiocb, memoryview, int, int]] = (
             collections.deque())
+
+    def _in_forked_child(self) -> bool:
+        """True (and AIO off for this object) in a child forked after it was made: the
+        parent's requests are not this process's to wait for (no thread of the child
+        writes them), and new ones go to threads (see _no_aio_in_child)."""
+        if self._pid == os.getpid():
+            return False
+        self._pid = os.getpid()
+        self._inflight.clear()
+        self._aio = None
+        return True
 
     @property
     def uses_aio(self) -> bool:
@@ -150,6 +164,7 @@ class WriteBehind:
 
     def submit(self, fd: int, data: Any, offset: int) -> None:
         """Queue ``data`` to be written at ``offset`` (call :meth:`make_room` first)."""
+        self._in_forked_child()
         if self._aio is not None:
             self._submit_aio(fd, data, offset)
             return
@@ -172,6 +187,7 @@ class WriteBehind:
         self._wait_until(0)
 
     def _wait_until(self, most: int) -> None:
+        self._in_forked_child()
         while len(self._inflight) > most:
             self._finish_aio()
         while self._pending > most:
@@ -183,6 +199,7 @@ class WriteBehind:
     def close(self) -> None:
         """Wait for pending writes (errors dropped: the caller is abandoning the file) and
         end the thread."""
+        self._in_forked_child()
         while self._inflight:
             self._finish_aio()
         while self._pending:
@@ -197,8 +214,13 @@ class WriteBehind:
     def __del__(self) -> None:
         # the C library writes each request's result into its control block when it ends:
         # those blocks must outlive the requests, also when a caller never calls close
-        while getattr(self, "_inflight", None):
-            self._finish_aio()
+        if not getattr(self, "_inflight", None) or self._in_forked_child():
+            return
+        try:
+            while self._inflight:
+                self._finish_aio()
+        except BaseException:  # e.g. at interpreter exit: keep the blocks alive
+            _ABANDONED.append(self._inflight)
 
     def _submit_aio(self, fd: int, data: Any, offset: int) -> None:
         assert self._aio is not None

@@ -18,19 +18,24 @@ It is a no-op where glibc's ``mallopt`` is not available (other C libraries, oth
 of 8-48 MB, which glibc serves from fresh mmapped pages and unmaps again when freed, so every
 one is first-touched again (on a VM whose idle memory went back to the host that costs
 ~8 ms/MiB). While a build runs the thresholds are raised so they come from the heap and reuse
-each other's pages; after it the free heap is given back (``malloc_trim``) and the process's
-own settings return.
+each other's pages; after it the free heap is given back (``malloc_trim``) and the
+thresholds are set to :func:`keep_large_buffers`' values in a process that applied them, else
+to where glibc's adaptive ones settle (32 MiB / 64 MiB). That is a deliberate trade: once set,
+glibc's adaptive threshold stays off for the life of the process (mallopt cannot turn it back
+on), so a server keeps up to 64 MiB of freed heap untrimmed and serves allocations below
+32 MiB from the heap. Overlapping builds share one raised period, which lasts until the last
+of them ends.
 """
 
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
-import os
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+
+from recorder.glibc import open_glibc
 
 M_TRIM_THRESHOLD = -1  # glibc's <malloc.h> parameter numbers
 M_MMAP_THRESHOLD = -3
@@ -63,16 +68,12 @@ def keep_large_buffers() -> bool:
 
 def _glibc() -> ctypes.CDLL | None:
     """glibc itself (its mallopt and malloc_trim), or None on other C libraries."""
-    try:
-        if not os.confstr("CS_GNU_LIBC_VERSION"):
-            return None
-        libc = ctypes.CDLL("libc.so.6")  # not find_library: that runs ldconfig
+    libc = open_glibc(ctypes.CDLL, ("mallopt", "malloc_trim"))
+    if libc is not None:
         libc.mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
         libc.mallopt.restype = ctypes.c_int
         libc.malloc_trim.argtypes = (ctypes.c_size_t,)
         libc.malloc_trim.restype = ctypes.c_int
-    except (ValueError, OSError, AttributeError):
-        return None
     return libc
 
 

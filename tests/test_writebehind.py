@@ -151,3 +151,51 @@ def test_a_dropped_write_behind_waits_for_its_requests(fd: int) -> None:
     wb.submit(fd, b"e" * (8 << 20), 8 << 20)
     del wb
     assert os.pread(fd, 16 << 20, 0) == b"d" * (8 << 20) + b"e" * (8 << 20)
+
+
+FORK_SCRIPT = r"""
+import os, sys
+from recorder.writebehind import WriteBehind
+path = sys.argv[1]
+fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC)
+parent = WriteBehind(2)
+assert parent.uses_aio
+parent.submit(fd, b"p" * 4096, 0)
+parent.drain()  # glibc's AIO helper thread now exists (idle) in the parent
+parent.submit(fd, b"q" * (1 << 20), 4096)  # maybe still in flight at the fork
+pid = os.fork()
+if pid == 0:
+    inherited_left = parent._in_forked_child() and not parent._inflight and not parent.uses_aio
+    child = WriteBehind(2)
+    child.make_room()
+    child.submit(fd, b"c" * 8192, 8 << 20)
+    child.drain()  # with glibc AIO in the child this would wait forever
+    os._exit(0 if inherited_left and not child.uses_aio else 3)
+_, status = os.waitpid(pid, 0)
+parent.drain()
+print(os.waitstatus_to_exitcode(status), parent.uses_aio)
+"""
+
+
+def test_a_forked_child_writes_with_threads_not_the_parents_aio(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    out = tmp_path / "fork.bin"
+    res = subprocess.run([sys.executable, "-c", FORK_SCRIPT, str(out)], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["0", "True"]  # the child's checks held; the parent keeps AIO
+    data = out.read_bytes()
+    assert data[:4096] == b"p" * 4096 and data[4096:4096 + (1 << 20)] == b"q" * (1 << 20)
+    assert data[8 << 20:] == b"c" * 8192
+
+
+def test_glibc_handles_need_every_symbol() -> None:
+    import ctypes
+
+    from recorder import glibc
+
+    assert glibc.is_glibc()  # this machine and CI
+    assert glibc.open_glibc(ctypes.CDLL, ("mallopt", "aio_write")) is not None
+    assert glibc.open_glibc(ctypes.CDLL, ("mallopt", "no_such_symbol_in_libc")) is None
