@@ -18,6 +18,12 @@ import numpy as np
 from recorder import layout as L
 
 
+def row_dtype(n: int) -> type[np.signedinteger]:
+    """The integer type that holds every number below ``n`` exactly (row numbers, codes):
+    int32 below 2**31 - 1 (half the memory of int64), else int64."""
+    return np.int32 if n < np.iinfo(np.int32).max else np.int64
+
+
 @dataclass(frozen=True, slots=True)
 class Coded:
     """One string column as codes: ``strings[codes[i]]`` is row i's value."""
@@ -40,8 +46,7 @@ class Coded:
         order = sorted(range(len(names_used)), key=names_used.__getitem__)
         ordered = [names_used[i] for i in order]
         first = [True, *(a != b for a, b in zip(ordered[1:], ordered[:-1], strict=True))]
-        # int32 codes when they fit (half the memory of a column of 1e6 labels)
-        kind = np.int32 if n < np.iinfo(np.int32).max else np.int64
+        kind = row_dtype(n)  # int32 codes when they fit (half the memory of 1e6 labels)
         inv = np.empty(len(order), dtype=kind)  # equal strings (a foreign table) merge
         inv[np.asarray(order, dtype=np.int64)] = np.cumsum(first) - 1
         remap = np.zeros(n, dtype=kind)

@@ -22,6 +22,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from recorder.summary_codec import row_dtype
+
 LEAF = 32
 FAN = 32
 GROUP = 16 * LEAF * FAN  # boxes per stamp group (when the boxes carry stamps)
@@ -133,9 +135,14 @@ class BoxTree:
         order = _str_order(boxes, rows, groups) if n else np.zeros(0, dtype=np.int64)
         del groups
         take = order if rows is None else rows[order]
-        # row ids as int32 when they fit (search results are int64)
-        rd = np.int32 if n < np.iinfo(np.int32).max and (ids is None or ids.size == 0 or (
-            int(ids.min()) >= 0 and int(ids.max()) < np.iinfo(np.int32).max)) else np.int64
+        # row ids as int32 when they fit (search results are int64): without ids they are
+        # positions among all the boxes, valid or not
+        if ids is None:
+            rd = row_dtype(boxes.shape[0])
+        elif ids.size == 0 or int(ids.min()) >= 0:
+            rd = row_dtype(int(ids.max()) + 1 if ids.size else 0)
+        else:
+            rd = np.int64
         self.ids = (take if ids is None else ids[take]).astype(rd, copy=False)
         packed = boxes[take]  # one gather of whole rows; mins and maxs are views of it
         self.mins, self.maxs = packed[:, :3], packed[:, 3:]

@@ -40,7 +40,7 @@ import numpy as np
 
 from recorder import layout
 from recorder.model import Label, Summary
-from recorder.summary_codec import Coded
+from recorder.summary_codec import Coded, row_dtype
 from server import geometry
 from server.boxtree import BoxTree
 from server.errors import NotFound
@@ -211,11 +211,6 @@ def _release(summary: Summary, tables: Sequence[str]) -> None:
         setattr(summary, attr, np.zeros(0, dtype=getattr(summary, attr).dtype))
         for key in [k for k in summary.coded if k.startswith(name + ".")]:
             del summary.coded[key]
-
-
-def _row_dtype(n: int) -> type[np.signedinteger]:
-    """The integer type of row numbers and codes of a project of ``n`` rows (exact)."""
-    return np.int32 if n < np.iinfo(np.int32).max else np.int64
 
 
 def _column(summary: Summary, table_name: str, table: np.ndarray, col: str,
@@ -412,7 +407,7 @@ class ProjectIndex:
         pc_src = order[~is_img]
         pc_src -= ni
         del order
-        rd = _row_dtype(n)  # row numbers and codes: int32 below 2**31 rows (half the memory)
+        rd = row_dtype(n)  # row numbers and codes: int32 below 2**31 rows (half the memory)
         self.kidx = np.zeros(n, dtype=rd)
         self.kidx[is_img] = np.arange(img_src.size)
         self.kidx[~is_img] = np.arange(pc_src.size)
@@ -464,7 +459,7 @@ class ProjectIndex:
     def _build_extents(self, summary: Summary, is_img: np.ndarray, img_src: np.ndarray,
                        pc_src: np.ndarray) -> None:
         n = self.n
-        rd = _row_dtype(n)
+        rd = row_dtype(n)
         pc = summary.pointclouds
         # --- local (sensor frame) extents (a method of their own: its temporaries go first)
         local_pyr, pyr_id, img_ok = self._image_pyramids(summary, is_img, img_src)
@@ -530,7 +525,7 @@ class ProjectIndex:
         ni = img_src.size
         # images share a few local pyramids: pyr_id (per image) indexes local_pyr
         local_pyr = np.zeros((0, 5, 3))
-        rd = _row_dtype(n)
+        rd = row_dtype(n)
         pyr_id = np.full(ni, -1, dtype=rd)
         img_ok = np.zeros(ni, dtype=bool)
         self.intr_code = np.full(n, -1, dtype=rd)
@@ -631,12 +626,8 @@ class ProjectIndex:
             lord = np.argsort(dhi, kind="stable")
             hs = dhi[lord]
             del dhi  # temporaries go as soon as they are used: less memory touched
-            pos = np.searchsorted(self._ukey[0], hs)
-            np.minimum(pos, self.n - 1, out=pos)
-            m = self._ukey[0][pos] == hs
-            del hs
-            m &= self._ukey[1][pos] == dlo[lord]
-            del dlo
+            pos, m = self._rows_of_keys(hs, dlo[lord])
+            del hs, dlo
             hit = np.flatnonzero(m)
             del m
             rows, keep = pos[hit], lord[hit]  # the data's high words are distinct
@@ -772,10 +763,21 @@ class ProjectIndex:
                     one = _uuid_key(keys[i:i + 1])
                     if one is not None:
                         hi[i], lo[i], valid[i] = one[0][0], one[1][0], True
-            pos = np.clip(np.searchsorted(self._ukey[0], hi), 0, self.n - 1)
-            hit = valid & (self._ukey[0][pos] == hi) & (self._ukey[1][pos] == lo)
+            pos, hit = self._rows_of_keys(hi, lo)
+            hit &= valid
         out[hit] = pos[hit]
         return out
+
+    def _rows_of_keys(self, hi: np.ndarray, lo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For uuid keys (high, low words): the row each would be at, and whether it is
+        there (the rows' high words are sorted and distinct, see _first_sorted; call with
+        ``_ukey`` set, n > 0)."""
+        assert self._ukey is not None
+        pos = np.searchsorted(self._ukey[0], hi)
+        np.minimum(pos, self.n - 1, out=pos)
+        hit = self._ukey[0][pos] == hi
+        hit &= self._ukey[1][pos] == lo
+        return pos, hit
 
     def row_of(self, uuid: str) -> int | None:
         row = int(self._find_rows(np.asarray([uuid.encode()], dtype=layout.UUID_DTYPE))[0])
