@@ -14,7 +14,7 @@ import os
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import h5py
 import numpy as np
@@ -54,6 +54,16 @@ class AttributeRead:
 
 
 Attributes = Mapping[str, AttributeRead]
+
+
+class _Held(NamedTuple):
+    """The group ProjectReader.verify is checking, with its attributes read once."""
+
+    top: str
+    name: str
+    obj: h5py.HLObject
+    attrs: Attributes
+
 # an extra check of one group during ProjectReader.verify: (top, object, its attributes) ->
 # the problem, or None
 Inspect = Callable[[str, h5py.HLObject, Attributes], str | None]
@@ -136,7 +146,7 @@ class ProjectReader:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self._path = Path(path)
         # during verify: the group being checked and its attributes, read once
-        self._held: tuple[str, str, h5py.HLObject, Attributes] | None = None
+        self._held: _Held | None = None
         with H5_LOCK:
             self._f = open_h5_readonly(self._path)
             try:
@@ -172,7 +182,11 @@ class ProjectReader:
     # ------------------------------------------------------------ attribute helpers
     def _held_attrs(self, obj: h5py.HLObject) -> Attributes | None:
         held = self._held
-        return held[3] if held is not None and held[2] is obj else None
+        return held.attrs if held is not None and held.obj is obj else None
+
+    def _held_group(self, top: str, name: str) -> h5py.HLObject | None:
+        held = self._held
+        return held.obj if held is not None and (held.top, held.name) == (top, name) else None
 
     def _req(self, obj: h5py.HLObject, name: str) -> Any:
         held = self._held_attrs(obj)
@@ -216,9 +230,9 @@ class ProjectReader:
             uid = L.canonical_uuid(uuid)
         except ValueError as err:
             raise LayoutError(f"{uuid!r} is not a UUID") from err
-        held = self._held
-        if held is not None and held[0] == top and held[1] == uid:
-            return held[2]
+        held = self._held_group(top, uid)
+        if held is not None:
+            return held
         try:
             g = self._f[top][uid]
         except KeyError:
@@ -368,7 +382,7 @@ class ProjectReader:
     # ------------------------------------------------------------ records
     def read_image(self, uuid: str, with_data: bool = True) -> Image:
         with H5_LOCK:
-            held = self._held is not None and self._held[:2] == (L.GROUP_IMAGES, uuid)
+            held = self._held_group(L.GROUP_IMAGES, uuid) is not None
             packed = None if held else self._packed_uuid(uuid)
             if packed is not None:
                 return self._read_packed_image(packed, with_data)
@@ -540,7 +554,7 @@ class ProjectReader:
                 problem = inspect(top, obj, attrs)
                 if problem:
                     return problem
-                self._held = (top, name, obj, attrs)
+                self._held = _Held(top, name, obj, attrs)
                 try:
                     return self._verify_record(top, name, obj, valid_size)
                 finally:

@@ -107,11 +107,15 @@ _AIO_FUNCTIONS: Final = (
 _AIO = _find_aio()
 
 
+_forks = 0  # forks this process came through (counted in the child by the handler below)
+
+
 def _no_aio_in_child() -> None:
     # glibc's AIO has no fork handler: a child inherits its queues but not its helper thread,
     # so a request made (or inherited) there would never complete. Children use the threads.
-    global _AIO
+    global _AIO, _forks
     _AIO = None
+    _forks += 1
 
 
 os.register_at_fork(after_in_child=_no_aio_in_child)
@@ -141,7 +145,7 @@ class WriteBehind:
         self._error: BaseException | None = None
         self._threads: list[threading.Thread] = []
         self._aio = _AIO if aio and not direct else None
-        self._pid = os.getpid()
+        self._forks = _forks
         # requests handed to the C library: (control block, the bytes, fd, offset)
         self._inflight: collections.deque[tuple[_Aiocb, memoryview, int, int]] = (
             collections.deque())
@@ -150,9 +154,9 @@ class WriteBehind:
         """True (and AIO off for this object) in a child forked after it was made: the
         parent's requests are not this process's to wait for (no thread of the child
         writes them), and new ones go to threads (see _no_aio_in_child)."""
-        if self._pid == os.getpid():
+        if self._forks == _forks:
             return False
-        self._pid = os.getpid()
+        self._forks = _forks
         self._inflight.clear()
         self._aio = None
         return True
