@@ -194,7 +194,13 @@ _N_IS_DENSE: Final = L.ATTR_IS_DENSE.encode()
 
 
 _BEHIND_MIN: int = 64 << 10  # raw datasets from this size on are written behind (below)
-_BEHIND_DEPTH: Final = 2  # payloads being written behind at most (the one before waits)
+# payloads being written behind at most, and (beyond two) the most bytes they hold: a queue
+# of four absorbs the moments when one of the two threads stalls (the other core busy for a
+# while, a slow page refill): interleaved on /dev/shm at 600 KiB, 8 runs of 250 MiB, ours /
+# write() 0.78 with two, 0.94 with four, 0.94 with eight; at 1 and 4 MiB 0.98 / 0.98 and
+# 0.95 / 1.00 (two / four). The payloads are held by reference (immutable: nothing copied).
+_BEHIND_DEPTH: Final = 4
+_BEHIND_BYTES: Final = 16 << 20
 _BEHIND_PIECE: Final = 1 << 62  # bytes per buffered pwrite there: all (see _raw_dataset)
 _SIEVE_BYTES: Final = 1  # the file's data sieve buffer (see _raw_dataset)
 # buffered payloads written behind by the C library's AIO thread (recorder.writebehind), not
@@ -249,8 +255,9 @@ def _raw_dataset(gid: Any, name: str, data: np.ndarray, behind: _Behind | None =
     point), and the whole payload goes out with one pwrite behind the caller while it creates
     the next message's metadata (the metadata calls keep the GIL, ``recorder.h5capi``; buffered
     payloads are written by glibc's AIO thread, which never needs the GIL, see
-    ``recorder.writebehind``). Up to ``_BEHIND_DEPTH`` payloads are pending (the writer waits
-    for the older ones first; every flush waits for all). That first byte sits in the file's
+    ``recorder.writebehind``). Up to ``_BEHIND_DEPTH`` payloads are pending, beyond two at most
+    ``_BEHIND_BYTES`` of them (the writer waits for the older ones first; every flush waits
+    for all). That first byte sits in the file's
     1-byte sieve buffer (``_SIEVE_BYTES``; with libhdf5's default of 64 KiB closing would write
     64 KiB of the byte and zeros) and is written to /dev/null when the dataset is closed
     (:meth:`_Behind.close_allocated`: a write to the file would wait for its inode lock held by
@@ -280,7 +287,7 @@ def _raw_dataset_at(loc: int, name: str, data: np.ndarray, behind: _Behind | Non
     if behind is not None and n >= _BEHIND_MIN and immutable(data):
         did, offset = C.raw_dataset_allocated(loc, name.encode(), n, _DCPL.id, int(data[0]))
         try:  # older payloads were written while the metadata above was made
-            behind.queue.make_room()
+            behind.queue.make_room(n)
         finally:
             behind.close_allocated(did)
         behind.queue.submit(behind.own, data, offset)
@@ -869,7 +876,7 @@ class ProjectWriter:
                 os.close(null)
                 raise WriterError(str(err)) from err
         return _Behind(self._fd, own, null, WriteBehind(_BEHIND_DEPTH, _BEHIND_PIECE, writers,
-                                                         _BEHIND_AIO),
+                                                         _BEHIND_AIO, _BEHIND_BYTES),
                        writers)  # fmt: skip
 
     @property

@@ -131,12 +131,17 @@ class WriteBehind:
     writers are given), ``depth`` at most pending."""
 
     def __init__(self, depth: int = 1, piece: int = 1 << 62, direct: Sequence[Any] = (),
-                 aio: bool = True) -> None:
+                 aio: bool = True, max_bytes: int | None = None) -> None:
         """``direct``: :class:`recorder.directio.DirectWriter` s, one per thread, that write
         the payloads (their ``write(data, offset, piece)``) instead of a plain ``pwrite`` on
         the job's fd; with more than one, that many payloads are written at once (a direct
-        write waits for the device, so one thread alone leaves it idle while it copies)."""
+        write waits for the device, so one thread alone leaves it idle while it copies).
+        ``max_bytes``: beyond two pending payloads, the most bytes they may hold together
+        (None: no bound but ``depth``); two are always allowed, so large payloads still
+        overlap."""
         self._depth = max(1, depth, len(direct))
+        self._max_bytes = max_bytes
+        self._bytes: collections.deque[int] = collections.deque()  # of each pending write
         self._piece = piece
         self._direct = list(direct) or [None]
         self._jobs: queue.SimpleQueue[_Job] = queue.SimpleQueue()
@@ -157,9 +162,16 @@ class WriteBehind:
         if self._forks == _forks:
             return False
         self._forks = _forks
+        if self._aio is not None:
+            self._bytes.clear()  # they were the parent's requests
         self._inflight.clear()
         self._aio = None
         return True
+
+    @property
+    def pending(self) -> int:
+        """Writes submitted and not yet waited for."""
+        return len(self._bytes)
 
     @property
     def uses_aio(self) -> bool:
@@ -179,12 +191,24 @@ class WriteBehind:
             for t in self._threads:
                 t.start()
         self._pending += 1
+        self._bytes.append(memoryview(data).nbytes)
         self._jobs.put((fd, data, offset, self._piece))
 
-    def make_room(self) -> None:
-        """Wait until fewer than ``depth`` writes are pending (room for one more); raise the
+    def make_room(self, nbytes: int = 0) -> None:
+        """Wait until there is room for one more write of ``nbytes``: fewer than ``depth``
+        pending and, beyond two, their bytes with ``nbytes`` within ``max_bytes``; raise the
         first error of a finished write."""
-        self._wait_until(self._depth - 1)
+        most = self._depth - 1
+        if self._max_bytes is not None and most > 1:
+            # the oldest finish first: keep the newest ones whose bytes fit beside nbytes
+            room, keep = self._max_bytes - nbytes, 0
+            for n in reversed(self._bytes):
+                if keep >= most or n > room:
+                    break
+                room -= n
+                keep += 1
+            most = max(1, keep)
+        self._wait_until(most)
 
     def drain(self) -> None:
         """Wait for every pending write; raise the first error among them."""
@@ -239,6 +263,7 @@ class WriteBehind:
         cb.sigev_notify = _SIGEV_NONE
         if self._aio[0].aio_write(ctypes.byref(cb)) == 0:
             self._inflight.append((cb, view, fd, offset))  # both kept until it is done
+            self._bytes.append(view.nbytes)
             return
         try:  # no thread or memory for a request (EAGAIN): written here, now
             pwrite_full(fd, view, offset)
@@ -258,6 +283,7 @@ class WriteBehind:
                 cdll.aio_suspend(wait, 1, None)  # the GIL released; EINTR: ask again
         done = pydll.aio_return(ref)
         self._inflight.popleft()
+        self._bytes.popleft()
         try:
             if err:
                 raise OSError(err, os.strerror(err))
@@ -273,6 +299,7 @@ class WriteBehind:
     def _collect(self) -> None:
         err = self._done.get()
         self._pending -= 1
+        self._bytes.popleft()
         if err is not None:
             self._keep(err)
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import errno
 import os
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -199,3 +200,75 @@ def test_glibc_handles_need_every_symbol() -> None:
     assert glibc.is_glibc()  # this machine and CI
     assert glibc.open_glibc(ctypes.CDLL, ("mallopt", "aio_write")) is not None
     assert glibc.open_glibc(ctypes.CDLL, ("mallopt", "no_such_symbol_in_libc")) is None
+
+
+class _HeldWriter:
+    """A stand-in for a direct writer whose writes end only when the test lets them."""
+
+    def __init__(self) -> None:
+        self.go = threading.Semaphore(0)
+        self.written: list[tuple[int, int]] = []
+        self.ended = threading.Condition()
+
+    def write(self, data: object, offset: int, piece: int) -> None:
+        self.go.acquire()
+        with self.ended:
+            self.written.append((offset, memoryview(data).nbytes))  # type: ignore[arg-type]
+            self.ended.notify_all()
+
+    def let_one_end(self) -> None:
+        with self.ended:
+            n = len(self.written)
+            self.go.release()
+            self.ended.wait_for(lambda: len(self.written) > n)
+
+
+def _ended_for_room(wb: WriteBehind, nbytes: int, held: _HeldWriter) -> int:
+    """How many pending writes make_room(nbytes) waited for (each one let end in turn)."""
+    t = threading.Thread(target=wb.make_room, args=(nbytes,))
+    t.start()
+    ended = 0
+    t.join(0.3)
+    while t.is_alive():
+        held.let_one_end()
+        ended += 1
+        t.join(0.3)
+    return ended
+
+
+def test_depth_and_bytes_bound_what_is_pending() -> None:
+    held = _HeldWriter()
+    mib = 1 << 20
+    wb = WriteBehind(4, direct=[held], max_bytes=3 * mib)
+    for i in range(3):  # three of 1 MiB fit the 3 MiB
+        assert _ended_for_room(wb, mib, held) == 0
+        wb.submit(-1, b"a" * mib, i * mib)
+    assert wb.pending == 3 and not held.written
+    assert _ended_for_room(wb, mib, held) == 1  # a fourth would make 4 MiB
+    assert wb.pending == 2 and held.written == [(0, mib)]
+    wb.submit(-1, b"b" * mib, 3 * mib)
+    # one of 4 MiB is beyond the bound beside anything, but two may always be pending
+    assert _ended_for_room(wb, 4 * mib, held) == 2
+    assert wb.pending == 1
+    wb.submit(-1, b"c" * (4 * mib), 4 * mib)
+    assert wb.pending == 2
+    for _ in range(2):
+        held.go.release()
+    wb.drain()
+    assert wb.pending == 0
+    assert [n for _, n in held.written] == [mib, mib, mib, mib, 4 * mib]
+    wb.close()
+
+
+def test_without_a_byte_bound_depth_alone_limits() -> None:
+    held = _HeldWriter()
+    wb = WriteBehind(4, direct=[held])
+    for i in range(4):
+        assert _ended_for_room(wb, 8 << 20, held) == 0
+        wb.submit(-1, b"x" * 10, i * 10)
+    assert wb.pending == 4
+    assert _ended_for_room(wb, 8 << 20, held) == 1  # a fifth: the oldest ends first
+    assert wb.pending == 3
+    for _ in range(3):
+        held.go.release()
+    wb.close()
