@@ -198,8 +198,9 @@ def summary_text(folder: Path, info: dict[str, Any], quick: bool, link_prefix: s
         when = runs.get(name, {})
         if when:
             mode = " --quick" if when.get("quick") else ""
-            if when.get("only", when.get("workdir")):  # older records: --only went with it
-                mode += f" --only {name}"
+            only = when.get("only", when.get("workdir"))  # older records: --only went with it
+            if only:  # the experiments named (older records: True, the one experiment)
+                mode += f" --only {only if isinstance(only, str) else name}"
             where = ""
             if when.get("workdir"):
                 mode += f" --workdir {when['workdir']}"
@@ -300,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         elapsed = time.perf_counter() - t0
         runs[name] = {"at": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
                       "seconds": round(elapsed, 1), "quick": args.quick,
-                      "only": bool(args.only),
+                      "only": ",".join(todo) if args.only else False,
                       "workdir": str(args.workdir) if args.workdir else None}
         print(f"[{name}] {elapsed:.1f} s", flush=True)
     seconds = time.perf_counter() - started

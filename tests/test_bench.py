@@ -128,9 +128,13 @@ def test_summary_header_names_the_command_each_experiment_ran_with(tmp_path: Pat
                     "workdir": None},
         "server": {"at": "T3", "seconds": 6.0, "quick": True, "only": True,
                    "workdir": "/dev/shm"},
+        "live": {"at": "T4", "seconds": 600.0, "quick": False, "only": "live,server",
+                 "workdir": None},
     }
     (tmp_path / "runs.json").write_text(json.dumps(runs))
+    (tmp_path / "live_recording.md").write_text("### live table\n")
     text = bench.summary_text(tmp_path, bench.machine_info(), quick=False)
+    assert "*live: run T4, 10.0 min (`python scripts/bench.py --only live,server`)*" in text
     assert "*handoff: run T1, 1.0 min (`python scripts/bench.py --only handoff`)*" in text
     assert "*convert: run T2, 2.0 min (`python scripts/bench.py`)*" in text
     assert ("*server: run T3, 0.1 min (`python scripts/bench.py --quick --only server "
