@@ -6,8 +6,9 @@ garbage collection), a dataspace object and, for strings, a numpy object array c
 Python. This module calls the same libhdf5 functions of the library h5py itself loaded
 (found in ``/proc/self/maps``, its version checked against h5py's), with plain integer
 handles and reusable ctypes buffers, so the files are identical and the Python part of an
-attribute is a few calls. :data:`LIB` is None when the library cannot be found that way;
-the writer then uses h5py.
+attribute is a few calls (groups copied from a template, :class:`GroupTemplates`, have the
+same content; only their object headers are laid out in one piece). :data:`LIB` is None
+when the library cannot be found that way; the writer then uses h5py.
 
 Every function raises :class:`H5CallError` (a RuntimeError) when libhdf5 reports a failure
 and closes what it opened. Call under :data:`recorder.h5lock.H5_LOCK`.
@@ -16,12 +17,14 @@ and closes what it opened. Call under :data:`recorder.h5lock.H5_LOCK`.
 from __future__ import annotations
 
 import ctypes
+import itertools
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass
 from typing import Any, Final
 
 import h5py
-from h5py import h5t
+from h5py import h5f, h5g, h5p, h5t
 
 from recorder import layout as L
 
@@ -246,6 +249,10 @@ if LIB is not None:
     _dwrite = _fn(_PY, "H5Dwrite", _HERR)  # of the first byte only (sieve buffer)
     _dwrite_io = _fn(LIB, "H5Dwrite", _HERR)  # of whole payloads (a system call)
     _dget_offset = _fn(_PY, "H5Dget_offset", ctypes.c_uint64)
+    _ocopy = _fn(_PY, "H5Ocopy", _HERR)
+    _gopen = _fn(_PY, "H5Gopen2", _Id)
+    _aopen = _fn(_PY, "H5Aopen", _Id)
+    _ldelete = _fn(_PY, "H5Ldelete", _HERR)
     _C_DEFAULT = _HID(_P_DEFAULT)
     _C_ALL = _HID(0)  # H5S_ALL
     _C_PTR = ctypes.c_void_p
@@ -296,3 +303,112 @@ def group_with_attrs(loc: int, name: bytes, gcpl: int, attrs: Sequence[Attr]) ->
         _gclose(g)
         raise
     return g.value
+
+
+# Groups made from templates. A group with its attributes made by H5Gcreate2 and one
+# H5Acreate2 / H5Awrite / H5Aclose per attribute costs ~100 us for an image's ten; H5Ocopy
+# of a group holding the same attributes, from an in-memory file, then H5Awrite of the few
+# that change per message costs ~55 (end to end: scripts/bench_fig4.py --ab-templates).
+# The copy has the same attributes in the same (native) order with the same types
+# (variable-length strings are written into the destination file's global heap as H5Awrite
+# would) and the same object header version (the template file has the output file's
+# library version bounds); only its object header is laid out in one piece where the
+# direct way grows it (a continuation chunk). Measured per message (600 KiB images,
+# payload writes stubbed out, interleaved, 30 runs): 172 -> 129 us median; a template
+# holding the raw dataset too (unallocated) saved nothing more (its H5Dopen2 and extent
+# cost what H5Dcreate2 does).
+TEMPLATES_MAX: Final = 32  # templates a GroupTemplates keeps (least recently used dropped)
+_TEMPLATE_FILES = itertools.count()
+
+
+@dataclass(slots=True)
+class _Template:
+    name: bytes  # of the template group in the template file
+    attrs: list[Any]  # its open attributes that change per message: (handle, type, buffer)
+
+
+class GroupTemplates:
+    """A bounded cache of template groups in a private in-memory HDF5 file (core driver, no
+    backing store: nothing of it reaches a disk or the output file), from which
+    :meth:`group` makes groups by copying. Call under :data:`recorder.h5lock.H5_LOCK`;
+    :meth:`close` when done (the writer closes it with its file)."""
+
+    def __init__(self, gcpl: int, limit: int = TEMPLATES_MAX) -> None:
+        fapl = h5p.create(h5p.FILE_ACCESS)
+        fapl.set_libver_bounds(h5f.LIBVER_EARLIEST, h5f.LIBVER_V110)  # as the writer's file
+        fapl.set_fapl_core(64 << 10, False)
+        name = f"sensorvault-templates-{os.getpid()}-{next(_TEMPLATE_FILES)}".encode()
+        self._fid: Any = h5f.create(name, h5f.ACC_EXCL, fapl=fapl)
+        self._root: Any = h5g.open(self._fid, b"/")
+        self._croot = _HID(self._root.id)
+        self._gcpl = gcpl
+        self._limit = max(1, limit)
+        self._cache: dict[Hashable, _Template] = {}  # least recently used first
+        self._made = itertools.count()
+
+    def __len__(self) -> int:
+        return len(self._cache)
+
+    def group(self, loc: int, name: bytes, key: Hashable, attrs: Callable[[], Sequence[Attr]],
+              changed: Sequence[Attr]) -> int:
+        """A new group ``name`` under ``loc`` equal to ``group_with_attrs(loc, name, gcpl,
+        attrs())`` when every attribute not in ``changed`` depends only on ``key``: the
+        template of ``key`` (made from ``attrs()`` when there is none) gets the values of
+        ``changed`` (attributes of ``attrs()`` by name and type; the same names in the same
+        order for every call with this key) and is copied. Returns the new group's handle
+        (close with :func:`close_group`)."""
+        cache = self._cache
+        t = cache.pop(key, None)
+        if t is None:
+            t = self._make(attrs(), changed)
+        cache[key] = t  # most recently used last
+        for (aid, ctid, buf, ref), (aname, _, value) in zip(t.attrs, changed, strict=True):
+            buf.value = value
+            if _awrite(aid, ctid, ref) < 0:
+                raise H5CallError(f"cannot write attribute {aname.decode(errors='replace')!r}")
+        cloc, dflt = _Id(loc), _C_DEFAULT
+        if _ocopy(self._croot, t.name, cloc, name, dflt, dflt) < 0:
+            raise H5CallError(f"cannot copy a template to {name.decode(errors='replace')!r}")
+        g = _gopen(cloc, name, dflt)
+        if g.value < 0:
+            raise H5CallError(f"cannot open group {name.decode(errors='replace')!r}")
+        return g.value
+
+    def _make(self, attrs: Sequence[Attr], changed: Sequence[Attr]) -> _Template:
+        cache = self._cache
+        while len(cache) >= self._limit:
+            self._drop(cache.pop(next(iter(cache))))
+        t = _Template(b"t%d" % next(self._made), [])
+        g = _Id(group_with_attrs(self._root.id, t.name, self._gcpl, attrs))
+        try:
+            for aname, tid, _ in changed:
+                aid = _aopen(g, aname, _C_DEFAULT)
+                if aid.value < 0:
+                    raise H5CallError(
+                        f"cannot open attribute {aname.decode(errors='replace')!r}")
+                t.attrs.append((aid, *_ARG[tid]))
+        except BaseException:
+            self._drop(t)
+            raise
+        finally:
+            _gclose(g)
+        return t
+
+    def _drop(self, t: _Template) -> None:
+        for aid, *_ in t.attrs:
+            _aclose(aid)
+        t.attrs = []
+        if _ldelete(self._croot, t.name, _C_DEFAULT) < 0:
+            raise H5CallError("cannot drop a template")
+
+    def close(self) -> None:
+        """Close the template file (its memory is freed). Idempotent."""
+        if self._fid is None:
+            return
+        cache, self._cache = self._cache, {}
+        for t in cache.values():
+            for aid, *_ in t.attrs:
+                _aclose(aid)
+        self._root.close()
+        self._fid.close()
+        self._fid = None

@@ -317,6 +317,26 @@ def _image_attrs(img: Image) -> list[C.Attr]:
     return attrs
 
 
+# image groups are copies of a cached template per stream (h5capi.GroupTemplates) with the
+# stamp and seq written; False: made attribute by attribute (group_with_attrs)
+_TEMPLATES: bool = True
+
+
+def _image_key(img: Image) -> tuple[Any, ...]:
+    """What an image group's attributes other than stamp and seq depend on (the template
+    key); :func:`_image_changed` are the others."""
+    return (img.header.frame_id, int(img.height), int(img.width), int(img.step), img.encoding,
+            bool(img.is_bigendian), img.camera_intrinsics_uuid, img.compressed_format)
+
+
+def _image_changed(img: Image) -> tuple[C.Attr, C.Attr, C.Attr]:
+    """The attributes of :func:`_image_attrs` that are not in :func:`_image_key`."""
+    h = img.header
+    sec, nsec = L.ns_to_stamp(h.stamp_ns)
+    return ((_N_STAMP_SECONDS, C.I64, sec), (_N_STAMP_NANOS, C.I32, nsec),
+            (_N_HEADER_SEQ, C.U32, int(h.seq) & 0xFFFFFFFF))
+
+
 def _header_attrs(gid: Any, stamp_ns: int, frame_id: str, seq: int) -> None:
     sec, nsec = L.ns_to_stamp(stamp_ns)
     if _FAST:
@@ -688,6 +708,7 @@ class ProjectWriter:
         self._jstrings = 0  # packed-store strings journaled
         self._raw_at: int | None = None  # file offset of the last raw dataset written
         self._behind: _Behind | None = None  # raw data written behind (_raw_dataset)
+        self._templates: C.GroupTemplates | None = None  # image groups copied (_TEMPLATES)
         if self._path.exists():
             raise WriterError(f"{self._path}: file exists; the writer never overwrites a file")
         # aligned whether or not write-behind runs (h5py-only path), so the file's addresses
@@ -704,6 +725,8 @@ class ProjectWriter:
                 self._fd = int(self._f.id.get_vfd_handle())
                 if _FAST:
                     self._behind = self._start_behind(direct, strict=bool(direct_io))
+                    if _TEMPLATES:
+                        self._templates = C.GroupTemplates(_GCPL.id)
                 root = self._f.id
                 _a_str(root, L.ATTR_PROJECT_NAME, name)
                 _a_str(root, L.ATTR_PROJECT_FRAME, L.normalize_frame(frame_id))
@@ -884,6 +907,12 @@ class ProjectWriter:
         """Whether payloads written behind go out with direct I/O."""
         return self._behind is not None and bool(self._behind.direct)
 
+    def _close_templates(self) -> None:
+        if self._templates is not None:
+            templates, self._templates = self._templates, None
+            with contextlib.suppress(Exception):
+                templates.close()
+
     def _stop_behind(self) -> None:
         """Wait for the raw data still being written (errors dropped) and end the thread."""
         if self._behind is not None:
@@ -893,6 +922,7 @@ class ProjectWriter:
     def _abandon(self) -> None:
         self._closed = True
         self._stop_behind()
+        self._close_templates()
         if self._journal is not None:
             self._journal.close()  # kept: the file did not close cleanly
         with contextlib.suppress(Exception):
@@ -1062,8 +1092,12 @@ class ProjectWriter:
             if uid in self._kinds:
                 raise WriterError(f"{self._path}: uuid {uid} already written "
                                   f"({self._kinds[uid]})")
-            g = C.group_with_attrs(self._g[L.GROUP_IMAGES].id, uid.encode(), _GCPL.id,
-                                   _image_attrs(img))
+            loc = self._g[L.GROUP_IMAGES].id
+            if self._templates is not None:
+                g = self._templates.group(loc, uid.encode(), _image_key(img),
+                                          lambda: _image_attrs(img), _image_changed(img))
+            else:
+                g = C.group_with_attrs(loc, uid.encode(), _GCPL.id, _image_attrs(img))
             self._kinds[uid] = KIND_IMAGE
             try:
                 self._raw_at = _raw_dataset_at(g, L.DATASET_RAWDATA, data, self._behind)
@@ -1352,6 +1386,7 @@ class ProjectWriter:
         for gid in self._g.values():
             gid.close()
         self._g = {}
+        self._close_templates()
         self._f.close()
         self._closed = True
         self._stop_behind()

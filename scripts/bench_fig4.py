@@ -161,17 +161,21 @@ def rosbags_mcap(folder: Path, msgs: Messages, _: list[Image]) -> tuple[float, f
     return busy, clock() - t_run
 
 
-def _ours(pack_below: int | None, aio: bool = True) -> Writer:
+def _ours(pack_below: int | None, aio: bool = True, templates: bool = True) -> Writer:
     """Our writer; ``pack_below`` None = its default (the one record and import use);
-    ``aio`` False: payloads written behind by a Python thread (A/B of ``--ab-behind``)."""
+    ``aio`` False: payloads written behind by a Python thread (A/B of ``--ab-behind``);
+    ``templates`` False: image groups made attribute by attribute, not copied from a
+    template (A/B of ``--ab-templates``)."""
     kw: dict[str, Any] = {} if pack_below is None else {"pack_below": pack_below}
 
     def run(folder: Path, _: Messages, images: list[Image]) -> tuple[float, float]:
         h5writer._BEHIND_AIO = aio
+        h5writer._TEMPLATES = templates
         try:
             return _run(folder, images)
         finally:
             h5writer._BEHIND_AIO = True
+            h5writer._TEMPLATES = True
 
     def _run(folder: Path, images: list[Image]) -> tuple[float, float]:
         clock = time.perf_counter
@@ -202,6 +206,9 @@ WRITERS: dict[str, Writer] = {
 OURS = ("ours", "ours SEEREP only")
 # --ab-behind: ours with the Python write-behind thread (before 2026-12-15 06:00), beside ours
 AB_BEHIND: dict[str, Writer] = {"ours thread behind": _ours(None, aio=False)}
+# --ab-templates: ours with image groups made attribute by attribute (before 2026-12-15
+# 08:30), beside ours
+AB_TEMPLATES: dict[str, Writer] = {"ours no templates": _ours(None, templates=False)}
 
 
 def size_label(size: int) -> str:
@@ -239,7 +246,8 @@ def run(
                    for n in chosen}
             log(f"  fig4 {size_label(size):>7}: " + "  ".join(
                 f"{n} {v:.2f}" for n, v in med.items()) + " GiB/s")
-            for name in (n for n in (*OURS, *AB_BEHIND) if n in chosen and "write()" in chosen):
+            for name in (n for n in (*OURS, *AB_BEHIND, *AB_TEMPLATES)
+                         if n in chosen and "write()" in chosen):
                 # per interleaved run: the same run's write() beside it (less drift than
                 # the ratio of the medians on a machine whose load changes)
                 per_run = Spread.of([w / o for o, w in zip(write_s[(size, name)],
@@ -307,9 +315,11 @@ def _tables(
         "staging buffer written with one pwrite per MiB; ~10 us of Python per image), 256 KiB "
         "and up get "
         "SEEREP's group per message; ours SEEREP only = `--pack-below 0`, a group at every size",
-        "a SEEREP group (group + 10 attributes + `rawdata` dataset) costs ~130 us of libhdf5 "
-        "and Python per message with direct libhdf5 calls (recorder/h5capi.py: group and "
-        "attributes in one call without ctypes argument conversion, keeping the GIL); write() "
+        "a SEEREP group (group + 10 attributes + `rawdata` dataset) costs ~120-130 us of "
+        "libhdf5 and Python per message with direct libhdf5 calls (recorder/h5capi.py: the "
+        "group a copy (H5Ocopy) of a template per stream cached in an in-memory file, with "
+        "stamp and seq rewritten, ~40 us less than group and attributes made one by one; no "
+        "ctypes argument conversion, the GIL kept); write() "
         "of 600 KiB into the page cache takes ~200 us. The pixels of payloads >= 64 KiB are "
         "written behind (recorder/writebehind.py): H5Dwrite of the first byte allocates the "
         "space exactly where a full write would (so the layout and h5dump -p -H are "
@@ -376,11 +386,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ab-behind", action="store_true",
                    help="add 'ours thread behind' (payloads written behind by a Python "
                         "thread instead of the C library's AIO thread), interleaved")
+    p.add_argument("--ab-templates", action="store_true",
+                   help="add 'ours no templates' (image groups made attribute by attribute "
+                        "instead of copied from a cached template), interleaved")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.writers.split(",") if n.strip()]
-    known = {**WRITERS, **AB_BEHIND}
+    known = {**WRITERS, **AB_BEHIND, **AB_TEMPLATES}
     if args.ab_behind:
         names += [n for n in AB_BEHIND if n not in names]
+    if args.ab_templates:
+        names += [n for n in AB_TEMPLATES if n not in names]
     unknown = [n for n in names if n not in known]
     if unknown:
         p.error(f"unknown writer(s) {unknown}; known: {', '.join(WRITERS)}")

@@ -73,11 +73,16 @@ def h5dump_text(path: Path) -> str:
                   flags=re.S)  # fmt: skip
 
 
+@pytest.mark.parametrize("templates", [False, True])
 def test_direct_calls_write_what_h5py_writes(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, templates: bool
 ) -> None:
+    """Byte for byte where image groups are made attribute by attribute; with templates
+    (h5capi.GroupTemplates, the default) the same but for the raw data's addresses (a
+    copied group's object header is laid out in one piece, tests/test_h5_template.py)."""
     assert h5capi.LIB is not None  # h5py's libhdf5 is found in this process
-    assert W._FAST
+    assert W._FAST and W._TEMPLATES
+    monkeypatch.setattr(W, "_TEMPLATES", templates)
     fast = tmp_path / "fast" / layout.file_name(str(uuid_mod.UUID(int=7)))
     slow = tmp_path / "slow" / layout.file_name(str(uuid_mod.UUID(int=7)))
     fast.parent.mkdir()
@@ -85,7 +90,11 @@ def test_direct_calls_write_what_h5py_writes(
     _write(fast)
     monkeypatch.setattr(W, "_FAST", False)
     _write(slow)
-    assert h5dump_text(fast) == h5dump_text(slow)
+    if templates:
+        assert (re.sub(r"OFFSET \d+", "OFFSET x", h5dump_text(fast))
+                == re.sub(r"OFFSET \d+", "OFFSET x", h5dump_text(slow)))  # fmt: skip
+    else:
+        assert h5dump_text(fast) == h5dump_text(slow)
     images, pc = _messages()
     for path in (fast, slow):
         with h5py.File(path, "r") as f:
