@@ -313,10 +313,12 @@ def group_with_attrs(loc: int, name: bytes, gcpl: int, attrs: Sequence[Attr]) ->
 # (variable-length strings are written into the destination file's global heap as H5Awrite
 # would) and the same object header version (the template file has the output file's
 # library version bounds); only its object header is laid out in one piece where the
-# direct way grows it (a continuation chunk). Measured per message (600 KiB images,
-# payload writes stubbed out, interleaved, 30 runs): 172 -> 129 us median; a template
-# holding the raw dataset too (unallocated) saved nothing more (its H5Dopen2 and extent
-# cost what H5Dcreate2 does).
+# direct way grows it (a continuation chunk). The changing attributes of a template stay
+# open and get each message's values before the copy (~7 us less than opening them in the
+# copy). Measured in the writer per 600 KiB message (payload writes stubbed out,
+# interleaved, 30 runs of 250 MiB): 160 -> 111 us median; a template holding the raw
+# dataset too (unallocated) saved nothing more (its H5Dopen2 and extent cost what
+# H5Dcreate2 does).
 TEMPLATES_MAX: Final = 32  # templates a GroupTemplates keeps (least recently used dropped)
 _TEMPLATE_FILES = itertools.count()
 
