@@ -160,6 +160,7 @@ class BoxTree:
         else:
             self.top_min = self.top_max = np.zeros((0, 3))
         self.nleaf = nleaf
+        self.top_count = int(top_starts.size)  # upper-level nodes
         self.stamps: np.ndarray | None = None  # packed order, with node ranges below
         if stamps is not None and n:
             st = self.stamps = stamps[order]
@@ -179,7 +180,16 @@ class BoxTree:
                spans: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
         """Sorted ids of the boxes intersecting the closed box ``lo..hi`` (float[3] each)
         and, when ``spans`` is given (closed (start, end) stamp intervals; the tree must
-        have stamps), whose stamp lies in at least one of them."""
+        have stamps), whose stamp lies in at least one of them.
+
+        The same as :meth:`boxes` of the :meth:`leaves` of the :meth:`tops` (a caller may
+        look at the node levels first, e.g. to bound the work, and go on from there)."""
+        lo, hi, sp = self._search_args(lo, hi, spans)
+        return self.boxes(self.leaves(self.tops(lo, hi, sp), lo, hi, sp), lo, hi, sp)
+
+    def _search_args(self, lo: np.ndarray, hi: np.ndarray,
+                     spans: Sequence[tuple[int, int]] | np.ndarray | None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         lo = np.asarray(lo, dtype=np.float64).reshape(3)
         hi = np.asarray(hi, dtype=np.float64).reshape(3)
         sp: np.ndarray | None = None
@@ -187,23 +197,46 @@ class BoxTree:
             if self.n and self.stamps is None:
                 raise ValueError("this tree holds no stamps to search spans of")
             sp = np.asarray(spans, dtype=np.int64).reshape(-1, 2)
-            if sp.shape[0] == 0:
-                return np.zeros(0, dtype=np.int64)
-        if self.n == 0:
+        return lo, hi, sp
+
+    def tops(self, lo: np.ndarray, hi: np.ndarray,
+             spans: Sequence[tuple[int, int]] | np.ndarray | None = None) -> np.ndarray:
+        """Upper-level nodes meeting the search (see :meth:`search`), ascending; each holds
+        at most ``FAN`` leaves (one upper-level test per ``LEAF * FAN`` boxes)."""
+        lo, hi, sp = self._search_args(lo, hi, spans)
+        if self.n == 0 or (sp is not None and sp.shape[0] == 0):
             return np.zeros(0, dtype=np.int64)
         top = _hits(self.top_min, self.top_max, lo, hi)
         if sp is not None:
             top &= _overlap_spans(self.top_tmin, self.top_tmax, sp)
-        tops = np.flatnonzero(top)
+        return np.flatnonzero(top)
+
+    def leaves(self, tops: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               spans: Sequence[tuple[int, int]] | np.ndarray | None = None) -> np.ndarray:
+        """Leaves under ``tops`` (from :meth:`tops`) meeting the search, ascending: one
+        test per leaf under them; each leaf holds at most ``LEAF`` boxes."""
         if tops.size == 0:
             return np.zeros(0, dtype=np.int64)
+        lo, hi, sp = self._search_args(lo, hi, spans)
         leaves = _ranges(tops * FAN, np.minimum((tops + 1) * FAN, self.nleaf))
         hit = _hits(self.leaf_min[leaves], self.leaf_max[leaves], lo, hi)
         if sp is not None:
             hit &= _overlap_spans(self.leaf_tmin[leaves], self.leaf_tmax[leaves], sp)
-        leaves = leaves[hit]
+        return leaves[hit]
+
+    def leaf_boxes(self, leaves: np.ndarray) -> int:
+        """How many boxes ``leaves`` hold: what :meth:`boxes` tests, and at most finds."""
+        if leaves.size == 0:
+            return 0
+        last = int(leaves[-1])  # leaves ascend; only the last leaf may be short
+        return int(leaves.size) * LEAF - ((last + 1) * LEAF - min((last + 1) * LEAF, self.n))
+
+    def boxes(self, leaves: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+              spans: Sequence[tuple[int, int]] | np.ndarray | None = None) -> np.ndarray:
+        """Sorted ids of the boxes of ``leaves`` (from :meth:`leaves`) meeting the search."""
         if leaves.size == 0:
             return np.zeros(0, dtype=np.int64)
+        lo, hi, sp = self._search_args(lo, hi, spans)
         rows = _ranges(leaves * LEAF, np.minimum((leaves + 1) * LEAF, self.n))
         if sp is not None:  # the stamps first: one column, and most rows fail it
             assert self.stamps is not None

@@ -8,7 +8,10 @@ the client gets INTERNAL with a generic message, and the server keeps running.
 
 Blocking work (HDF5 reads and writes, index queries, encoding query results into batches)
 runs in worker threads via ``asyncio.to_thread``; the vault serializes index access with its
-own lock and h5py calls with ``recorder.h5lock.H5_LOCK``. Query results are cut into batches
+own lock and h5py calls with ``recorder.h5lock.H5_LOCK``. One exception: a metadata query
+whose work the index bounds as small before it runs (:data:`INLINE_WORK`) is selected and
+encoded in place on the event loop, if the vault lock is free at once (never waited for),
+since a thread hop costs more than such a query. Query results are cut into batches
 by :func:`server.batching.batched`; the ``*Batched`` rpcs send one batch per message, the old
 rpcs the same results one per message.
 """
@@ -38,7 +41,7 @@ from server.api.v1 import (
     query_pb2_grpc,
 )
 from server.batching import BatchLimits, batched
-from server.index import DatumRecord
+from server.index import DatumRecord, WorkBound
 from server.query import DataKind, LabelFilter, Polygon, Query, TimeInterval
 from server.vault import MESSAGE_OVERHEAD_BYTES, NewLabel, ProjectStats, QueryResult, Vault
 
@@ -424,34 +427,53 @@ METADATA_BATCHES = BatchLimits(first_count=256, max_count=2048, max_bytes=4 << 2
 PAYLOAD_BATCHES = BatchLimits(first_count=8, max_count=256, max_bytes=4 << 20, growth=4)
 
 
+# A metadata query whose work is bounded this small before it runs runs in place on the
+# event loop (select and encoding): waking a worker thread for it would cost more than the
+# query (~0.3-0.6 ms a hop on this VM, more when it is slow). Measured costs per unit here:
+# ~0.1 us per row of a vectorized pass, ~2 us per exact geometric test (plus ~0.6 ms once),
+# ~25 us per result (record and encoding), so even a query at all three bounds stalls the
+# loop ~2 ms (the GIL switch interval, which a query in a worker thread can hold the loop
+# for too, is 5 ms); typical empty and small queries take 0.1-0.3 ms.
+INLINE_WORK = WorkBound(rows=8192, exact=128, results=32)
+
+
 class QueryServicer(query_pb2_grpc.QueryServiceServicer):
-    """Query rpcs. The blocking work of a query (select, payload loads, encoding into result
-    batches) runs in worker threads, one ``asyncio.to_thread`` hop per batch, so the event
-    loop only ships finished messages (and stays free for health checks and other calls)."""
+    """Query rpcs. A metadata query whose work the index bounds by ``inline`` before it runs
+    (:meth:`server.vault.Vault.select_within`; the vault lock free at once) runs in place on
+    the event loop: a thread hop would cost more than such a query. All other work (larger
+    selects, payload loads, encoding their results into batches) runs in worker threads,
+    one ``asyncio.to_thread`` hop per batch, so the event loop only ships finished messages
+    (and stays free for health checks, uploads and other calls)."""
 
     def __init__(
         self,
         vault: Vault,
         limits: BatchLimits = METADATA_BATCHES,
         data_limits: BatchLimits = PAYLOAD_BATCHES,
+        inline: WorkBound | None = INLINE_WORK,
     ) -> None:
         """``limits``: batches of metadata-only queries; ``data_limits``: of ``with_data``
-        ones (each result is loaded from its file, so the first batch is small)."""
+        ones (each result is loaded from its file, so the first batch is small);
+        ``inline``: the work bound of queries run on the event loop (None: none are)."""
         self._vault = vault
         # A batch must fit a message beside the slack the vault leaves for one result.
         room = vault.max_message_bytes - MESSAGE_OVERHEAD_BYTES
         self._limits = limits.within(room)
         self._data_limits = data_limits.within(room)
+        self._inline = inline
 
     def _batches(self, query: Query) -> Iterator[tuple[query_pb2.ResultBatch, bool]]:
         """(batch, last) pairs of ``query``'s results; blocking, run it in a worker thread."""
         records = self._vault.select(query)
-        results: Iterable[QueryResult] = (
-            (self._vault.load(rec) for rec in records)
-            if query.with_data
-            else [QueryResult(rec) for rec in records]
-        )
-        limits = self._data_limits if query.with_data else self._limits
+        if query.with_data:
+            loaded = (self._vault.load(rec) for rec in records)
+            return self._encode(loaded, self._data_limits)
+        return self._encode([QueryResult(rec) for rec in records], self._limits)
+
+    @staticmethod
+    def _encode(
+        results: Iterable[QueryResult], limits: BatchLimits
+    ) -> Iterator[tuple[query_pb2.ResultBatch, bool]]:
         for run, last in batched(results, wire_size, limits):
             batch = query_pb2.ResultBatch()
             add = batch.results.add
@@ -463,6 +485,12 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
         self, request: query_pb2.Query, forced: DataKind | None
     ) -> AsyncIterator[query_pb2.ResultBatch]:
         query = query_from_wire(request, forced)
+        if self._inline is not None and not query.with_data:
+            records = self._vault.select_within(query, self._inline)
+            if records is not None:  # small: selected and encoded here, no thread hop
+                for small, _ in self._encode([QueryResult(r) for r in records], self._limits):
+                    yield small
+                return
         batches = self._batches(query)
         while True:
             batch, last = await asyncio.to_thread(next, batches, (None, True))

@@ -42,7 +42,7 @@ from recorder import layout
 from recorder.model import Label, Summary
 from recorder.summary_codec import Coded, row_dtype
 from server import geometry
-from server.boxtree import BoxTree
+from server.boxtree import FAN, LEAF, BoxTree
 from server.errors import NotFound
 from server.query import DataKind, LabelFilter, Query
 from server.tf import TfTree, quat_to_matrix
@@ -308,13 +308,51 @@ def _tree_ids(tree: BoxTree, bounds: Sequence[float],
                        np.asarray(bounds[3:], dtype=np.float64), spans)
 
 
+@dataclass(frozen=True, slots=True)
+class WorkBound:
+    """Upper bounds of the work of a query, known before it runs (:meth:`Catalog.work`):
+    ``rows``: rows touched by vectorized passes (planning lookups, the candidates'
+    generation and tests); ``exact``: candidates of the exact geometric tests; ``results``:
+    records made. Each bound holds whatever the data; the real work is often far less."""
+
+    rows: int
+    exact: int
+    results: int
+
+    def __add__(self, other: WorkBound) -> WorkBound:
+        return WorkBound(self.rows + other.rows, self.exact + other.exact,
+                         self.results + other.results)
+
+    def within(self, limit: WorkBound) -> bool:
+        return (self.rows <= limit.rows and self.exact <= limit.exact
+                and self.results <= limit.results)
+
+
+NO_WORK = WorkBound(0, 0, 0)
+
+
 @dataclass(slots=True)
 class _Filter:
-    estimate: int
+    estimate: int  # the rows it passes at most (exact for most); -1: unknown (a tree search)
     produce: Callable[[], np.ndarray]
     test: Callable[[np.ndarray], np.ndarray]
     cost: int = 1  # order of the tests: cheap first
     narrow: bool = False  # a spatial search that the stamp intervals prune as well
+    # estimate -1: bound(limit) is (nodes tested, at most how many candidates produce()
+    # yields), from the tree's node levels (the leaf level only when it has at most
+    # ``limit`` nodes to test)
+    bound: Callable[[int], tuple[int, int]] | None = None
+    scans: bool = False  # produce() reads a whole column (not only the rows it yields)
+
+
+@dataclass(slots=True)
+class _Plan:
+    """The filters of a query on one project and the one generating its candidates."""
+
+    q: Query
+    filters: list[_Filter]
+    gen: _Filter | None  # None: no filter, every row is a candidate
+    planning_rows: int  # rows the planning lookups touched (bounded before they ran)
 
 
 def _set_filter(rows: np.ndarray) -> _Filter:
@@ -376,6 +414,7 @@ class ProjectIndex:
         self._extra_labels: dict[int, list[Label]] = {}
         self._rt = BoxTree(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
         self._rt_sensor: BoxTree | None = None
+        self._kind_counts: dict[int, int] | None = None  # rows per kind code (never change)
 
     # ------------------------------------------------------------ build
     @classmethod
@@ -859,11 +898,8 @@ class ProjectIndex:
     def _rows_of_instances(self, instances: Sequence[str]) -> np.ndarray:
         parts = []
         for inst in instances:
-            c = bisect.bisect_left(self._inst_names, inst)
-            if self._inst_sorted.size and c < len(self._inst_names) and \
-                    self._inst_names[c] == inst:
-                lo = np.searchsorted(self._inst_sorted, c, side="left")
-                hi = np.searchsorted(self._inst_sorted, c, side="right")
+            lo, hi = self._instance_span(inst)
+            if hi > lo:
                 parts.append(self._inst_rows[lo:hi])
             parts.append(np.fromiter(self._inst_extra.get(inst, ()), dtype=np.int64))
         if not parts:
@@ -876,6 +912,38 @@ class ProjectIndex:
         rows = self._find_rows(np.asarray([u.encode() for u in uuids], dtype=layout.UUID_DTYPE))
         return np.unique(rows[rows >= 0]).astype(np.int64)
 
+    def _kind_count(self, code: int) -> int:
+        if self._kind_counts is None:
+            codes, counts = np.unique(self.kind, return_counts=True)
+            self._kind_counts = dict(zip(codes.tolist(), counts.tolist(), strict=True))
+        return self._kind_counts.get(code, 0)
+
+    def _instance_span(self, inst: str) -> tuple[int, int]:
+        """Positions ``lo:hi`` of ``inst``'s rows in ``_inst_rows`` (0, 0: none)."""
+        c = bisect.bisect_left(self._inst_names, inst)
+        if self._inst_sorted.size and c < len(self._inst_names) and self._inst_names[c] == inst:
+            return (int(np.searchsorted(self._inst_sorted, c, side="left")),
+                    int(np.searchsorted(self._inst_sorted, c, side="right")))
+        return 0, 0
+
+    def planning_rows(self, q: Query) -> int | None:
+        """At most how many rows :meth:`_filters` touches for ``q`` (uuid and instance
+        lookups, unions of a label's categories), from counts alone; None when it would
+        build the sensor-origin tree first (every row)."""
+        if q.projects and self.project not in q.projects:
+            return 0
+        if q.sensor_polygon is not None and self._rt_sensor is None:
+            return None
+        rows = len(q.uuids)
+        for inst in q.instance_uuids:
+            lo, hi = self._instance_span(inst)
+            rows += 1 + hi - lo + len(self._inst_extra.get(inst, ()))
+        for lf in q.labels:
+            if not lf.category:
+                rows += sum(self._label_rows[(c, lf.name)].size
+                            for c in self._name_cats.get(lf.name, ()))
+        return rows
+
     def _filters(self, q: Query) -> list[_Filter]:
         fl: list[_Filter] = []
         if q.uuids:
@@ -883,9 +951,8 @@ class ProjectIndex:
             fl.append(_set_filter(ur))
         if q.kind is not None:
             code = KIND_CODE[q.kind]
-            cnt = int(np.count_nonzero(self.kind == code))
-            fl.append(_Filter(cnt, lambda: np.flatnonzero(self.kind == code),
-                              lambda c: self.kind[c] == code))
+            fl.append(_Filter(self._kind_count(code), lambda: np.flatnonzero(self.kind == code),
+                              lambda c: self.kind[c] == code, scans=True))
         if q.intervals:
             spans = [(int(np.searchsorted(self._t_sorted, iv.start_ns, side="left")),
                       int(np.searchsorted(self._t_sorted, iv.end_ns, side="right")))
@@ -964,9 +1031,25 @@ class ProjectIndex:
             return np.asarray(valid[c] & np.all(mins[c] <= hi, axis=1)
                               & np.all(maxs[c] >= lo, axis=1))
 
-        # The estimate is unknown (an R-tree count costs about as much as the search).
-        return _Filter(-1, lambda: _tree_ids(tree, b, spans), test, cost=2,
-                       narrow=spans is not None)
+        # The estimate is unknown (an R-tree count costs about as much as the search);
+        # bound() looks at the node levels only, and the search goes on from the leaves
+        # it found.
+        leaves: list[np.ndarray] = []
+
+        def bound(limit: int) -> tuple[int, int]:
+            tops = tree.tops(lo, hi, spans)
+            nodes = tree.top_count + int(tops.size) * FAN
+            if tops.size * FAN > limit:  # the boxes under the tops, leaves untested
+                return nodes, min(int(tops.size) * FAN * LEAF, len(tree))
+            leaves[:] = [tree.leaves(tops, lo, hi, spans)]
+            return nodes, tree.leaf_boxes(leaves[0])
+
+        def produce() -> np.ndarray:
+            if leaves:
+                return tree.boxes(leaves[0], lo, hi, spans)
+            return _tree_ids(tree, b, spans)
+
+        return _Filter(-1, produce, test, cost=2, narrow=spans is not None, bound=bound)
 
     def _exact(self, rows: np.ndarray, q: Query) -> np.ndarray:
         """Mask of ``rows`` passing the exact polygon / sensor-polygon tests."""
@@ -986,11 +1069,13 @@ class ProjectIndex:
                     m[sel] = test(self._world(rows[sel]), q.polygon, kind)
         return m
 
-    def query_rows(self, q: Query) -> np.ndarray:
-        """Rows matching ``q`` (validated), in result order, cut to ``max_results``."""
+    def _plan(self, q: Query, planning_rows: int = 0) -> _Plan | None:
+        """The filters of ``q`` (validated) and the generating one; None when ``q`` selects
+        other projects only."""
         if q.projects and self.project not in q.projects:
-            return np.zeros(0, dtype=np.int64)
+            return None
         fl = self._filters(q)
+        gen = None
         if fl:
             plain = [f for f in fl if f.estimate >= 0]
             spatial = [f for f in fl if f.estimate < 0]
@@ -1001,6 +1086,36 @@ class ProjectIndex:
                 gen = min(plain, key=lambda f: f.estimate)
             else:
                 gen = spatial[0]
+        return _Plan(q, fl, gen, planning_rows)
+
+    def _work(self, plan: _Plan, limit: WorkBound) -> WorkBound:
+        """Upper bounds of the work of running ``plan`` (``limit``: how far a tree bound
+        may look: its leaf level only when that has at most ``limit.rows`` nodes)."""
+        q, gen = plan.q, plan.gen
+        if gen is None:
+            produced = scanned = self.n
+        elif gen.bound is not None:
+            nodes, produced = gen.bound(limit.rows)
+            scanned = nodes + produced
+        else:
+            produced = gen.estimate
+            scanned = self.n if gen.scans else produced
+        # every candidate passes every filter: at most the smallest count of any of them
+        cands = min([produced, *(f.estimate for f in plan.filters if f.estimate >= 0)])
+        tests = produced * (len(plan.filters) - 1) if gen is not None else 0
+        results = min(cands, q.max_results) if q.max_results > 0 else cands
+        return WorkBound(plan.planning_rows + scanned + tests + cands,
+                         cands if q.is_spatial else 0, results)
+
+    def query_rows(self, q: Query) -> np.ndarray:
+        """Rows matching ``q`` (validated), in result order, cut to ``max_results``."""
+        plan = self._plan(q)
+        return np.zeros(0, dtype=np.int64) if plan is None else self._rows(plan)
+
+    def _rows(self, plan: _Plan) -> np.ndarray:
+        """The rows of :meth:`query_rows` for ``plan``."""
+        q, fl, gen = plan.q, plan.filters, plan.gen
+        if gen is not None:
             cands = np.asarray(gen.produce(), dtype=np.int64)
             for f in sorted((f for f in fl if f is not gen), key=lambda f: f.cost):
                 if cands.size == 0:
@@ -1092,18 +1207,44 @@ class Catalog:
     def query(self, q: Query) -> list[DatumRecord]:
         """Merged results in the documented order; NotFound for an unknown project."""
         q = q.validate()
+        return self._run(q, [(index, index._plan(q)) for index in self._selected(q)])
+
+    def query_within(self, q: Query, limit: WorkBound) -> list[DatumRecord] | None:
+        """:meth:`query` of a validated ``q`` if its work is bounded by ``limit`` (see
+        :class:`WorkBound`; bounded from counts and the trees' node levels before it runs),
+        else None, having done no more than planning. The same results as :meth:`query`."""
+        selected = self._selected(q)
+        counts = [index.planning_rows(q) for index in selected]
+        if any(c is None for c in counts) or sum(c or 0 for c in counts) > limit.rows:
+            return None
+        plans: list[tuple[ProjectIndex, _Plan | None]] = []
+        work = NO_WORK
+        for index, rows in zip(selected, counts, strict=True):
+            plan = index._plan(q, rows or 0)
+            if plan is not None:
+                work = work + index._work(plan, limit)
+                if not work.within(limit):
+                    return None
+            plans.append((index, plan))
+        return self._run(q, plans)
+
+    def _selected(self, q: Query) -> list[ProjectIndex]:
+        """The indices ``q`` runs over, in project order; NotFound for an unknown project."""
         if q.projects:
             for p in q.projects:
                 if p not in self.indices:
                     raise NotFound(f"unknown project {p}")
-            selected = sorted(set(q.projects))
-        else:
-            selected = sorted(self.indices)
-        per: list[list[DatumRecord]] = [self.indices[p].query_validated(q) for p in selected]
+            return [self.indices[p] for p in sorted(set(q.projects))]
+        return [self.indices[p] for p in sorted(self.indices)]
+
+    def _run(self, q: Query, plans: Sequence[tuple[ProjectIndex, _Plan | None]]
+             ) -> list[DatumRecord]:
+        per: list[list[DatumRecord]] = [
+            index.records(index._rows(plan)) if plan is not None else []
+            for index, plan in plans]
 
         def key(r: DatumRecord) -> tuple[int, str, str] | tuple[str, str]:
             return (r.stamp_ns, r.uuid, r.project) if q.sort_by_time else (r.uuid, r.project)
 
         merged = list(heapq.merge(*per, key=key))
         return merged[: q.max_results] if q.max_results > 0 else merged
-

@@ -27,7 +27,7 @@ from recorder import layout
 from recorder.h5lock import H5_LOCK
 from recorder.model import CameraIntrinsics, Image, Label, PointCloud, TransformSeries
 from server.errors import InvalidArgument, NotFound, ResourceExhausted
-from server.index import Catalog, DatumRecord
+from server.index import Catalog, DatumRecord, WorkBound
 from server.loader import LoadedProject, LoadReport, inside, load_directory, load_project
 from server.query import DataKind, Query
 
@@ -259,6 +259,23 @@ class Vault:
             project_uuid(value, "data")
         with self._lock:
             return list(self._catalog.query(query))
+
+    def select_within(self, query: Query, limit: WorkBound) -> list[DatumRecord] | None:
+        """:meth:`select` if the index lock is free at once and the query's work is bounded
+        by ``limit`` before it runs (:meth:`server.index.Catalog.query_within`); else None,
+        having waited for nothing and done no more than planning. Never blocks on another
+        thread: a caller on an event loop may run small queries in place this way."""
+        if not self._lock.acquire(blocking=False):
+            return None
+        try:  # the checks of select(), in its order; the lock is re-entrant
+            projects = tuple(project_uuid(p) for p in query.projects)
+            for uuid in projects:
+                self._project(uuid)  # NotFound for unknown projects
+            for value in (*query.uuids, *query.instance_uuids):
+                project_uuid(value, "data")
+            return self._catalog.query_within(query.validate(), limit)
+        finally:
+            self._lock.release()
 
     def load(self, record: DatumRecord) -> QueryResult:
         """The record with its payload (and, for images, the camera intrinsics it references)."""

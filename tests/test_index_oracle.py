@@ -33,7 +33,7 @@ from recorder import layout
 from recorder.model import Label, ProjectInfo, Summary, TransformSeries
 from server import index as index_mod
 from server.errors import InvalidArgument, NotFound
-from server.index import Catalog, DatumRecord, ProjectIndex
+from server.index import Catalog, DatumRecord, ProjectIndex, WorkBound
 from server.query import DataKind, LabelFilter, Polygon, Query, TimeInterval
 from tests.exact_geometry import robust_inside, robust_intersects, robust_point_in_prism
 
@@ -454,7 +454,36 @@ def check_query(scene: Scene, index: ProjectIndex, q: Query) -> int:
     assert got == (full[: q.max_results] if q.max_results else full)
     if q.polygon is not None or q.sensor_polygon is not None:
         assert not set(got) & set(index.missing_tf)
+    check_work_bound(index, q, got)
     return len(exp.ids)
+
+
+UNBOUNDED = WorkBound(1 << 62, 1 << 62, 1 << 62)
+
+
+def check_work_bound(index: ProjectIndex, q: Query, got: list[str]) -> None:
+    """Catalog.query_within answers like query when the work is within its limit, and
+    nothing (None) when a bound exceeds it; the bounds hold (results, tree candidates)."""
+    vq = q.validate()
+    cat = Catalog()
+    cat.add(index.project, index)
+    if q.sensor_polygon is not None:
+        index._sensor_tree()  # planning would build it: query_within declines first
+    unbounded = cat.query_within(vq, UNBOUNDED)
+    assert unbounded is not None and [r.uuid for r in unbounded] == got
+    plan = index._plan(vq, index.planning_rows(vq) or 0)
+    assert plan is not None
+    work = index._work(plan, UNBOUNDED)
+    assert len(got) <= work.results
+    if plan.gen is not None and plan.gen.bound is not None:
+        assert plan.gen.produce().size <= plan.gen.bound(UNBOUNDED.rows)[1]
+    at_bound = cat.query_within(vq, work)
+    assert at_bound is not None and [r.uuid for r in at_bound] == got
+    for tighter in (WorkBound(work.rows - 1, work.exact, work.results),
+                    WorkBound(work.rows, work.exact - 1, work.results),
+                    WorkBound(work.rows, work.exact, work.results - 1)):
+        if min(tighter.rows, tighter.exact, tighter.results) >= 0:
+            assert cat.query_within(vq, tighter) is None
 
 
 def _fields(q: Query) -> dict[str, object]:
