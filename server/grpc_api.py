@@ -463,12 +463,14 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
         self._inline = inline
 
     def _batches(self, query: Query) -> Iterator[tuple[query_pb2.ResultBatch, bool]]:
-        """(batch, last) pairs of ``query``'s results; blocking, run it in a worker thread."""
+        """(batch, last) pairs of ``query``'s results, selected at the first ``next`` (a
+        generator: nothing runs on the call); blocking, run it in a worker thread."""
         records = self._vault.select(query)
         if query.with_data:
             loaded = (self._vault.load(rec) for rec in records)
-            return self._encode(loaded, self._data_limits)
-        return self._encode([QueryResult(rec) for rec in records], self._limits)
+            yield from self._encode(loaded, self._data_limits)
+        else:
+            yield from self._encode([QueryResult(rec) for rec in records], self._limits)
 
     @staticmethod
     def _encode(
