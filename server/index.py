@@ -21,6 +21,11 @@ the R-tree search is pruned by intervals too -- and an R-tree search is possible
 the others on those candidates, vectorized; the exact geometric test runs last, in result
 order and only as far as ``max_results`` needs.
 
+Before a query runs, :meth:`Catalog.query_within` can bound its work (:class:`WorkBound`:
+rows of vectorized passes, exact tests, results) from the filters' counts and, for an R-tree
+search, the tree's node levels (whose hit leaves the search then goes on from), and run it
+only when within a limit: the server runs such small queries in place on its event loop.
+
 Data whose tf cannot be resolved at its stamp are listed in :attr:`ProjectIndex.missing_tf`;
 images without usable intrinsics and clouds without a finite bounding box are listed in
 :attr:`ProjectIndex.no_extent`. Neither ever matches a ``polygon`` filter (data without tf
@@ -52,6 +57,7 @@ KIND_CODE = {DataKind.IMAGE: layout.SUMMARY_KIND_IMAGE,
 KIND_OF_CODE = {v: k for k, v in KIND_CODE.items()}
 _TF_CHUNK = 16_384  # rows per tf batch: its temporaries fit in reused heap memory
 _EXACT_CHUNK = 4096
+_LEAF_HITS_KEPT = 64  # tree bounds whose hit leaves await their search (<= 64 KB each)
 # A non-spatial filter with at most this many candidates generates them; above it an
 # R-tree search does (then every other filter is a vectorized test on its candidates).
 _SPATIAL_FIRST = 20_000
@@ -415,6 +421,8 @@ class ProjectIndex:
         self._rt = BoxTree(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
         self._rt_sensor: BoxTree | None = None
         self._kind_counts: dict[int, int] | None = None  # rows per kind code (never change)
+        # hit leaves of tree bounds awaiting their search (see _box_filter), oldest first
+        self._leaf_hits: dict[tuple[object, ...], np.ndarray] = {}
 
     # ------------------------------------------------------------ build
     @classmethod
@@ -1021,8 +1029,7 @@ class ProjectIndex:
                                        self.has_tf))
         return fl
 
-    @staticmethod
-    def _box_filter(tree: BoxTree, b: tuple[float, ...], mins: np.ndarray,
+    def _box_filter(self, tree: BoxTree, b: tuple[float, ...], mins: np.ndarray,
                     maxs: np.ndarray, valid: np.ndarray,
                     spans: Sequence[tuple[int, int]] | None = None) -> _Filter:
         lo, hi = np.asarray(b[:3]), np.asarray(b[3:])
@@ -1032,21 +1039,30 @@ class ProjectIndex:
                               & np.all(maxs[c] >= lo, axis=1))
 
         # The estimate is unknown (an R-tree count costs about as much as the search);
-        # bound() looks at the node levels only, and the search goes on from the leaves
-        # it found.
-        leaves: list[np.ndarray] = []
+        # bound() looks at the node levels only and leaves the hit leaves for produce() (the
+        # trees never change), which goes on from them and takes them: in this plan, or in
+        # the next plan of the same search (a query too large to run in place is planned
+        # again in a worker thread).
+        key = (tree, tuple(b), None if spans is None else tuple(spans))
 
         def bound(limit: int) -> tuple[int, int]:
-            tops = tree.tops(lo, hi, spans)
-            nodes = tree.top_count + int(tops.size) * FAN
-            if tops.size * FAN > limit:  # the boxes under the tops, leaves untested
-                return nodes, min(int(tops.size) * FAN * LEAF, len(tree))
-            leaves[:] = [tree.leaves(tops, lo, hi, spans)]
-            return nodes, tree.leaf_boxes(leaves[0])
+            leaves = self._leaf_hits.get(key)
+            tops = tree.tops(lo, hi, spans) if leaves is None else None
+            nodes = tree.top_count + (int(tops.size) * FAN if tops is not None else 0)
+            if tops is not None:
+                if tops.size * FAN > limit:  # the boxes under the tops, leaves untested
+                    return nodes, min(int(tops.size) * FAN * LEAF, len(tree))
+                leaves = tree.leaves(tops, lo, hi, spans)
+                if len(self._leaf_hits) >= _LEAF_HITS_KEPT:
+                    del self._leaf_hits[next(iter(self._leaf_hits))]  # the oldest
+                self._leaf_hits[key] = leaves
+            assert leaves is not None
+            return nodes, tree.leaf_boxes(leaves)
 
         def produce() -> np.ndarray:
-            if leaves:
-                return tree.boxes(leaves[0], lo, hi, spans)
+            leaves = self._leaf_hits.pop(key, None)
+            if leaves is not None:
+                return tree.boxes(leaves, lo, hi, spans)
             return _tree_ids(tree, b, spans)
 
         return _Filter(-1, produce, test, cost=2, narrow=spans is not None, bound=bound)

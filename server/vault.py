@@ -10,7 +10,8 @@ followed) and checked to lie inside the folder every time it is opened. No reque
 ever used to build a path.
 
 Threading: index reads and updates run under one lock; every h5py call runs under
-``recorder.h5lock.H5_LOCK``. Methods may be called from any thread.
+``recorder.h5lock.H5_LOCK``. Methods may be called from any thread; all but
+:meth:`Vault.select_within` (which declines instead of waiting) may wait for the lock.
 """
 
 from __future__ import annotations

@@ -484,6 +484,8 @@ def check_work_bound(index: ProjectIndex, q: Query, got: list[str]) -> None:
                     WorkBound(work.rows, work.exact, work.results - 1)):
         if min(tighter.rows, tighter.exact, tighter.results) >= 0:
             assert cat.query_within(vq, tighter) is None
+            # planned again (as in a worker thread), from the leaves the refused bound found
+            assert [r.uuid for r in cat.query(vq)] == got
 
 
 def _fields(q: Query) -> dict[str, object]:
