@@ -1139,6 +1139,8 @@ class ProjectIndex:
                 cands = cands[f.test(cands)]
         else:
             cands = np.arange(self.n, dtype=np.int64)
+        if cands.size == 0:  # (most small queries: no sort, no exact tests)
+            return cands
         order = np.lexsort((cands, self.stamp[cands])) if q.sort_by_time else np.argsort(cands)
         cands = cands[order]
         limit = q.max_results if q.max_results > 0 else cands.size
