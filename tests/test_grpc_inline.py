@@ -209,3 +209,45 @@ def test_a_long_query_in_a_thread_leaves_the_loop_free(
     assert answered_while_held
     assert sorted(long_uuids) == sorted([*a.all_data, *b.all_data])
     assert small_uuids == [b.images[3]]
+
+
+def test_small_queries_go_to_threads_too_while_a_query_runs_in_one(
+    scenes: tuple[Path, Scene, Scene],
+) -> None:
+    """While a query is in a worker thread (here loading payloads, the vault lock free), a
+    small query goes to a thread too; once none is, small ones run in place again."""
+    folder, a, _ = scenes
+    vault, _ = Vault.open(folder)
+    selects = _count_selects(vault)
+    entered, release = threading.Event(), threading.Event()
+    original_load = vault.load
+
+    def slow_load(record: Any) -> Any:
+        entered.set()
+        release.wait(SAFETY_RELEASE_S)
+        return original_load(record)
+
+    vault.load = slow_load  # type: ignore[method-assign]
+    servicer = grpc_api.QueryServicer(vault)
+    small = query_pb2.Query(uuids=[a.images[1]])
+
+    async def run() -> tuple[list[bytes] | str, list[bytes] | str, list[bytes] | str]:
+        payloads = asyncio.ensure_future(
+            _answer(servicer, query_pb2.Query(uuids=[a.images[0]], with_data=True), None))
+        try:
+            await asyncio.to_thread(entered.wait, 10)
+            assert not payloads.done()
+            before = selects[0]
+            during = await _answer(servicer, small, None)  # the lock is free meanwhile
+            assert selects[0] == before + 1, "went to a worker thread"
+        finally:
+            release.set()
+        loaded = await payloads
+        before = selects[0]
+        after = await _answer(servicer, small, None)
+        assert selects[0] == before, "in place again"
+        return during, after, loaded
+
+    during, after, loaded = asyncio.run(run())
+    assert during == after and isinstance(during, list) and len(during) == 1
+    assert isinstance(loaded, list) and len(loaded) == 1
