@@ -185,7 +185,7 @@ class BoxTree:
         The same as :meth:`boxes` of the :meth:`leaves` of the :meth:`tops` (a caller may
         look at the node levels first, e.g. to bound the work, and go on from there)."""
         lo, hi, sp = self._search_args(lo, hi, spans)
-        return self.boxes(self.leaves(self.tops(lo, hi, sp), lo, hi, sp), lo, hi, sp)
+        return self._boxes(self._leaves(self._tops(lo, hi, sp), lo, hi, sp), lo, hi, sp)
 
     def _search_args(self, lo: np.ndarray, hi: np.ndarray,
                      spans: Sequence[tuple[int, int]] | np.ndarray | None
@@ -203,7 +203,9 @@ class BoxTree:
              spans: Sequence[tuple[int, int]] | np.ndarray | None = None) -> np.ndarray:
         """Upper-level nodes meeting the search (see :meth:`search`), ascending; each holds
         at most ``FAN`` leaves (one upper-level test per ``LEAF * FAN`` boxes)."""
-        lo, hi, sp = self._search_args(lo, hi, spans)
+        return self._tops(*self._search_args(lo, hi, spans))
+
+    def _tops(self, lo: np.ndarray, hi: np.ndarray, sp: np.ndarray | None) -> np.ndarray:
         if self.n == 0 or (sp is not None and sp.shape[0] == 0):
             return np.zeros(0, dtype=np.int64)
         top = _hits(self.top_min, self.top_max, lo, hi)
@@ -215,9 +217,12 @@ class BoxTree:
                spans: Sequence[tuple[int, int]] | np.ndarray | None = None) -> np.ndarray:
         """Leaves under ``tops`` (from :meth:`tops`) meeting the search, ascending: one
         test per leaf under them; each leaf holds at most ``LEAF`` boxes."""
+        return self._leaves(tops, *self._search_args(lo, hi, spans))
+
+    def _leaves(self, tops: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                sp: np.ndarray | None) -> np.ndarray:
         if tops.size == 0:
             return np.zeros(0, dtype=np.int64)
-        lo, hi, sp = self._search_args(lo, hi, spans)
         leaves = _ranges(tops * FAN, np.minimum((tops + 1) * FAN, self.nleaf))
         hit = _hits(self.leaf_min[leaves], self.leaf_max[leaves], lo, hi)
         if sp is not None:
@@ -234,9 +239,12 @@ class BoxTree:
     def boxes(self, leaves: np.ndarray, lo: np.ndarray, hi: np.ndarray,
               spans: Sequence[tuple[int, int]] | np.ndarray | None = None) -> np.ndarray:
         """Sorted ids of the boxes of ``leaves`` (from :meth:`leaves`) meeting the search."""
+        return self._boxes(leaves, *self._search_args(lo, hi, spans))
+
+    def _boxes(self, leaves: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               sp: np.ndarray | None) -> np.ndarray:
         if leaves.size == 0:
             return np.zeros(0, dtype=np.int64)
-        lo, hi, sp = self._search_args(lo, hi, spans)
         rows = _ranges(leaves * LEAF, np.minimum((leaves + 1) * LEAF, self.n))
         if sp is not None:  # the stamps first: one column, and most rows fail it
             assert self.stamps is not None

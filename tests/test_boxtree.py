@@ -90,6 +90,13 @@ def test_search_with_stamp_spans_equals_a_full_scan(n: int) -> None:
         got = tree.search(lo, hi, spans)
         assert got.dtype == np.int64
         assert np.array_equal(got, scan_spans(ids, mins, maxs, stamps, lo, hi, spans))
+        # level by level: the same boxes; the hit leaves bound what the search finds
+        tops = tree.tops(lo, hi, spans)
+        leaves = tree.leaves(tops, lo, hi, spans)
+        assert np.array_equal(tree.boxes(leaves, lo, hi, spans), got)
+        assert got.size <= tree.leaf_boxes(leaves) <= min(leaves.size * LEAF, tree.n)
+        assert tree.leaf_boxes(leaves) == sum(min(LEAF, tree.n - int(k) * LEAF) for k in leaves)
+        assert leaves.size <= tops.size * FAN and tops.size <= tree.top_count
         assert np.array_equal(tree.search(lo, hi), scan(ids, mins, maxs, lo, hi))
     assert tree.search(np.full(3, -np.inf), np.full(3, np.inf), []).size == 0
 
