@@ -11,7 +11,7 @@ runs in worker threads via ``asyncio.to_thread``; the vault serializes index acc
 own lock and h5py calls with ``recorder.h5lock.H5_LOCK``. One exception: a metadata query
 whose work the index bounds as small before it runs (:data:`INLINE_WORK`) is selected and
 encoded in place on the event loop, if the vault lock is free at once (never waited for)
-and no other query is in a worker thread, since a thread hop costs more than such a query.
+and no other query is being answered, since a thread hop costs more than such a query.
 Query results are cut into batches by :func:`server.batching.batched`; the ``*Batched`` rpcs
 send one batch per message, the old rpcs the same results one per message.
 """
@@ -440,8 +440,8 @@ INLINE_WORK = WorkBound(rows=8192, exact=128, results=32)
 class QueryServicer(query_pb2_grpc.QueryServiceServicer):
     """Query rpcs. A metadata query whose work the index bounds by ``inline`` before it runs
     (:meth:`server.vault.Vault.select_within`; the vault lock free at once), arriving while
-    no other query runs in a worker thread, runs in place on the event loop: a thread hop
-    would cost more than such a query. All other work (larger
+    no other query is being answered, runs in place on the event loop: a thread hop would
+    cost more than such a query. All other work (larger
     selects, payload loads, encoding their results into batches) runs in worker threads,
     one ``asyncio.to_thread`` hop per batch, so the event loop only ships finished messages
     (and stays free for health checks, uploads and other calls)."""
@@ -462,7 +462,7 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
         self._limits = limits.within(room)
         self._data_limits = data_limits.within(room)
         self._inline = inline
-        self._threaded = 0  # queries in worker threads now (counted on the event loop)
+        self._running = 0  # queries being answered now (counted on the event loop)
 
     def _batches(self, query: Query) -> Iterator[tuple[query_pb2.ResultBatch, bool]]:
         """(batch, last) pairs of ``query``'s results, selected at the first ``next`` (a
@@ -489,18 +489,19 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
         self, request: query_pb2.Query, forced: DataKind | None
     ) -> AsyncIterator[query_pb2.ResultBatch]:
         query = query_from_wire(request, forced)
-        # In place only while no query runs in a worker thread: then the threads are awake
-        # (a hop is cheap), the vault lock is likely busy, and the loop has their messages
-        # to ship.
-        if self._inline is not None and not query.with_data and self._threaded == 0:
-            records = self._vault.select_within(query, self._inline)
-            if records is not None:  # small: selected and encoded here, no thread hop
-                for small, _ in self._encode([QueryResult(r) for r in records], self._limits):
-                    yield small
-                return
-        batches = self._batches(query)
-        self._threaded += 1
+        self._running += 1
         try:
+            # In place only when no other query is being answered: with others, worker
+            # threads are awake (a hop is cheap), the vault lock is likely busy, and the
+            # loop is the one thread shipping every call's messages.
+            if self._inline is not None and not query.with_data and self._running == 1:
+                records = self._vault.select_within(query, self._inline)
+                if records is not None:  # small: selected and encoded here, no thread hop
+                    results = [QueryResult(r) for r in records]
+                    for small, _ in self._encode(results, self._limits):
+                        yield small
+                    return
+            batches = self._batches(query)
             while True:
                 batch, last = await asyncio.to_thread(next, batches, (None, True))
                 if batch is not None:
@@ -508,7 +509,7 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
                 if last:
                     return
         finally:
-            self._threaded -= 1
+            self._running -= 1
 
     async def _run_each(
         self, request: query_pb2.Query, forced: DataKind | None

@@ -1,8 +1,9 @@
 """Small queries run on the event loop, the others in worker threads, with the same answers.
 
 ``QueryServicer`` runs a metadata query in place when the index bounds its work within the
-servicer's ``inline`` bound before it runs and the vault lock is free at once
-(``Vault.select_within``); otherwise the query goes to a worker thread as before. Both paths
+servicer's ``inline`` bound before it runs, the vault lock is free at once
+(``Vault.select_within``) and no other query is being answered; otherwise the query goes to
+a worker thread as before. Both paths
 must send the same batches and errors, and a long query in a worker thread must leave the
 loop free: health checks answer and a small query waits for the lock off the loop.
 """
@@ -211,11 +212,12 @@ def test_a_long_query_in_a_thread_leaves_the_loop_free(
     assert small_uuids == [b.images[3]]
 
 
-def test_small_queries_go_to_threads_too_while_a_query_runs_in_one(
+def test_small_queries_go_to_threads_too_while_another_query_is_answered(
     scenes: tuple[Path, Scene, Scene],
 ) -> None:
-    """While a query is in a worker thread (here loading payloads, the vault lock free), a
-    small query goes to a thread too; once none is, small ones run in place again."""
+    """While another query is being answered (here loading payloads in a worker thread, the
+    vault lock free), a small query goes to a thread too; once none is, small ones run in
+    place again."""
     folder, a, _ = scenes
     vault, _ = Vault.open(folder)
     selects = _count_selects(vault)
