@@ -3,9 +3,9 @@
 ``QueryServicer`` runs a metadata query in place when the index bounds its work within the
 servicer's ``inline`` bound before it runs, the vault lock is free at once
 (``Vault.select_within``) and no other query is being answered; otherwise the query goes to
-a worker thread as before. Both paths
-must send the same batches and errors, and a long query in a worker thread must leave the
-loop free: health checks answer and a small query waits for the lock off the loop.
+a worker thread as before. Both paths must send the same batches and errors, and a long
+query in a worker thread must leave the loop free: health checks answer and a small query
+waits for the lock off the loop.
 """
 
 from __future__ import annotations
