@@ -329,12 +329,13 @@ def _tables(
         "pending at most, beyond two at most 16 MiB of them, so a moment's stall of either "
         "thread does not stop the other: 600 KiB 0.59 -> 0.84, 1 MiB 0.72 -> 0.81 of "
         "write() against two pending, interleaved on 2026-12-15; flush and close wait for "
-        "them). The overlap needs the second "
-        "core: on /dev/shm with it idle ours / write() per run was 0.92 (p25-p75 0.81-0.96) "
-        "at 600 KiB and 0.97 (0.92-1.04) at 1 MiB (a Python write-behind thread, which "
-        "waits for the GIL between payloads: 0.81 and 0.92); with another process using "
-        "one core 0.45 and 0.56 (Python thread 0.48 and 0.56): our two threads then share "
-        "one core and the metadata (~130-200 us per message) adds to the copy",
+        "them). The overlap needs the second core: our two threads then run side by side "
+        "(the writer thread's ~110-130 us of metadata per 600 KiB message beside the AIO "
+        "thread's copy); with another process busy on one core they share the other and "
+        "the metadata adds to the copy (ours / write() then ~0.5 at 600 KiB, measured "
+        "before the templates and the queue of four). Earlier A/B, glibc AIO against a "
+        "Python write-behind thread (which waits for the GIL between payloads), other core "
+        "idle: 0.92 vs 0.81 at 600 KiB, 0.97 vs 0.92 at 1 MiB",
         "write() here is one syscall copying into the page cache (~1.5-3.5 GiB/s, noisy on a "
         "shared machine); all ratios are of medians of the same interleaved run",
     ]
