@@ -4,9 +4,10 @@ The writer creates a message's HDF5 metadata (libhdf5 through ctypes, keeping th
 the raw bytes of the previous message go out. At most ``depth`` writes are outstanding: the
 writer calls :meth:`WriteBehind.make_room` before it submits the next one and :meth:`drain`
 before every flush and close, so a write call has done its work by the time the file is
-flushed. A failed write is raised, as an OSError, by the next :meth:`make_room` /
-:meth:`drain` (the writer maps it like a failed libhdf5 write). Only immutable buffers may be
-submitted (the caller may reuse a mutable one as soon as its write call returns).
+flushed. A failed write is raised, as an OSError, by the first :meth:`make_room` /
+:meth:`drain` after it ended (the writer maps it like a failed libhdf5 write). Only
+immutable buffers may be submitted (the caller may reuse a mutable one as soon as its write
+call returns).
 
 Who writes: buffered payloads go to the C library's POSIX AIO (glibc's ``aio_write``: one
 helper thread per file descriptor doing one ``pwrite`` per request, in C). That thread never
@@ -136,18 +137,20 @@ class WriteBehind:
         the payloads (their ``write(data, offset, piece)``) instead of a plain ``pwrite`` on
         the job's fd; with more than one, that many payloads are written at once (a direct
         write waits for the device, so one thread alone leaves it idle while it copies).
-        ``max_bytes``: beyond two pending payloads, the most bytes they may hold together
-        (None: no bound but ``depth``); two are always allowed, so large payloads still
-        overlap."""
+        ``max_bytes``: the most bytes the pending writes and a new one may hold together
+        (None: no bound but ``depth``), unless one alone is pending: two may always be, so
+        large payloads still overlap. Writes may end out of order (several direct
+        writers): the bounds count the ones not ended yet."""
         self._depth = max(1, depth, len(direct))
         self._max_bytes = max_bytes
-        self._bytes: collections.deque[int] = collections.deque()  # of each pending write
+        self._held = 0  # bytes of the pending writes
         self._piece = piece
         self._direct = list(direct) or [None]
         self._jobs: queue.SimpleQueue[_Job] = queue.SimpleQueue()
-        self._done: queue.SimpleQueue[BaseException | None] = queue.SimpleQueue()
+        # ended writes, in the order they ended: (their bytes, their error or None)
+        self._done: queue.SimpleQueue[tuple[int, BaseException | None]] = queue.SimpleQueue()
         self._pending = 0
-        self._error: BaseException | None = None
+        self._errors: collections.deque[BaseException] = collections.deque()  # not raised yet
         self._threads: list[threading.Thread] = []
         self._aio = _AIO if aio and not direct else None
         self._forks = _forks
@@ -162,8 +165,7 @@ class WriteBehind:
         if self._forks == _forks:
             return False
         self._forks = _forks
-        if self._aio is not None:
-            self._bytes.clear()  # they were the parent's requests
+        self._held -= sum(view.nbytes for _, view, _, _ in self._inflight)  # the parent's
         self._inflight.clear()
         self._aio = None
         return True
@@ -171,7 +173,7 @@ class WriteBehind:
     @property
     def pending(self) -> int:
         """Writes submitted and not yet waited for."""
-        return len(self._bytes)
+        return len(self._inflight) + self._pending
 
     @property
     def uses_aio(self) -> bool:
@@ -190,49 +192,66 @@ class WriteBehind:
                              for d in self._direct]  # fmt: skip
             for t in self._threads:
                 t.start()
-        self._pending += 1
-        self._bytes.append(memoryview(data).nbytes)
+        n = memoryview(data).nbytes
         self._jobs.put((fd, data, offset, self._piece))
+        self._pending += 1
+        self._held += n
 
     def make_room(self, nbytes: int = 0) -> None:
         """Wait until there is room for one more write of ``nbytes``: fewer than ``depth``
-        pending and, beyond two, their bytes with ``nbytes`` within ``max_bytes``; raise the
-        first error of a finished write."""
-        most = self._depth - 1
-        if self._max_bytes is not None and most > 1:
-            # the oldest finish first: keep the newest ones whose bytes fit beside nbytes
-            room, keep = self._max_bytes - nbytes, 0
-            for n in reversed(self._bytes):
-                if keep >= most or n > room:
-                    break
-                room -= n
-                keep += 1
-            most = max(1, keep)
-        self._wait_until(most)
+        pending and, beyond one, their bytes with ``nbytes`` within ``max_bytes``; raise the
+        oldest error not raised yet of a write that ended (waited for or not)."""
+        self._in_forked_child()
+        self._reap()
+        cap = self._max_bytes
+        while self.pending >= self._depth or (
+            cap is not None and self.pending > 1 and self._held + nbytes > cap
+        ):
+            self._wait_one()
+        self._raise_kept()
 
     def drain(self) -> None:
-        """Wait for every pending write; raise the first error among them."""
+        """Wait for every pending write; raise the oldest error not raised yet."""
         self._wait_until(0)
 
     def _wait_until(self, most: int) -> None:
         self._in_forked_child()
-        while len(self._inflight) > most:
+        while self.pending > most:
+            self._wait_one()
+        self._raise_kept()
+
+    def _wait_one(self) -> None:
+        """Wait for one pending write to end (the oldest, with AIO)."""
+        if self._inflight:
             self._finish_aio()
-        while self._pending > most:
-            self._collect()
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise err
+        else:
+            self._collect(self._done.get())
+
+    def _reap(self) -> None:
+        """Take the writes that ended already, waiting for none."""
+        if self._aio is not None:
+            ref = ctypes.byref
+            while self._inflight and self._aio[0].aio_error(
+                    ref(self._inflight[0][0])) != errno.EINPROGRESS:
+                self._finish_aio()
+        while self._pending:
+            try:
+                ended = self._done.get_nowait()
+            except queue.Empty:
+                return
+            self._collect(ended)
+
+    def _raise_kept(self) -> None:
+        if self._errors:  # the oldest; each failed write is raised once
+            raise self._errors.popleft()
 
     def close(self) -> None:
         """Wait for pending writes (errors dropped: the caller is abandoning the file) and
         end the thread."""
         self._in_forked_child()
-        while self._inflight:
-            self._finish_aio()
-        while self._pending:
-            self._collect()
-        self._error = None
+        while self.pending:
+            self._wait_one()
+        self._errors.clear()
         for _ in self._threads:
             self._jobs.put(None)
         for t in self._threads:
@@ -263,7 +282,7 @@ class WriteBehind:
         cb.sigev_notify = _SIGEV_NONE
         if self._aio[0].aio_write(ctypes.byref(cb)) == 0:
             self._inflight.append((cb, view, fd, offset))  # both kept until it is done
-            self._bytes.append(view.nbytes)
+            self._held += view.nbytes
             return
         try:  # no thread or memory for a request (EAGAIN): written here, now
             pwrite_full(fd, view, offset)
@@ -271,7 +290,7 @@ class WriteBehind:
             self._keep(err)
 
     def _finish_aio(self) -> None:
-        """Wait for the oldest request; write what a short write left here; keep the first
+        """Wait for the oldest request; write what a short write left here; keep its
         error."""
         assert self._aio is not None
         pydll, cdll = self._aio
@@ -283,7 +302,7 @@ class WriteBehind:
                 cdll.aio_suspend(wait, 1, None)  # the GIL released; EINTR: ask again
         done = pydll.aio_return(ref)
         self._inflight.popleft()
-        self._bytes.popleft()
+        self._held -= view.nbytes
         try:
             if err:
                 raise OSError(err, os.strerror(err))
@@ -293,13 +312,13 @@ class WriteBehind:
             self._keep(e)
 
     def _keep(self, err: BaseException) -> None:
-        if self._error is None:
-            self._error = err
+        self._errors.append(err)
 
-    def _collect(self) -> None:
-        err = self._done.get()
+    def _collect(self, ended: tuple[int, BaseException | None]) -> None:
+        """Account for a write a thread ended (its bytes, its error)."""
+        nbytes, err = ended
         self._pending -= 1
-        self._bytes.popleft()
+        self._held -= nbytes
         if err is not None:
             self._keep(err)
 
@@ -309,14 +328,15 @@ class WriteBehind:
             job = jobs.get()
             if job is None:
                 return
+            nbytes = memoryview(job[1]).nbytes
             try:
                 if direct is not None:
                     direct.write(job[1], job[2], job[3])
                 else:
                     pwrite_full(*job)
             except OSError as err:  # handed to the writer's thread
-                done.put(err)
+                done.put((nbytes, err))
             except BaseException as err:  # the bytes are not in the file either way
-                done.put(OSError(errno.EIO, f"raw data write failed: {err!r}"))
+                done.put((nbytes, OSError(errno.EIO, f"raw data write failed: {err!r}")))
             else:
-                done.put(None)
+                done.put((nbytes, None))

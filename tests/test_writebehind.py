@@ -272,3 +272,67 @@ def test_without_a_byte_bound_depth_alone_limits() -> None:
     for _ in range(3):
         held.go.release()
     wb.close()
+
+
+class _GatedWriter:
+    """A stand-in for direct writers (one per thread) whose writes each end when the test
+    opens the gate of their offset, in any order."""
+
+    def __init__(self) -> None:
+        self.gates: dict[int, threading.Event] = {}
+        self.ended: list[int] = []
+        self.cond = threading.Condition()
+
+    def gate(self, offset: int) -> threading.Event:
+        with self.cond:
+            return self.gates.setdefault(offset, threading.Event())
+
+    def write(self, data: object, offset: int, piece: int) -> None:
+        self.gate(offset).wait()
+        with self.cond:
+            self.ended.append(offset)
+            self.cond.notify_all()
+
+    def end(self, offset: int) -> None:
+        self.gate(offset).set()
+        with self.cond:
+            self.cond.wait_for(lambda: offset in self.ended)
+
+
+def test_bytes_are_counted_per_write_when_writes_end_out_of_order() -> None:
+    gated = _GatedWriter()
+    mib = 1 << 20
+    wb = WriteBehind(4, direct=[gated, gated], max_bytes=16 * mib)  # two writer threads
+    for offset, n in ((0, 10), (1, 1), (2, 1)):  # 12 MiB pending with room for more
+        wb.make_room(n * mib)
+        wb.submit(-1, b"p" * (n * mib), offset)
+    gated.end(1)  # the second ends first: 10 + 1 MiB still pending
+    t = threading.Thread(target=wb.make_room, args=(8 * mib,))  # 19 MiB with them: waits
+    t.start()
+    t.join(0.3)
+    assert t.is_alive()
+    gated.end(2)  # the 10 MiB one alone is pending: room for the next
+    t.join()
+    assert wb.pending == 1
+    gated.end(0)
+    wb.drain()
+    assert wb.pending == 0 and sorted(gated.ended) == [0, 1, 2]
+    wb.close()
+
+
+@pytest.mark.parametrize("aio", MODES)
+def test_an_ended_failure_is_raised_by_the_next_make_room(aio: bool) -> None:
+    full = os.open("/dev/full", os.O_WRONLY)  # every write: ENOSPC
+    try:
+        wb = WriteBehind(4, aio=aio)
+        wb.submit(full, b"x" * 70_000, 0)
+        while True:  # it ends soon; make_room need not wait for it (depth 4) to raise it
+            try:
+                wb.make_room()
+            except OSError as err:
+                assert err.errno == errno.ENOSPC
+                break
+        assert wb.pending == 0
+        wb.close()
+    finally:
+        os.close(full)
