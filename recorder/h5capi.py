@@ -335,9 +335,12 @@ class GroupTemplates:
     :meth:`group` makes groups by copying. Call under :data:`recorder.h5lock.H5_LOCK`;
     :meth:`close` when done (the writer closes it with its file)."""
 
-    def __init__(self, gcpl: int, limit: int = TEMPLATES_MAX) -> None:
+    def __init__(self, gcpl: int, libver: tuple[int, int], limit: int = TEMPLATES_MAX
+                 ) -> None:
+        """``gcpl`` and ``libver`` (low, high): those of the output file, so the copies'
+        object headers are of its version."""
         fapl = h5p.create(h5p.FILE_ACCESS)
-        fapl.set_libver_bounds(h5f.LIBVER_EARLIEST, h5f.LIBVER_V110)  # as the writer's file
+        fapl.set_libver_bounds(*libver)
         fapl.set_fapl_core(64 << 10, False)
         name = f"sensorvault-templates-{os.getpid()}-{next(_TEMPLATE_FILES)}".encode()
         self._fid: Any = h5f.create(name, h5f.ACC_EXCL, fapl=fapl)

@@ -193,12 +193,15 @@ _N_ROW_STEP: Final = L.ATTR_ROW_STEP.encode()
 _N_IS_DENSE: Final = L.ATTR_IS_DENSE.encode()
 
 
+_LIBVER: Final = (h5f.LIBVER_EARLIEST, h5f.LIBVER_V110)  # the files' format (module docstring)
 _BEHIND_MIN: int = 64 << 10  # raw datasets from this size on are written behind (below)
-# payloads being written behind at most, and (beyond two) the most bytes they hold: a queue
-# of four absorbs the moments when one of the two threads stalls (the other core busy for a
-# while, a slow page refill): interleaved on /dev/shm at 600 KiB, 8 runs of 250 MiB, ours /
-# write() 0.78 with two, 0.94 with four, 0.94 with eight; at 1 and 4 MiB 0.98 / 0.98 and
-# 0.95 / 1.00 (two / four). The payloads are held by reference (immutable: nothing copied).
+# payloads being written behind at most, and the most bytes they and the next hold (unless
+# one alone is pending): a queue of four absorbs the moments when one of the two threads
+# stalls (the other core busy for a while, a slow page refill). Interleaved on /dev/shm, 8
+# runs of 250 MiB, ours / write() with two vs four pending, two runs of 2026-12-15: 600 KiB
+# 0.78 vs 0.94 and 0.59 vs 0.84 (eight: 0.94 in the first), 1 MiB 0.98 vs 0.98 and 0.72 vs
+# 0.81, 6 MiB 1.00 vs 1.08, 10 MiB 0.97 vs 1.04. The payloads are held by reference
+# (immutable: nothing is copied).
 _BEHIND_DEPTH: Final = 4
 _BEHIND_BYTES: Final = 16 << 20
 _BEHIND_PIECE: Final = 1 << 62  # bytes per buffered pwrite there: all (see _raw_dataset)
@@ -255,9 +258,9 @@ def _raw_dataset(gid: Any, name: str, data: np.ndarray, behind: _Behind | None =
     point), and the whole payload goes out with one pwrite behind the caller while it creates
     the next message's metadata (the metadata calls keep the GIL, ``recorder.h5capi``; buffered
     payloads are written by glibc's AIO thread, which never needs the GIL, see
-    ``recorder.writebehind``). Up to ``_BEHIND_DEPTH`` payloads are pending, beyond two at most
-    ``_BEHIND_BYTES`` of them (the writer waits for the older ones first; every flush waits
-    for all). That first byte sits in the file's
+    ``recorder.writebehind``). Up to ``_BEHIND_DEPTH`` payloads are pending, and (unless one
+    alone is) at most ``_BEHIND_BYTES`` with the next (the writer waits for the older ones
+    first; every flush waits for all). That first byte sits in the file's
     1-byte sieve buffer (``_SIEVE_BYTES``; with libhdf5's default of 64 KiB closing would write
     64 KiB of the byte and zeros) and is written to /dev/null when the dataset is closed
     (:meth:`_Behind.close_allocated`: a write to the file would wait for its inode lock held by
@@ -298,13 +301,12 @@ def _raw_dataset_at(loc: int, name: str, data: np.ndarray, behind: _Behind | Non
 def _image_attrs(img: Image) -> list[C.Attr]:
     """An image group's attributes, in SEEREP's order (header first); with direct libhdf5
     calls every image group gets exactly these (:func:`_image_body`, ``group_with_attrs``)."""
-    h = img.header
-    sec, nsec = L.ns_to_stamp(h.stamp_ns)
+    seconds, nanos, seq = _image_changed(img)
     attrs: list[C.Attr] = [
-        (_N_STAMP_SECONDS, C.I64, sec),
-        (_N_STAMP_NANOS, C.I32, nsec),
-        (_N_FRAME_ID, C.STR, L.normalize_frame(h.frame_id).encode()),
-        (_N_HEADER_SEQ, C.U32, int(h.seq) & 0xFFFFFFFF),
+        seconds,
+        nanos,
+        (_N_FRAME_ID, C.STR, L.normalize_frame(img.header.frame_id).encode()),
+        seq,
         (_N_HEIGHT, C.U32, int(img.height) & 0xFFFFFFFF),
         (_N_WIDTH, C.U32, int(img.width) & 0xFFFFFFFF),
         (_N_STEP, C.U32, int(img.step) & 0xFFFFFFFF),
@@ -618,7 +620,7 @@ def _open_crash_safe(path: str, *, create: bool, align: bool = False) -> h5py.Fi
     ``align``: raw data of ``directio.ALIGN_MIN`` bytes or more starts on ``directio.ALIGN``
     boundaries (for direct I/O; file addresses only)."""
     fapl = h5p.create(h5p.FILE_ACCESS)
-    fapl.set_libver_bounds(h5f.LIBVER_EARLIEST, h5f.LIBVER_V110)
+    fapl.set_libver_bounds(*_LIBVER)
     fapl.set_sieve_buf_size(_SIEVE_BYTES)
     if align:
         fapl.set_alignment(directio.ALIGN_MIN, directio.ALIGN)
@@ -726,7 +728,7 @@ class ProjectWriter:
                 if _FAST:
                     self._behind = self._start_behind(direct, strict=bool(direct_io))
                     if _TEMPLATES:
-                        self._templates = C.GroupTemplates(_GCPL.id)
+                        self._templates = C.GroupTemplates(_GCPL.id, _LIBVER)
                 root = self._f.id
                 _a_str(root, L.ATTR_PROJECT_NAME, name)
                 _a_str(root, L.ATTR_PROJECT_FRAME, L.normalize_frame(frame_id))

@@ -134,6 +134,8 @@ def test_copied_image_groups_equal_directly_made_ones(
         return re.sub(r"OFFSET \d+", "OFFSET x", h5dump_text(path))
 
     assert unplaced(copied) == unplaced(direct)
+    # nothing unreachable either: the copies' one-piece headers make the file no larger
+    assert copied.stat().st_size <= direct.stat().st_size
 
 
 def test_the_template_cache_is_bounded_and_copies_stay_right(tmp_path: Path) -> None:
@@ -145,7 +147,7 @@ def test_the_template_cache_is_bounded_and_copies_stay_right(tmp_path: Path) -> 
         return int(h5py.h5f.get_obj_count(h5py.h5f.OBJ_ALL, h5py.h5f.OBJ_ALL))
 
     before = open_ids()
-    templates = h5capi.GroupTemplates(W._GCPL.id, limit=2)
+    templates = h5capi.GroupTemplates(W._GCPL.id, W._LIBVER, limit=2)
     made = []
     with h5py.File(tmp_path / "x.h5", "w") as f:
         group = f.create_group("g")
