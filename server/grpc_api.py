@@ -432,7 +432,7 @@ PAYLOAD_BATCHES = BatchLimits(first_count=8, max_count=256, max_bytes=4 << 20, g
 # query (~0.3-0.6 ms a hop on this VM, more when it is slow). Measured costs per unit here:
 # ~0.1 us per row of a vectorized pass, ~2 us per exact geometric test (plus ~0.6 ms once),
 # ~25 us per result (record and encoding), so even a query at all three bounds stalls the
-# loop ~2 ms (the GIL switch interval, which a query in a worker thread can hold the loop
+# loop ~2.5 ms (the GIL switch interval, which a query in a worker thread can hold the loop
 # for too, is 5 ms); typical empty and small queries take 0.1-0.3 ms.
 INLINE_WORK = WorkBound(rows=8192, exact=128, results=32)
 

@@ -58,6 +58,10 @@ KIND_OF_CODE = {v: k for k, v in KIND_CODE.items()}
 _TF_CHUNK = 16_384  # rows per tf batch: its temporaries fit in reused heap memory
 _EXACT_CHUNK = 4096
 _LEAF_HITS_KEPT = 64  # tree bounds whose hit leaves await their search (<= 64 KB each)
+# query_within: rows charged per project for its planning, records and merge (Python work),
+# and the most intervals + label filters it plans at all (each a Python loop of planning)
+_PLAN_ROWS = 64
+_PLANNED_TERMS = 32
 # A non-spatial filter with at most this many candidates generates them; above it an
 # R-tree search does (then every other filter is a vectorized test on its candidates).
 _SPATIAL_FIRST = 20_000
@@ -316,7 +320,7 @@ def _tree_ids(tree: BoxTree, bounds: Sequence[float],
 
 @dataclass(frozen=True, slots=True)
 class WorkBound:
-    """Upper bounds of the work of a query, known before it runs (:meth:`Catalog.work`):
+    """Upper bounds of the work of a query, known before it runs (:meth:`Catalog.query_within`):
     ``rows``: rows touched by vectorized passes (planning lookups, the candidates'
     generation and tests); ``exact``: candidates of the exact geometric tests; ``results``:
     records made. Each bound holds whatever the data; the real work is often far less."""
@@ -349,6 +353,8 @@ class _Filter:
     # ``limit`` nodes to test)
     bound: Callable[[int], tuple[int, int]] | None = None
     scans: bool = False  # produce() reads a whole column (not only the rows it yields)
+    time: bool = False  # the interval filter: a pass per interval
+    labels: bool = False  # the label filter: a pass per label filter
 
 
 @dataclass(slots=True)
@@ -450,6 +456,8 @@ class ProjectIndex:
         is_img = order < ni
         self.kind = np.full(n, layout.SUMMARY_KIND_POINTCLOUD, dtype=np.uint8)
         self.kind[is_img] = layout.SUMMARY_KIND_IMAGE
+        self._kind_counts = {layout.SUMMARY_KIND_IMAGE: int(np.count_nonzero(is_img)),
+                             layout.SUMMARY_KIND_POINTCLOUD: int(n - np.count_nonzero(is_img))}
         img_src = order[is_img]
         pc_src = order[~is_img]
         pc_src -= ni
@@ -921,9 +929,8 @@ class ProjectIndex:
         return np.unique(rows[rows >= 0]).astype(np.int64)
 
     def _kind_count(self, code: int) -> int:
-        if self._kind_counts is None:
-            codes, counts = np.unique(self.kind, return_counts=True)
-            self._kind_counts = dict(zip(codes.tolist(), counts.tolist(), strict=True))
+        if self._kind_counts is None:  # (an index not made by build; build counts them)
+            self._kind_counts = {int(c): int(k) for c, k in enumerate(np.bincount(self.kind))}
         return self._kind_counts.get(code, 0)
 
     def _instance_span(self, inst: str) -> tuple[int, int]:
@@ -980,7 +987,8 @@ class ProjectIndex:
                     m |= (s >= lo) & (s <= hi)
                 return m
 
-            fl.append(_Filter(sum(max(0, b - a) for a, b in spans), t_produce, t_test))
+            fl.append(_Filter(sum(max(0, b - a) for a, b in spans), t_produce, t_test,
+                              time=True))
         if q.labels:
             arrays = [self._rows_of_label(lf) for lf in q.labels]
             if q.must_have_all_labels:
@@ -999,7 +1007,7 @@ class ProjectIndex:
                         m &= _member(c, a)
                     return m
 
-                fl.append(_Filter(int(smallest.size), all_produce, all_test))
+                fl.append(_Filter(int(smallest.size), all_produce, all_test, labels=True))
             else:
 
                 def any_produce() -> np.ndarray:
@@ -1011,7 +1019,8 @@ class ProjectIndex:
                         m |= _member(c, a)
                     return m
 
-                fl.append(_Filter(sum(a.size for a in arrays), any_produce, any_test))
+                fl.append(_Filter(sum(a.size for a in arrays), any_produce, any_test,
+                                  labels=True))
         if q.instance_uuids:
             ir = self._rows_of_instances(q.instance_uuids)
             fl.append(_set_filter(ir))
@@ -1108,20 +1117,29 @@ class ProjectIndex:
         """Upper bounds of the work of running ``plan`` (``limit``: how far a tree bound
         may look: its leaf level only when that has at most ``limit.rows`` nodes)."""
         q, gen = plan.q, plan.gen
+        # vectorized passes per row: one per interval (the time test, the tree's stamp
+        # pruning) and per label filter, one for every other filter
+        per = {id(f): 1 for f in plan.filters}
+        for f in plan.filters:
+            if f.time:
+                per[id(f)] = len(q.intervals)
+            elif f.labels:
+                per[id(f)] = len(q.labels)
         if gen is None:
             produced = scanned = self.n
         elif gen.bound is not None:
             nodes, produced = gen.bound(limit.rows)
-            scanned = nodes + produced
+            scanned = (nodes + produced) * (1 + (len(q.intervals) if gen.narrow else 0))
         else:
             produced = gen.estimate
-            scanned = self.n if gen.scans else produced
+            scanned = (self.n if gen.scans else produced) * per[id(gen)]
         # every candidate passes every filter: at most the smallest count of any of them
         cands = min([produced, *(f.estimate for f in plan.filters if f.estimate >= 0)])
-        tests = produced * (len(plan.filters) - 1) if gen is not None else 0
+        tests = produced * sum(per[id(f)] for f in plan.filters if f is not gen)
         results = min(cands, q.max_results) if q.max_results > 0 else cands
-        return WorkBound(plan.planning_rows + scanned + tests + cands,
-                         cands if q.is_spatial else 0, results)
+        polygons = (q.polygon is not None) + (q.sensor_polygon is not None)
+        return WorkBound(_PLAN_ROWS + plan.planning_rows + scanned + tests + cands,
+                         cands * polygons, results)
 
     def query_rows(self, q: Query) -> np.ndarray:
         """Rows matching ``q`` (validated), in result order, cut to ``max_results``."""
@@ -1231,7 +1249,11 @@ class Catalog:
         """:meth:`query` of a validated ``q`` if its work is bounded by ``limit`` (see
         :class:`WorkBound`; bounded from counts and the trees' node levels before it runs),
         else None, having done no more than planning. The same results as :meth:`query`."""
+        if len(q.intervals) + len(q.labels) > _PLANNED_TERMS:
+            return None
         selected = self._selected(q)
+        if len(selected) * _PLAN_ROWS > limit.rows:
+            return None
         counts = [index.planning_rows(q) for index in selected]
         if any(c is None for c in counts) or sum(c or 0 for c in counts) > limit.rows:
             return None

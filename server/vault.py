@@ -253,11 +253,7 @@ class Vault:
     # ---------------------------------------------------------------- queries
     def select(self, query: Query) -> list[DatumRecord]:
         """The metadata records matching ``query`` in their documented order."""
-        projects = tuple(project_uuid(p) for p in query.projects)
-        for uuid in projects:
-            self._project(uuid)  # NotFound for unknown projects
-        for value in (*query.uuids, *query.instance_uuids):
-            project_uuid(value, "data")
+        self._check_ids(query)
         with self._lock:
             return list(self._catalog.query(query))
 
@@ -268,15 +264,19 @@ class Vault:
         thread: a caller on an event loop may run small queries in place this way."""
         if not self._lock.acquire(blocking=False):
             return None
-        try:  # the checks of select(), in its order; the lock is re-entrant
-            projects = tuple(project_uuid(p) for p in query.projects)
-            for uuid in projects:
-                self._project(uuid)  # NotFound for unknown projects
-            for value in (*query.uuids, *query.instance_uuids):
-                project_uuid(value, "data")
+        try:  # the lock is re-entrant: _check_ids takes it again
+            self._check_ids(query)
             return self._catalog.query_within(query.validate(), limit)
         finally:
             self._lock.release()
+
+    def _check_ids(self, query: Query) -> None:
+        """The project and data ids of ``query`` are uuids (InvalidArgument), its projects
+        are loaded (NotFound)."""
+        for uuid in tuple(project_uuid(p) for p in query.projects):
+            self._project(uuid)
+        for value in (*query.uuids, *query.instance_uuids):
+            project_uuid(value, "data")
 
     def load(self, record: DatumRecord) -> QueryResult:
         """The record with its payload (and, for images, the camera intrinsics it references)."""

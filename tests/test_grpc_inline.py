@@ -20,6 +20,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from server import app, errors, grpc_api
+from server import index as index_mod
 from server.api.v1 import common_pb2, query_pb2, query_pb2_grpc
 from server.index import WorkBound
 from server.query import DataKind, Query
@@ -118,7 +119,9 @@ def test_payload_and_large_queries_go_to_a_worker_thread(
     folder, a, _ = scenes
     vault, _ = Vault.open(folder)
     selects = _count_selects(vault)
-    tight = grpc_api.QueryServicer(vault, inline=WorkBound(rows=4, exact=0, results=1))
+    # the rows every project's planning is charged, and 4 more: a uuid lookup fits
+    rows = 2 * index_mod._PLAN_ROWS + 4
+    tight = grpc_api.QueryServicer(vault, inline=WorkBound(rows=rows, exact=0, results=1))
     loose = grpc_api.QueryServicer(vault, inline=UNBOUNDED)
 
     async def run() -> None:
@@ -126,7 +129,7 @@ def test_payload_and_large_queries_go_to_a_worker_thread(
         small = query_pb2.Query(uuids=[a.images[0]])
         with_data = query_pb2.Query(uuids=[a.images[0]], with_data=True)
         got = [await _answer(tight, m, None) for m in (everything, small, with_data)]
-        assert selects[0] == 2  # the first (its bounds exceed rows=4) and the payload one
+        assert selects[0] == 2  # the first (its bounds exceed those rows) and the payload one
         assert got == [await _answer(loose, m, None) for m in (everything, small, with_data)]
         assert selects[0] == 3  # with_data always loads in a worker thread
 
@@ -168,8 +171,8 @@ def test_a_long_query_in_a_thread_leaves_the_loop_free(
     scenes: tuple[Path, Scene, Scene],
 ) -> None:
     """A query holding the vault lock in a worker thread (a long select): meanwhile a health
-    check answers and a small query, finding the lock busy, waits in a thread too; once the
-    long one ends both queries answer fully."""
+    check answers and a small query (another query being answered) waits in a thread too;
+    once the long one ends both queries answer fully."""
     folder, a, b = scenes
 
     async def body(ch: grpc.aio.Channel, srv: app.RunningServer) -> tuple[bool, Any, Any]:
@@ -209,6 +212,50 @@ def test_a_long_query_in_a_thread_leaves_the_loop_free(
     answered_while_held, long_uuids, small_uuids = with_server(folder, body)
     assert answered_while_held
     assert sorted(long_uuids) == sorted([*a.all_data, *b.all_data])
+    assert small_uuids == [b.images[3]]
+
+
+def test_a_small_query_finding_the_lock_busy_waits_off_the_loop(
+    scenes: tuple[Path, Scene, Scene],
+) -> None:
+    """The vault lock held by something other than a query (no other query is answered, so
+    the servicer tries in place): the small query declines instead of waiting on the loop,
+    a health check answers meanwhile, and the query answers once the lock is free."""
+    folder, _, b = scenes
+
+    async def body(ch: grpc.aio.Channel, srv: app.RunningServer) -> tuple[bool, bool, Any]:
+        vault: Vault = srv.vault
+        held, release, released = threading.Event(), threading.Event(), threading.Event()
+
+        def holder() -> None:
+            with vault._lock:
+                held.set()
+                release.wait(SAFETY_RELEASE_S)
+                released.set()
+
+        thread = threading.Thread(target=holder, daemon=True)
+        thread.start()
+        stub = query_pb2_grpc.QueryServiceStub(ch)
+
+        async def batched(msg: query_pb2.Query) -> list[str]:
+            return [r.uuid async for batch in stub.QueryBatched(msg) for r in batch.results]
+
+        try:
+            await asyncio.to_thread(held.wait, 10)
+            small_call = asyncio.ensure_future(batched(query_pb2.Query(uuids=[b.images[3]])))
+            health = health_pb2_grpc.HealthStub(ch)
+            answer = await health.Check(health_pb2.HealthCheckRequest(service=""))
+            answered_while_held = not released.is_set()
+            small_done_while_held = small_call.done()
+            assert answer.status == health_pb2.HealthCheckResponse.SERVING
+        finally:
+            release.set()
+        uuids = await small_call
+        await asyncio.to_thread(thread.join)
+        return answered_while_held, small_done_while_held, uuids
+
+    answered_while_held, small_done_while_held, small_uuids = with_server(folder, body)
+    assert answered_while_held and not small_done_while_held
     assert small_uuids == [b.images[3]]
 
 
