@@ -198,7 +198,7 @@ def summary_text(folder: Path, info: dict[str, Any], quick: bool, link_prefix: s
         when = runs.get(name, {})
         if when:
             mode = " --quick" if when.get("quick") else ""
-            only = when.get("only", when.get("workdir"))  # older records: --only went with it
+            only = when.get("only", bool(when.get("workdir")))  # older: --only went with it
             if only:  # the experiments named (older records: True, the one experiment)
                 mode += f" --only {only if isinstance(only, str) else name}"
             where = ""
