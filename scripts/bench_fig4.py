@@ -315,7 +315,7 @@ def _tables(
         "staging buffer written with one pwrite per MiB; ~10 us of Python per image), 256 KiB "
         "and up get "
         "SEEREP's group per message; ours SEEREP only = `--pack-below 0`, a group at every size",
-        "a SEEREP group (group + 10 attributes + `rawdata` dataset) costs ~120-130 us of "
+        "a SEEREP group (group + 10 attributes + `rawdata` dataset) costs ~110-130 us of "
         "libhdf5 and Python per message with direct libhdf5 calls (recorder/h5capi.py: the "
         "group a copy (H5Ocopy) of a template per stream cached in an in-memory file, with "
         "stamp and seq rewritten, ~40 us less than group and attributes made one by one; no "
