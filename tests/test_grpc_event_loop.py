@@ -28,6 +28,31 @@ from tests.test_grpc_api import with_server
 SAFETY_RELEASE_S = 10.0
 
 
+def hold_lock(vault: Vault, held: threading.Event, release: threading.Event,
+              released: threading.Event) -> threading.Thread:
+    """A started thread holding the vault lock, as a long select() does: ``held`` is set
+    once it has it, it lets go at ``release`` (or after SAFETY_RELEASE_S), then sets
+    ``released``."""
+
+    def holder() -> None:
+        with vault._lock:
+            held.set()
+            release.wait(SAFETY_RELEASE_S)
+            released.set()
+
+    thread = threading.Thread(target=holder, daemon=True)
+    thread.start()
+    return thread
+
+
+async def health_answers_while_held(ch: grpc.aio.Channel, released: threading.Event) -> bool:
+    """Whether a health check on ``ch`` answered SERVING before ``released`` was set."""
+    answer = await health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=""))
+    answered_while_held = not released.is_set()
+    assert answer.status == health_pb2.HealthCheckResponse.SERVING
+    return answered_while_held
+
+
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Scene]:
     folder = tmp_path_factory.mktemp("loop")
@@ -75,22 +100,12 @@ def test_health_answers_while_a_meta_call_waits_for_the_vault_lock(
 
         setattr(vault, method, spy)
 
-        def holder() -> None:  # what a long select() does
-            with vault._lock:
-                held.set()
-                release.wait(SAFETY_RELEASE_S)
-                released.set()
-
-        thread = threading.Thread(target=holder, daemon=True)
-        thread.start()
+        thread = hold_lock(vault, held, release, released)
         try:
             await asyncio.to_thread(held.wait, 10)
             pending = asyncio.ensure_future(make_call(meta_pb2_grpc.MetaServiceStub(ch)))
             await asyncio.to_thread(entered.wait, 10)
-            health = health_pb2_grpc.HealthStub(ch)
-            answer = await health.Check(health_pb2.HealthCheckRequest(service=""))
-            answered_while_held = not released.is_set()
-            assert answer.status == health_pb2.HealthCheckResponse.SERVING
+            answered_while_held = await health_answers_while_held(ch, released)
         finally:
             release.set()
             await asyncio.to_thread(thread.join)

@@ -17,7 +17,6 @@ from typing import Any
 
 import grpc
 import pytest
-from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from server import app, errors, grpc_api
 from server import index as index_mod
@@ -27,9 +26,9 @@ from server.query import DataKind, Query
 from server.vault import Vault
 from tests.server_data import INSTANCE, SEC, T0, Scene, write_scene
 from tests.test_grpc_api import square, with_server
+from tests.test_grpc_event_loop import SAFETY_RELEASE_S, health_answers_while_held, hold_lock
 
 UNBOUNDED = WorkBound(1 << 62, 1 << 62, 1 << 62)
-SAFETY_RELEASE_S = 10.0
 
 
 @pytest.fixture(scope="module")
@@ -201,10 +200,7 @@ def test_a_long_query_in_a_thread_leaves_the_loop_free(
         try:
             await asyncio.to_thread(entered.wait, 10)
             small_call = asyncio.ensure_future(batched(query_pb2.Query(uuids=[b.images[3]])))
-            health = health_pb2_grpc.HealthStub(ch)
-            answer = await health.Check(health_pb2.HealthCheckRequest(service=""))
-            answered_while_held = not released.is_set()
-            assert answer.status == health_pb2.HealthCheckResponse.SERVING
+            answered_while_held = await health_answers_while_held(ch, released)
         finally:
             release.set()
         return answered_while_held, await long_call, await small_call
@@ -227,14 +223,7 @@ def test_a_small_query_finding_the_lock_busy_waits_off_the_loop(
         vault: Vault = srv.vault
         held, release, released = threading.Event(), threading.Event(), threading.Event()
 
-        def holder() -> None:
-            with vault._lock:
-                held.set()
-                release.wait(SAFETY_RELEASE_S)
-                released.set()
-
-        thread = threading.Thread(target=holder, daemon=True)
-        thread.start()
+        thread = hold_lock(vault, held, release, released)
         stub = query_pb2_grpc.QueryServiceStub(ch)
 
         async def batched(msg: query_pb2.Query) -> list[str]:
@@ -243,11 +232,8 @@ def test_a_small_query_finding_the_lock_busy_waits_off_the_loop(
         try:
             await asyncio.to_thread(held.wait, 10)
             small_call = asyncio.ensure_future(batched(query_pb2.Query(uuids=[b.images[3]])))
-            health = health_pb2_grpc.HealthStub(ch)
-            answer = await health.Check(health_pb2.HealthCheckRequest(service=""))
-            answered_while_held = not released.is_set()
+            answered_while_held = await health_answers_while_held(ch, released)
             small_done_while_held = small_call.done()
-            assert answer.status == health_pb2.HealthCheckResponse.SERVING
         finally:
             release.set()
         uuids = await small_call
