@@ -399,10 +399,14 @@ class GroupTemplates:
             _gclose(g)
         return t
 
-    def _drop(self, t: _Template) -> None:
+    @staticmethod
+    def _close_attrs(t: _Template) -> None:
         for aid, *_ in t.attrs:
             _aclose(aid)
         t.attrs = []
+
+    def _drop(self, t: _Template) -> None:
+        self._close_attrs(t)
         if _ldelete(self._croot, t.name, _C_DEFAULT) < 0:
             raise H5CallError("cannot drop a template")
 
@@ -412,8 +416,7 @@ class GroupTemplates:
             return
         cache, self._cache = self._cache, {}
         for t in cache.values():
-            for aid, *_ in t.attrs:
-                _aclose(aid)
+            self._close_attrs(t)
         self._root.close()
         self._fid.close()
         self._fid = None

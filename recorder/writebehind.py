@@ -39,7 +39,8 @@ import numpy as np
 
 from recorder.glibc import open_glibc
 
-_Job = tuple[int, Any, int, int] | None  # (fd, buffer, offset, piece); None ends the thread
+# (fd, buffer, offset, piece, its bytes); None ends the thread
+_Job = tuple[int, Any, int, int, int] | None
 
 
 def pwrite_full(fd: int, data: Any, offset: int, piece: int = 1 << 62) -> None:
@@ -193,7 +194,7 @@ class WriteBehind:
             for t in self._threads:
                 t.start()
         n = memoryview(data).nbytes
-        self._jobs.put((fd, data, offset, self._piece))
+        self._jobs.put((fd, data, offset, self._piece, n))
         self._pending += 1
         self._held += n
 
@@ -212,11 +213,8 @@ class WriteBehind:
 
     def drain(self) -> None:
         """Wait for every pending write; raise the oldest error not raised yet."""
-        self._wait_until(0)
-
-    def _wait_until(self, most: int) -> None:
         self._in_forked_child()
-        while self.pending > most:
+        while self.pending:
             self._wait_one()
         self._raise_kept()
 
@@ -328,12 +326,12 @@ class WriteBehind:
             job = jobs.get()
             if job is None:
                 return
-            nbytes = memoryview(job[1]).nbytes
+            fd, data, offset, piece, nbytes = job
             try:
                 if direct is not None:
-                    direct.write(job[1], job[2], job[3])
+                    direct.write(data, offset, piece)
                 else:
-                    pwrite_full(*job)
+                    pwrite_full(fd, data, offset, piece)
             except OSError as err:  # handed to the writer's thread
                 done.put((nbytes, err))
             except BaseException as err:  # the bytes are not in the file either way

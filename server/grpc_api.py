@@ -441,10 +441,10 @@ class QueryServicer(query_pb2_grpc.QueryServiceServicer):
     """Query rpcs. A metadata query whose work the index bounds by ``inline`` before it runs
     (:meth:`server.vault.Vault.select_within`; the vault lock free at once), arriving while
     no other query is being answered, runs in place on the event loop: a thread hop would
-    cost more than such a query. All other work (larger
-    selects, payload loads, encoding their results into batches) runs in worker threads,
-    one ``asyncio.to_thread`` hop per batch, so the event loop only ships finished messages
-    (and stays free for health checks, uploads and other calls)."""
+    cost more than such a query. All other work (larger selects, payload loads, encoding
+    their results into batches) runs in worker threads, one ``asyncio.to_thread`` hop per
+    batch, so the event loop only ships finished messages (and stays free for health
+    checks, uploads and other calls)."""
 
     def __init__(
         self,

@@ -353,8 +353,7 @@ class _Filter:
     # ``limit`` nodes to test)
     bound: Callable[[int], tuple[int, int]] | None = None
     scans: bool = False  # produce() reads a whole column (not only the rows it yields)
-    time: bool = False  # the interval filter: a pass per interval
-    labels: bool = False  # the label filter: a pass per label filter
+    passes: int = 1  # vectorized passes of test() per row: one per interval / label filter
 
 
 @dataclass(slots=True)
@@ -988,7 +987,7 @@ class ProjectIndex:
                 return m
 
             fl.append(_Filter(sum(max(0, b - a) for a, b in spans), t_produce, t_test,
-                              time=True))
+                              passes=len(ivs)))
         if q.labels:
             arrays = [self._rows_of_label(lf) for lf in q.labels]
             if q.must_have_all_labels:
@@ -1007,7 +1006,8 @@ class ProjectIndex:
                         m &= _member(c, a)
                     return m
 
-                fl.append(_Filter(int(smallest.size), all_produce, all_test, labels=True))
+                fl.append(_Filter(int(smallest.size), all_produce, all_test,
+                                  passes=len(arrays)))
             else:
 
                 def any_produce() -> np.ndarray:
@@ -1020,7 +1020,7 @@ class ProjectIndex:
                     return m
 
                 fl.append(_Filter(sum(a.size for a in arrays), any_produce, any_test,
-                                  labels=True))
+                                  passes=len(arrays)))
         if q.instance_uuids:
             ir = self._rows_of_instances(q.instance_uuids)
             fl.append(_set_filter(ir))
@@ -1117,25 +1117,18 @@ class ProjectIndex:
         """Upper bounds of the work of running ``plan`` (``limit``: how far a tree bound
         may look: its leaf level only when that has at most ``limit.rows`` nodes)."""
         q, gen = plan.q, plan.gen
-        # vectorized passes per row: one per interval (the time test, the tree's stamp
-        # pruning) and per label filter, one for every other filter
-        per = {id(f): 1 for f in plan.filters}
-        for f in plan.filters:
-            if f.time:
-                per[id(f)] = len(q.intervals)
-            elif f.labels:
-                per[id(f)] = len(q.labels)
         if gen is None:
             produced = scanned = self.n
         elif gen.bound is not None:
             nodes, produced = gen.bound(limit.rows)
+            # the tree's stamp pruning: a pass per interval at each level
             scanned = (nodes + produced) * (1 + (len(q.intervals) if gen.narrow else 0))
         else:
             produced = gen.estimate
-            scanned = (self.n if gen.scans else produced) * per[id(gen)]
+            scanned = (self.n if gen.scans else produced) * gen.passes
         # every candidate passes every filter: at most the smallest count of any of them
         cands = min([produced, *(f.estimate for f in plan.filters if f.estimate >= 0)])
-        tests = produced * sum(per[id(f)] for f in plan.filters if f is not gen)
+        tests = produced * sum(f.passes for f in plan.filters if f is not gen)
         results = min(cands, q.max_results) if q.max_results > 0 else cands
         polygons = (q.polygon is not None) + (q.sensor_polygon is not None)
         return WorkBound(_PLAN_ROWS + plan.planning_rows + scanned + tests + cands,
